@@ -1,0 +1,204 @@
+"""The ground: a rectangular room, a grid of cells, landmarks, and bearings.
+
+Coordinates are metres in the room frame, ``x`` to the right and ``y`` up,
+with the room spanning ``[0, width] x [0, height]``.  Cells are numbered
+``1 .. rows*cols`` row by row from the bottom-left, as in the paper's Fig. 2
+(cell 1 bottom-left, cell ``cols`` bottom-right, cell ``rows*cols`` top-right).
+A bearing is the absolute angle (radians, ``atan2(dy, dx)``, in ``[-pi, pi)``)
+from the robot to a landmark.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .angles import wrap
+from .errors import InvalidInput, NotFound
+
+
+@dataclass(frozen=True)
+class World:
+    """A ``width x height`` room cut into ``rows x cols`` equal cells, with landmarks.
+
+    Attributes:
+        width, height: room size in metres.
+        rows, cols: the cell grid (rows along ``y``, cols along ``x``).
+        landmarks: array ``(n_landmarks, 2)`` of landmark positions in metres;
+            landmarks may sit outside the room (the paper's do).
+        name: a label for reports.
+    """
+
+    width: float
+    height: float
+    rows: int
+    cols: int
+    landmarks: NDArray[np.float64] = field(repr=False)
+    name: str = "custom"
+
+    def __post_init__(self) -> None:
+        lm = np.asarray(self.landmarks, dtype=np.float64)
+        if lm.ndim != 2 or lm.shape[1] != 2 or lm.shape[0] < 1:
+            raise InvalidInput("landmarks must be an array of shape (n, 2) with n >= 1", field="landmarks")
+        if not np.all(np.isfinite(lm)):
+            raise InvalidInput("landmark coordinates must be finite", field="landmarks")
+        if not (self.width > 0 and self.height > 0):
+            raise InvalidInput("room width and height must be positive", field="width")
+        if self.rows < 1 or self.cols < 1:
+            raise InvalidInput("rows and cols must be at least 1", field="rows")
+        lm.setflags(write=False)
+        object.__setattr__(self, "landmarks", lm)
+
+    @property
+    def n_landmarks(self) -> int:
+        """Number of landmarks, i.e. the length of a bearing vector."""
+        return int(self.landmarks.shape[0])
+
+    @property
+    def n_cells(self) -> int:
+        """Number of cells, ``rows * cols``."""
+        return self.rows * self.cols
+
+    @property
+    def cell_size(self) -> tuple[float, float]:
+        """``(cell width, cell height)`` in metres."""
+        return self.width / self.cols, self.height / self.rows
+
+    def bearings(self, xy: ArrayLike) -> NDArray[np.float64]:
+        """Noise-free bearings from positions ``xy`` (``(m, 2)`` or ``(2,)``, metres).
+
+        Returns ``(m, n_landmarks)`` (or ``(n_landmarks,)`` for one position)
+        radians in ``[-pi, pi)``.
+        """
+        p = np.asarray(xy, dtype=np.float64)
+        single = p.ndim == 1
+        p = np.atleast_2d(p)
+        d = self.landmarks[None, :, :] - p[:, None, :]
+        b = wrap(np.arctan2(d[..., 1], d[..., 0]))
+        return b[0] if single else b
+
+    def cell_of(self, xy: ArrayLike) -> NDArray[np.int64]:
+        """1-based cell index of each position (``(m, 2)`` -> ``(m,)``).
+
+        Points on the far walls belong to the last row/column; points outside
+        the room are clipped to the nearest cell.
+        """
+        p = np.atleast_2d(np.asarray(xy, dtype=np.float64))
+        cw, ch = self.cell_size
+        col = np.clip(np.floor(p[:, 0] / cw).astype(np.int64), 0, self.cols - 1)
+        row = np.clip(np.floor(p[:, 1] / ch).astype(np.int64), 0, self.rows - 1)
+        return row * self.cols + col + 1
+
+    def cell_centres(self) -> NDArray[np.float64]:
+        """Centres of all cells, ``(n_cells, 2)`` metres; row ``i`` is cell ``i + 1``."""
+        cw, ch = self.cell_size
+        idx = np.arange(self.n_cells)
+        row, col = np.divmod(idx, self.cols)
+        return np.column_stack(((col + 0.5) * cw, (row + 0.5) * ch))
+
+    def cell_bounds(self, cell: int) -> tuple[float, float, float, float]:
+        """``(x0, y0, x1, y1)`` of the 1-based ``cell``, metres."""
+        if not 1 <= cell <= self.n_cells:
+            raise InvalidInput(f"cell must be in 1..{self.n_cells}, got {cell}", field="cell")
+        cw, ch = self.cell_size
+        row, col = divmod(cell - 1, self.cols)
+        return col * cw, row * ch, (col + 1) * cw, (row + 1) * ch
+
+    def contains(self, xy: ArrayLike) -> NDArray[np.bool_]:
+        """Whether each position ``(m, 2)`` lies inside the room (walls included)."""
+        p = np.atleast_2d(np.asarray(xy, dtype=np.float64))
+        return (p[:, 0] >= 0) & (p[:, 0] <= self.width) & (p[:, 1] >= 0) & (p[:, 1] <= self.height)
+
+    def with_landmarks(self, landmarks: ArrayLike) -> World:
+        """A copy of this world with other landmarks."""
+        return World(self.width, self.height, self.rows, self.cols, np.asarray(landmarks, dtype=np.float64), self.name)
+
+    # -- sampling -----------------------------------------------------------------
+
+    def lattice_positions(self, per_side: int) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+        """A ``per_side x per_side`` regular lattice inside every cell.
+
+        Points sit at the centres of a ``per_side x per_side`` sub-grid of each
+        cell, so none lies on a border.  Returns ``(positions (m, 2), cells (m,))``
+        with ``m = n_cells * per_side**2``, grouped by cell.
+        """
+        if per_side < 1:
+            raise InvalidInput("per_side must be at least 1", field="per_side")
+        cw, ch = self.cell_size
+        u = (np.arange(per_side) + 0.5) / per_side
+        gx, gy = np.meshgrid(u * cw, u * ch)
+        local = np.column_stack((gx.ravel(), gy.ravel()))
+        pos = []
+        for cell in range(1, self.n_cells + 1):
+            x0, y0, _, _ = self.cell_bounds(cell)
+            pos.append(local + (x0, y0))
+        positions = np.vstack(pos)
+        cells = np.repeat(np.arange(1, self.n_cells + 1), per_side * per_side)
+        return positions, cells
+
+    def random_positions(
+        self, per_cell: int, rng: np.random.Generator
+    ) -> tuple[NDArray[np.float64], NDArray[np.int64]]:
+        """``per_cell`` uniform random positions in every cell, grouped by cell.
+
+        Returns ``(positions (m, 2), cells (m,))`` with ``m = n_cells * per_cell``.
+        """
+        if per_cell < 1:
+            raise InvalidInput("per_cell must be at least 1", field="per_cell")
+        cw, ch = self.cell_size
+        pos = []
+        for cell in range(1, self.n_cells + 1):
+            x0, y0, _, _ = self.cell_bounds(cell)
+            pos.append(rng.uniform((x0, y0), (x0 + cw, y0 + ch), size=(per_cell, 2)))
+        return np.vstack(pos), np.repeat(np.arange(1, self.n_cells + 1), per_cell)
+
+
+def noisy_bearings(
+    world: World,
+    xy: ArrayLike,
+    noise_rad: float,
+    rng: np.random.Generator,
+    p_unseen: float = 0.0,
+) -> NDArray[np.float64]:
+    """Bearings from ``xy`` (``(m, 2)``) with Gaussian noise of ``noise_rad`` std.
+
+    Each bearing is independently replaced by NaN ("landmark not seen") with
+    probability ``p_unseen``.  Returns ``(m, n_landmarks)`` radians, wrapped.
+    """
+    b = np.atleast_2d(world.bearings(np.atleast_2d(xy)))
+    if noise_rad > 0:
+        b = wrap(b + rng.normal(0.0, noise_rad, size=b.shape))
+    if p_unseen > 0:
+        b = np.where(rng.random(b.shape) < p_unseen, np.nan, b)
+    return b
+
+
+def paper_world() -> World:
+    """The paper's room (Fig. 2): 3 x 5 cells of 1 m, four landmarks outside the short walls."""
+    landmarks = np.array([(0.25, -1.75), (2.75, -1.75), (2.75, 6.75), (0.25, 6.75)])
+    return World(width=3.0, height=5.0, rows=5, cols=3, landmarks=landmarks, name="paper")
+
+
+PRESETS: dict[str, Callable[[], World]] = {"paper": paper_world}
+
+
+def preset(name: str) -> World:
+    """The world called ``name``; raises :class:`NotFound` listing the choices."""
+    try:
+        return PRESETS[name]()
+    except KeyError:
+        raise NotFound(f"unknown world preset {name!r}; choose one of {sorted(PRESETS)}", field="preset") from None
+
+
+def parse_landmarks(text: str) -> NDArray[np.float64]:
+    """Parse ``"x,y;x,y;..."`` (metres) into an ``(n, 2)`` array; clear error if malformed."""
+    try:
+        pts = [tuple(float(v) for v in part.split(",")) for part in text.split(";") if part.strip()]
+    except ValueError:
+        raise InvalidInput(f"landmarks must look like 'x,y;x,y', got {text!r}", field="landmarks") from None
+    if not pts or any(len(p) != 2 for p in pts):
+        raise InvalidInput(f"landmarks must look like 'x,y;x,y', got {text!r}", field="landmarks")
+    return np.array(pts, dtype=np.float64)
