@@ -29,19 +29,19 @@ class BearlocError(ValueError):
         return f"{self.field}: {self.message}" if self.field else self.message
 
 
-class InvalidInput(BearlocError):
+class InvalidInputError(BearlocError):
     """The caller sent data the core cannot use (shape, NaN, range, name)."""
 
     status = 422
 
 
-class NotFound(BearlocError):
+class NotFoundError(BearlocError):
     """The caller named something that does not exist (a model version, a preset)."""
 
     status = 404
 
 
-class NotReady(BearlocError):
+class NotReadyError(BearlocError):
     """The request is valid but the state cannot answer it yet (no model, no graph)."""
 
     status = 409

@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from .errors import InvalidInput
+from .errors import InvalidInputError
 from .world import World
 
 
@@ -34,9 +34,9 @@ def random_walk(
         heading: initial heading (radians); uniform when ``None``.
     """
     if n < 1:
-        raise InvalidInput("n must be at least 1", field="n")
+        raise InvalidInputError("n must be at least 1", field="n")
     if not step > 0:
-        raise InvalidInput("step must be positive", field="step")
+        raise InvalidInputError("step must be positive", field="step")
     w, h = world.width, world.height
     pos = np.empty((n, 2))
     p = np.array(start if start is not None else rng.uniform((0, 0), (w, h)), dtype=np.float64)

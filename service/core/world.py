@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .angles import wrap
-from .errors import InvalidInput, NotFound
+from .errors import InvalidInputError, NotFoundError
 
 
 @dataclass(frozen=True)
@@ -42,13 +42,13 @@ class World:
     def __post_init__(self) -> None:
         lm = np.asarray(self.landmarks, dtype=np.float64)
         if lm.ndim != 2 or lm.shape[1] != 2 or lm.shape[0] < 1:
-            raise InvalidInput("landmarks must be an array of shape (n, 2) with n >= 1", field="landmarks")
+            raise InvalidInputError("landmarks must be an array of shape (n, 2) with n >= 1", field="landmarks")
         if not np.all(np.isfinite(lm)):
-            raise InvalidInput("landmark coordinates must be finite", field="landmarks")
+            raise InvalidInputError("landmark coordinates must be finite", field="landmarks")
         if not (self.width > 0 and self.height > 0):
-            raise InvalidInput("room width and height must be positive", field="width")
+            raise InvalidInputError("room width and height must be positive", field="width")
         if self.rows < 1 or self.cols < 1:
-            raise InvalidInput("rows and cols must be at least 1", field="rows")
+            raise InvalidInputError("rows and cols must be at least 1", field="rows")
         lm.setflags(write=False)
         object.__setattr__(self, "landmarks", lm)
 
@@ -102,7 +102,7 @@ class World:
     def cell_bounds(self, cell: int) -> tuple[float, float, float, float]:
         """``(x0, y0, x1, y1)`` of the 1-based ``cell``, metres."""
         if not 1 <= cell <= self.n_cells:
-            raise InvalidInput(f"cell must be in 1..{self.n_cells}, got {cell}", field="cell")
+            raise InvalidInputError(f"cell must be in 1..{self.n_cells}, got {cell}", field="cell")
         cw, ch = self.cell_size
         row, col = divmod(cell - 1, self.cols)
         return col * cw, row * ch, (col + 1) * cw, (row + 1) * ch
@@ -126,7 +126,7 @@ class World:
         with ``m = n_cells * per_side**2``, grouped by cell.
         """
         if per_side < 1:
-            raise InvalidInput("per_side must be at least 1", field="per_side")
+            raise InvalidInputError("per_side must be at least 1", field="per_side")
         cw, ch = self.cell_size
         u = (np.arange(per_side) + 0.5) / per_side
         gx, gy = np.meshgrid(u * cw, u * ch)
@@ -134,7 +134,7 @@ class World:
         pos = []
         for cell in range(1, self.n_cells + 1):
             x0, y0, _, _ = self.cell_bounds(cell)
-            pos.append(local + (x0, y0))
+            pos.append(local + np.array((x0, y0)))
         positions = np.vstack(pos)
         cells = np.repeat(np.arange(1, self.n_cells + 1), per_side * per_side)
         return positions, cells
@@ -147,7 +147,7 @@ class World:
         Returns ``(positions (m, 2), cells (m,))`` with ``m = n_cells * per_cell``.
         """
         if per_cell < 1:
-            raise InvalidInput("per_cell must be at least 1", field="per_cell")
+            raise InvalidInputError("per_cell must be at least 1", field="per_cell")
         cw, ch = self.cell_size
         pos = []
         for cell in range(1, self.n_cells + 1):
@@ -186,11 +186,11 @@ PRESETS: dict[str, Callable[[], World]] = {"paper": paper_world}
 
 
 def preset(name: str) -> World:
-    """The world called ``name``; raises :class:`NotFound` listing the choices."""
+    """The world called ``name``; raises :class:`NotFoundError` listing the choices."""
     try:
         return PRESETS[name]()
     except KeyError:
-        raise NotFound(f"unknown world preset {name!r}; choose one of {sorted(PRESETS)}", field="preset") from None
+        raise NotFoundError(f"unknown world preset {name!r}; choose one of {sorted(PRESETS)}", field="preset") from None
 
 
 def parse_landmarks(text: str) -> NDArray[np.float64]:
@@ -198,7 +198,7 @@ def parse_landmarks(text: str) -> NDArray[np.float64]:
     try:
         pts = [tuple(float(v) for v in part.split(",")) for part in text.split(";") if part.strip()]
     except ValueError:
-        raise InvalidInput(f"landmarks must look like 'x,y;x,y', got {text!r}", field="landmarks") from None
+        raise InvalidInputError(f"landmarks must look like 'x,y;x,y', got {text!r}", field="landmarks") from None
     if not pts or any(len(p) != 2 for p in pts):
-        raise InvalidInput(f"landmarks must look like 'x,y;x,y', got {text!r}", field="landmarks")
+        raise InvalidInputError(f"landmarks must look like 'x,y;x,y', got {text!r}", field="landmarks")
     return np.array(pts, dtype=np.float64)

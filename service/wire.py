@@ -1,0 +1,323 @@
+"""The one wire schema: pydantic models shared by REST, zenoh, client and sim_robot.
+
+Every message that crosses a process boundary is one of these models, encoded
+as JSON (the bodies of zenoh queries and samples included), so the REST API and
+the zenoh API accept and return exactly the same documents.
+
+Input rules, decided once here and documented in the README:
+
+* ``bearings`` is a list of numbers or ``null``; ``null`` means "landmark not
+  seen" and is marginalised out by the models.  ``NaN``/``Infinity`` literals
+  are refused (422 / ``reply_err``): an unseen landmark is said with ``null``.
+* ``unit`` is ``"rad"`` (default) or ``"deg"``.  Values must lie in
+  ``[-2pi, 2pi]`` rad or ``[-360, 360]`` deg and are wrapped to ``[-pi, pi)``;
+  anything larger is refused as out of range (it is almost always degrees sent
+  as radians).
+* At most :data:`MAX_LANDMARKS` bearings and :data:`MAX_BATCH` items a batch;
+  the front doors refuse bodies over :data:`MAX_PAYLOAD_BYTES`.
+* ``robot_id`` is 1-64 characters of ``[A-Za-z0-9_.-]`` so it is always a
+  single, literal chunk of a zenoh key expression.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Annotated, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic_core import InitErrorDetails, PydanticCustomError
+
+MAX_LANDMARKS = 64
+MAX_BATCH = 10_000
+MAX_PAYLOAD_BYTES = 1 << 20
+ROBOT_ID_PATTERN = r"^[A-Za-z0-9_.\-]{1,64}$"
+
+Unit = Literal["rad", "deg"]
+Metric = Literal["auto", "euclidean", "naive_bayes", "mahalanobis"]
+MEASURES: tuple[str, ...] = ("euclidean", "naive_bayes", "mahalanobis")
+
+RobotId = Annotated[str, Field(pattern=ROBOT_ID_PATTERN, description="robot name: 1-64 of [A-Za-z0-9_.-]")]
+Bearing = Annotated[float | None, Field(allow_inf_nan=False)]
+BearingList = Annotated[
+    list[Bearing],
+    Field(
+        min_length=1,
+        max_length=MAX_LANDMARKS,
+        description="absolute bearing to each landmark, in `unit`; null = landmark not seen",
+    ),
+]
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+def _range_error(bearings: list[float | None], unit: str) -> str | None:
+    """Why ``bearings`` are out of range for ``unit``, or ``None`` when they are fine."""
+    limit = 360.0 if unit == "deg" else 2.0 * math.pi
+    for i, b in enumerate(bearings):
+        if b is not None and abs(b) > limit:
+            return f"[{i}] = {b} is outside [-{limit:g}, {limit:g}] {unit}"
+    return None
+
+
+def _raise_range_errors(model: BaseModel, unit: str, names: tuple[str, ...]) -> None:
+    """Raise a pydantic ValidationError located at each bearing field of ``model`` that is out of range."""
+    errors: list[InitErrorDetails] = []
+    for name in names:
+        value = list(getattr(model, name))
+        reason = _range_error(value, unit)
+        if reason is not None:
+            errors.append(
+                InitErrorDetails(type=PydanticCustomError("bearing_range", name + reason), loc=(name,), input=value)
+            )
+    if errors:
+        raise ValidationError.from_exception_data(type(model).__name__, errors)
+
+
+def to_radians(bearings: list[float | None], unit: str) -> NDArray[np.float64]:
+    """Bearings as a float array in radians, wrapped to ``[-pi, pi)``, ``None`` -> NaN. Shape ``(n,)``."""
+    a = np.array([np.nan if b is None else b for b in bearings], dtype=np.float64)
+    if unit == "deg":
+        a = np.deg2rad(a)
+    return np.mod(a + np.pi, 2 * np.pi) - np.pi
+
+
+class Position(_Model):
+    """A point on the ground, metres in the room frame."""
+
+    x: float = Field(allow_inf_nan=False)
+    y: float = Field(allow_inf_nan=False)
+
+
+class _Bearings(_Model):
+    bearings: BearingList
+    unit: Unit = "rad"
+
+    @field_validator("bearings")
+    @classmethod
+    def _not_all_unseen(cls, v: list[float | None]) -> list[float | None]:
+        if all(b is None for b in v):
+            raise ValueError("at least one landmark must be seen (all bearings are null)")
+        return v
+
+    def model_post_init(self, __context: object) -> None:
+        _raise_range_errors(self, self.unit, ("bearings",))
+
+    def radians(self) -> NDArray[np.float64]:
+        """Bearings in radians wrapped to ``[-pi, pi)``, NaN where unseen; shape ``(n_landmarks,)``."""
+        return to_radians(list(self.bearings), self.unit)
+
+
+class Observation(_Bearings):
+    """One bearing vector seen by a robot, optionally with the truth (survey mode)."""
+
+    robot_id: RobotId
+    t: float | None = Field(default=None, allow_inf_nan=False, description="robot time, seconds")
+    position: Position | None = Field(default=None, description="true position when known (survey)")
+    cell: int | None = Field(default=None, ge=1, description="true 1-based cell when known")
+
+
+class ObservationBatch(_Model):
+    """Several observations in one message."""
+
+    observations: list[Observation] = Field(min_length=1, max_length=MAX_BATCH)
+
+
+class Accepted(_Model):
+    """Answer to an ingest: how many observations were durably stored."""
+
+    accepted: int
+
+
+class LocalizeQuery(_Bearings):
+    """Ask which cell a bearing vector was seen in."""
+
+    metric: Metric = "auto"
+    robot_id: RobotId | None = None
+
+
+class LocalizeBatch(_Model):
+    """Several localize queries answered in order."""
+
+    queries: list[LocalizeQuery] = Field(min_length=1, max_length=MAX_BATCH)
+
+
+class Estimate(_Model):
+    """Where the service thinks a bearing vector was seen."""
+
+    cell: int = Field(description="most probable cell, 1-based")
+    probabilities: list[float] = Field(description="P(cell | bearings); index 0 is cell 1; sums to 1")
+    position: Position = Field(description="probability-weighted mean of cell centres, metres")
+    unknown: bool = Field(description="true when the vector fits no cell (chi-square test on the best cell)")
+    metric: str = Field(description="the measure actually used")
+    model_version: int
+    robot_id: str | None = None
+    t: float | None = None
+
+
+class EstimateBatch(_Model):
+    """Answers to a :class:`LocalizeBatch`, in the same order."""
+
+    estimates: list[Estimate]
+
+
+class DistanceQuery(_Model):
+    """Ask for the geodesic distance between two bearing vectors."""
+
+    a: BearingList
+    b: BearingList
+    unit: Unit = "rad"
+
+    def model_post_init(self, __context: object) -> None:
+        _raise_range_errors(self, self.unit, ("a", "b"))
+
+    def radians(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """``(a, b)`` in radians, wrapped, NaN where unseen; each ``(n_landmarks,)``."""
+        return to_radians(list(self.a), self.unit), to_radians(list(self.b), self.unit)
+
+
+class PathVertex(_Model):
+    """One vertex on a geodesic path through the training graph."""
+
+    id: int = Field(description="vertex id in the graph; -1 for the query points themselves")
+    bearings: list[float | None] = Field(description="the vertex's bearing vector, radians")
+    position: Position | None = Field(default=None, description="true position when the training data had it")
+
+
+class DistanceAnswer(_Model):
+    """Geodesic distance on the bearing manifold, with the path that realises it."""
+
+    distance: float
+    unit: Literal["m", "steps"]
+    path: list[PathVertex]
+    model_version: int | None = None
+
+
+class ModelInfo(_Model):
+    """One trained model version."""
+
+    version: int
+    created: float = Field(description="unix time, seconds")
+    active: bool
+    parts: list[str] = Field(description="what it holds, e.g. ['cells', 'graph', 'som']")
+    n_observations: int
+    accuracy: dict[str, float] = Field(default_factory=dict, description="held-out accuracy per measure")
+
+
+class ModelList(_Model):
+    """All stored model versions."""
+
+    models: list[ModelInfo]
+    active: int | None
+
+
+class TrainRequest(_Model):
+    """Train from the store; every field optional."""
+
+    activate: bool = True
+
+
+class TrainAnswer(_Model):
+    """The version a training run produced."""
+
+    version: int
+    parts: list[str]
+    n_observations: int
+    accuracy: dict[str, float] = Field(default_factory=dict)
+    active: bool
+
+
+class WorldInfo(_Model):
+    """The ground the service models: room, cell grid, landmarks."""
+
+    name: str
+    width: float
+    height: float
+    rows: int
+    cols: int
+    landmarks: list[Position]
+    cell_centres: list[Position]
+
+
+class RobotInfo(_Model):
+    """A robot the service has heard from."""
+
+    robot_id: str
+    alive: bool = Field(description="its zenoh liveliness token is present")
+    last_seen: float | None = Field(description="unix time of its last observation, seconds")
+    n_observations: int
+
+
+class RobotList(_Model):
+    """Robots seen by the service."""
+
+    robots: list[RobotInfo]
+
+
+class ErrorReply(_Model):
+    """Body of a zenoh ``reply_err`` (and of non-validation HTTP errors)."""
+
+    error: str
+    field: str | None = None
+    status: int = 422
+
+
+# -- zenoh key expressions -------------------------------------------------------------
+
+DEFAULT_PREFIX = "bearloc"
+
+
+def observation_key(robot_id: str, prefix: str = DEFAULT_PREFIX) -> str:
+    """Where robot ``robot_id`` publishes its observations."""
+    return f"{prefix}/robot/{robot_id}/observation"
+
+
+def estimate_key(robot_id: str, prefix: str = DEFAULT_PREFIX) -> str:
+    """Where the service publishes estimates for robot ``robot_id``."""
+    return f"{prefix}/robot/{robot_id}/estimate"
+
+
+def robot_liveliness_key(robot_id: str, prefix: str = DEFAULT_PREFIX) -> str:
+    """The liveliness token a robot declares while it runs."""
+    return f"{prefix}/robot/{robot_id}/alive"
+
+
+def observation_wildcard(prefix: str = DEFAULT_PREFIX) -> str:
+    """Key expression matching every robot's observations."""
+    return f"{prefix}/robot/*/observation"
+
+
+def robot_liveliness_wildcard(prefix: str = DEFAULT_PREFIX) -> str:
+    """Key expression matching every robot's liveliness token."""
+    return f"{prefix}/robot/*/alive"
+
+
+def localize_key(prefix: str = DEFAULT_PREFIX) -> str:
+    """Queryable answering :class:`LocalizeQuery` / :class:`LocalizeBatch`."""
+    return f"{prefix}/localize"
+
+
+def distance_key(prefix: str = DEFAULT_PREFIX) -> str:
+    """Queryable answering :class:`DistanceQuery`."""
+    return f"{prefix}/distance"
+
+
+def models_key(prefix: str = DEFAULT_PREFIX) -> str:
+    """Queryable answering with a :class:`ModelList`."""
+    return f"{prefix}/models"
+
+
+def service_liveliness_key(prefix: str = DEFAULT_PREFIX) -> str:
+    """The liveliness token the service declares while it runs."""
+    return f"{prefix}/service/alive"
+
+
+def robot_id_from_key(key: str) -> str | None:
+    """The robot id in ``{prefix}/robot/{id}/...``, or ``None`` when the key has another shape."""
+    parts = key.split("/")
+    if len(parts) >= 4 and parts[-3] == "robot":
+        return parts[-2]
+    return None
