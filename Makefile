@@ -17,6 +17,7 @@ demo: $(STAMP)
 	$(PY) -m service.demo
 
 test: $(STAMP)
+	@bash .ci/system-deps
 	$(PY) -m pytest -q
 
 bench: $(STAMP)
