@@ -1,0 +1,441 @@
+"""The zenoh front door: one session, channel-backed entities, worker threads.
+
+What the node declares (``P`` is ``settings.prefix``, default ``bearloc``):
+
+* subscriber ``P/robot/*/observation`` -> :meth:`Engine.observe_many` -> put
+  ``P/robot/{id}/estimate`` for every observation that got an estimate;
+* queryables ``P/localize`` (``LocalizeQuery`` or ``LocalizeBatch`` ->
+  ``Estimate`` / ``EstimateBatch``), ``P/distance`` (``DistanceQuery`` ->
+  ``DistanceAnswer``) and ``P/models`` (-> ``ModelList``); bad input gets a
+  ``reply_err`` whose body is a :class:`wire.ErrorReply`;
+* a liveliness token ``P/service/alive`` while it runs, and a liveliness
+  subscriber on ``P/robot/*/alive`` that feeds :meth:`Engine.set_robot_alive`.
+
+Threading: every entity is declared with a bounded ``FifoChannel``; zenoh's own
+threads only push into it (no work, no zenoh calls in callbacks).  Worker
+threads block on ``handler.recv()``, do the work and answer.  A full observation
+channel blocks zenoh's receive path, which pushes back through reliable,
+``CongestionControl.BLOCK`` publishers to the robots, so ingest never drops.
+Estimates are put with ``CongestionControl.DROP``: an estimate is only useful
+while fresh, and a slow estimate reader must not stall ingest (a blocking put
+here could deadlock against a robot whose own receive path is full).
+
+Workers hold ``subscriber.handler`` (not the subscriber): pyo3 refuses to
+undeclare an entity while another thread is inside its ``recv`` ("Already
+borrowed"), whereas undeclaring closes the handler's channel, and ``recv`` then
+raises ``ZError`` once the buffered items are drained; that is how workers stop.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import re
+import threading
+import time
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Any, TypeVar
+
+import zenoh
+from pydantic import BaseModel, ValidationError
+
+from service import wire
+from service.core.errors import BearlocError
+from service.settings import ZenohSettings
+from service.zenoh_config import build_config, config_dict, redacted
+
+if TYPE_CHECKING:
+    from types import TracebackType
+
+    from service.engine import Engine
+
+log = logging.getLogger("bearloc.zenoh")
+
+#: telemetry ``source`` label of everything that arrives through this node
+SOURCE = "zenoh"
+#: how long :meth:`ZenohNode.close` waits for each worker thread, seconds
+JOIN_TIMEOUT_S = 10.0
+_JSON = zenoh.Encoding.APPLICATION_JSON
+_ROBOT_ID = re.compile(wire.ROBOT_ID_PATTERN)
+_M = TypeVar("_M", bound=BaseModel)
+
+
+class RejectedInputError(Exception):
+    """Input this node refuses: a dropped sample or a ``reply_err``.
+
+    Attributes:
+        reason: short metric label (``not_json``, ``schema``, ``wrong_length``...).
+        message: what was wrong, for the log and the ``ErrorReply``.
+        field: dotted input field at fault, or ``None``.
+        status: HTTP-like status hint (422 invalid, 413 too large, 409 not ready...).
+    """
+
+    def __init__(self, reason: str, message: str, *, field: str | None = None, status: int = 422) -> None:
+        super().__init__(message)
+        self.reason = reason
+        self.message = message
+        self.field = field
+        self.status = status
+
+    def reply(self) -> wire.ErrorReply:
+        """The ``reply_err`` body for this rejection."""
+        return wire.ErrorReply(error=self.message, field=self.field, status=self.status)
+
+
+# -- decoding: bytes -> wire models, every failure a RejectedInputError ---------------------------
+
+
+def load_json(payload: bytes | None) -> Any:
+    """Parse a JSON body, refusing empty, oversized (> ``wire.MAX_PAYLOAD_BYTES``) or malformed ones."""
+    if not payload:
+        raise RejectedInputError("empty", "empty payload: send a JSON document")
+    if len(payload) > wire.MAX_PAYLOAD_BYTES:
+        raise RejectedInputError(
+            "too_large", f"payload of {len(payload)} bytes exceeds {wire.MAX_PAYLOAD_BYTES} bytes", status=413
+        )
+    try:
+        return json.loads(payload)
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise RejectedInputError("not_json", f"payload is not JSON: {e}") from None
+
+
+def from_validation_error(err: ValidationError) -> RejectedInputError:
+    """A :class:`RejectedInputError` naming the first field at fault, with every complaint in the message."""
+    errors = err.errors(include_url=False)
+    field = ".".join(str(p) for p in errors[0]["loc"]) if errors and errors[0]["loc"] else None
+    parts = [f"{'.'.join(str(p) for p in e['loc']) or '(body)'}: {e['msg']}" for e in errors[:5]]
+    if len(errors) > 5:
+        parts.append(f"... and {len(errors) - 5} more")
+    return RejectedInputError("schema", "; ".join(parts), field=field)
+
+
+def _validate(model: type[_M], doc: Any) -> _M:
+    """``model.model_validate(doc)`` with pydantic errors turned into :class:`RejectedInputError`."""
+    try:
+        return model.model_validate(doc)
+    except ValidationError as e:
+        raise from_validation_error(e) from None
+
+
+def _check_length(bearings: Sequence[float | None], n_landmarks: int | None, field: str) -> None:
+    """Refuse a bearing vector whose length is not the world's landmark count (when known)."""
+    if n_landmarks is not None and len(bearings) != n_landmarks:
+        raise RejectedInputError(
+            "wrong_length", f"{len(bearings)} bearings given, the world has {n_landmarks} landmarks", field=field
+        )
+
+
+def decode_observations(key: str, payload: bytes | None, n_landmarks: int | None) -> list[wire.Observation]:
+    """The observations in one sample published on ``key`` (``{prefix}/robot/{id}/observation``).
+
+    The body is one ``Observation`` or an ``ObservationBatch``.  ``robot_id`` may be
+    left out (it is taken from the key); when given it must match the key.
+    """
+    doc = load_json(payload)
+    key_robot = wire.robot_id_from_key(key)
+    batch = isinstance(doc, dict) and "observations" in doc
+    items = doc["observations"] if batch else [doc]
+    if isinstance(items, list):
+        for i, item in enumerate(items):
+            if not isinstance(item, dict) or key_robot is None:
+                continue
+            if "robot_id" not in item:
+                item["robot_id"] = key_robot
+            elif item["robot_id"] != key_robot:
+                where = f"observations.{i}.robot_id" if batch else "robot_id"
+                raise RejectedInputError(
+                    "robot_id_mismatch",
+                    f"robot_id {item['robot_id']!r} differs from the key's {key_robot!r}",
+                    field=where,
+                )
+    if batch:
+        observations = list(_validate(wire.ObservationBatch, doc).observations)
+    else:
+        observations = [_validate(wire.Observation, doc)]
+    for i, obs in enumerate(observations):
+        _check_length(obs.bearings, n_landmarks, f"observations.{i}.bearings" if batch else "bearings")
+    return observations
+
+
+class _DropLog:
+    """Logs dropped samples at WARNING, at most once per ``every_s`` per reason, with a count of the rest."""
+
+    def __init__(self, every_s: float = 5.0) -> None:
+        self._every_s = every_s
+        self._last: dict[str, float] = {}
+        self._suppressed: dict[str, int] = {}
+        self._lock = threading.Lock()
+
+    def __call__(self, key: str, rejected: RejectedInputError) -> None:
+        now = time.monotonic()
+        with self._lock:
+            if now - self._last.get(rejected.reason, -1e9) < self._every_s:
+                self._suppressed[rejected.reason] = self._suppressed.get(rejected.reason, 0) + 1
+                return
+            self._last[rejected.reason] = now
+            more = self._suppressed.pop(rejected.reason, 0)
+        tail = f" ({more} more {rejected.reason} drops since the last message)" if more else ""
+        log.warning("dropped sample on %s: %s: %s%s", key, rejected.reason, rejected, tail)
+
+
+# -- the node ------------------------------------------------------------------------------
+
+
+class ZenohNode:
+    """The service's zenoh session and its worker threads.
+
+    ``start()`` opens the session and declares everything; ``close()`` undeclares,
+    lets the workers drain their channels, joins them and closes the session.
+    Both are idempotent; the node is also a context manager.  A closed node
+    cannot be started again (build a new one).
+    """
+
+    def __init__(self, settings: ZenohSettings, engine: Engine) -> None:
+        self._settings = settings
+        self._engine = engine
+        self._prefix = settings.prefix
+        self._lock = threading.Lock()
+        self._session: zenoh.Session | None = None
+        self._entities: list[Any] = []  # subscribers and queryables, undeclared on close
+        self._token: zenoh.LivelinessToken | None = None
+        self._threads: list[threading.Thread] = []
+        self._closed = False
+        self._n_landmarks: int | None = None
+        self._log_drop = _DropLog()
+
+    # lifecycle ------------------------------------------------------------------------
+
+    def start(self) -> ZenohNode:
+        """Open the session, declare the entities, start the workers; returns ``self``."""
+        with self._lock:
+            if self._closed:
+                raise RuntimeError("this ZenohNode was closed; build a new one")
+            if self._session is not None:
+                return self
+            self._n_landmarks = len(self._engine.world_info().landmarks)
+            log.info("zenoh: opening session %s", json.dumps(redacted(config_dict(self._settings))))
+            session = zenoh.open(build_config(self._settings))
+            self._session = session
+            try:
+                self._declare(session)
+            except BaseException:
+                self._shutdown()
+                raise
+            return self
+
+    def _declare(self, session: zenoh.Session) -> None:
+        """Declare subscribers and queryables with bounded channels, start their workers, then the token."""
+        size = self._settings.queue_size
+        p = self._prefix
+        observations = session.declare_subscriber(wire.observation_wildcard(p), zenoh.handlers.FifoChannel(size))
+        robots = session.liveliness().declare_subscriber(
+            wire.robot_liveliness_wildcard(p), zenoh.handlers.FifoChannel(size), history=True
+        )
+        self._entities += [observations, robots]
+        for i in range(self._settings.workers):
+            self._spawn(f"zenoh-ingest-{i}", self._ingest_loop, observations.handler)
+        self._spawn("zenoh-liveliness", self._liveliness_loop, robots.handler)
+        answers: dict[str, Callable[[bytes | None], BaseModel]] = {
+            wire.localize_key(p): self._answer_localize,
+            wire.distance_key(p): self._answer_distance,
+            wire.models_key(p): self._answer_models,
+        }
+        for key, answer in answers.items():
+            queryable = session.declare_queryable(key, zenoh.handlers.FifoChannel(size))
+            self._entities.append(queryable)
+            self._spawn(f"zenoh-query-{key.rsplit('/', 1)[-1]}", self._query_loop, queryable.handler, key, answer)
+        self._token = session.liveliness().declare_token(wire.service_liveliness_key(p))
+
+    def _spawn(self, name: str, target: Callable[..., None], *args: Any) -> None:
+        thread = threading.Thread(target=target, args=args, name=name, daemon=True)
+        thread.start()
+        self._threads.append(thread)
+
+    def close(self) -> None:
+        """Undeclare everything, let workers drain and stop, join them, close the session. Idempotent."""
+        with self._lock:
+            self._closed = True
+            self._shutdown()
+
+    def _shutdown(self) -> None:
+        if self._token is not None:
+            _quietly(self._token.undeclare)
+            self._token = None
+        for entity in self._entities:
+            _quietly(entity.undeclare)  # closes its channel: the worker drains it, then recv raises
+        self._entities.clear()
+        for thread in self._threads:
+            thread.join(JOIN_TIMEOUT_S)
+            if thread.is_alive():
+                log.error("zenoh: worker %s did not stop within %.0f s", thread.name, JOIN_TIMEOUT_S)
+        self._threads.clear()
+        if self._session is not None:
+            _quietly(self._session.close)
+            self._session = None
+
+    def __enter__(self) -> ZenohNode:
+        return self.start()
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()
+
+    # workers -------------------------------------------------------------------------
+
+    def _ingest_loop(self, channel: zenoh.handlers.Handler[zenoh.Sample]) -> None:
+        """Drain observations in batches of up to ``settings.ingest_batch``; one store transaction per batch."""
+        limit = self._settings.ingest_batch
+        while True:
+            try:
+                samples = [channel.recv()]
+                while len(samples) < limit:
+                    more = channel.try_recv()
+                    if more is None:
+                        break
+                    samples.append(more)
+            except zenoh.ZError:
+                return  # the subscriber was undeclared and its channel is drained
+            try:
+                self._ingest(samples)
+            except Exception:
+                log.exception("zenoh: ingest of %d samples failed", len(samples))
+
+    def _ingest(self, samples: Sequence[zenoh.Sample]) -> None:
+        """Decode, store (one transaction), publish the estimates."""
+        observations: list[wire.Observation] = []
+        for sample in samples:
+            key = str(sample.key_expr)
+            try:
+                observations += decode_observations(key, sample.payload.to_bytes(), self._n_landmarks)
+            except RejectedInputError as r:
+                self._drop(key, r)
+        if not observations:
+            return
+        try:
+            estimates = self._store(observations)
+        except Exception:
+            for _ in observations:
+                self._engine.telemetry.count_bad_sample(SOURCE, "store_failed")
+            raise
+        for obs, est in zip(observations, estimates, strict=True):
+            if est is not None:
+                self._publish_estimate(obs.robot_id, est)
+
+    def _store(self, observations: list[wire.Observation]) -> list[wire.Estimate | None]:
+        """``engine.observe_many``; if the engine refuses the batch, store one by one to drop only the bad ones."""
+        try:
+            estimates = self._engine.observe_many(observations)
+        except BearlocError:
+            estimates = []
+            for obs in observations:
+                try:
+                    estimates.append(self._engine.observe(obs))
+                except BearlocError as e:
+                    self._drop(wire.observation_key(obs.robot_id, self._prefix), _from_bearloc(e, "rejected"))
+                    estimates.append(None)
+        return estimates
+
+    def _publish_estimate(self, robot_id: str, estimate: wire.Estimate) -> None:
+        session = self._session
+        if session is None:
+            return
+        try:
+            session.put(
+                wire.estimate_key(robot_id, self._prefix),
+                estimate.model_dump_json(),
+                encoding=_JSON,
+                congestion_control=zenoh.CongestionControl.DROP,
+            )
+        except zenoh.ZError as e:
+            log.debug("zenoh: estimate for %s not published: %s", robot_id, e)
+
+    def _drop(self, key: str, rejected: RejectedInputError) -> None:
+        self._engine.telemetry.count_bad_sample(SOURCE, rejected.reason)
+        self._log_drop(key, rejected)
+
+    def _liveliness_loop(self, channel: zenoh.handlers.Handler[zenoh.Sample]) -> None:
+        """Robot tokens appearing (PUT) and disappearing (DELETE) -> ``engine.set_robot_alive``."""
+        while True:
+            try:
+                sample = channel.recv()
+            except zenoh.ZError:
+                return
+            robot_id = wire.robot_id_from_key(str(sample.key_expr))
+            if robot_id is None or not _ROBOT_ID.match(robot_id):
+                log.warning("zenoh: ignoring liveliness token %s (not a robot id)", sample.key_expr)
+                continue
+            try:
+                self._engine.set_robot_alive(robot_id, sample.kind == zenoh.SampleKind.PUT)
+            except Exception:
+                log.exception("zenoh: set_robot_alive(%s) failed", robot_id)
+
+    def _query_loop(
+        self,
+        channel: zenoh.handlers.Handler[zenoh.Query],
+        key: str,
+        answer: Callable[[bytes | None], BaseModel],
+    ) -> None:
+        """Answer each query with ``answer(payload)`` as JSON, or ``reply_err`` with an ``ErrorReply``."""
+        while True:
+            try:
+                query = channel.recv()
+            except zenoh.ZError:
+                return
+            started = time.perf_counter()
+            with query:  # leaving the block finalises the query, so the caller's get() ends now
+                ok = self._reply(query, answer)
+            self._engine.telemetry.observe_query(key, ok, time.perf_counter() - started)
+
+    def _reply(self, query: zenoh.Query, answer: Callable[[bytes | None], BaseModel]) -> bool:
+        """Compute and send one reply; ``True`` when it was not an error. Never raises."""
+        try:
+            payload = query.payload
+            body = answer(payload.to_bytes() if payload is not None else None).model_dump_json()
+        except RejectedInputError as r:
+            return self._reply_err(query, r.reply())
+        except BearlocError as e:
+            return self._reply_err(query, _from_bearloc(e, "rejected").reply())
+        except Exception:
+            log.exception("zenoh: query on %s failed", query.key_expr)
+            return self._reply_err(query, wire.ErrorReply(error="internal error", status=500))
+        try:
+            query.reply(query.key_expr, body, encoding=_JSON)
+        except zenoh.ZError as e:
+            log.debug("zenoh: reply on %s not sent: %s", query.key_expr, e)
+        return True
+
+    @staticmethod
+    def _reply_err(query: zenoh.Query, error: wire.ErrorReply) -> bool:
+        try:
+            query.reply_err(error.model_dump_json(), encoding=_JSON)
+        except zenoh.ZError as e:
+            log.debug("zenoh: reply_err on %s not sent: %s", query.key_expr, e)
+        return False
+
+    # answers -------------------------------------------------------------------------
+
+    def _answer_localize(self, payload: bytes | None) -> BaseModel:
+        doc = load_json(payload)
+        if isinstance(doc, dict) and "queries" in doc:
+            return self._engine.localize_batch(_validate(wire.LocalizeBatch, doc))
+        return self._engine.localize(_validate(wire.LocalizeQuery, doc))
+
+    def _answer_distance(self, payload: bytes | None) -> BaseModel:
+        return self._engine.distance(_validate(wire.DistanceQuery, load_json(payload)))
+
+    def _answer_models(self, payload: bytes | None) -> BaseModel:
+        return self._engine.list_models()
+
+
+def _from_bearloc(e: BearlocError, reason: str) -> RejectedInputError:
+    """A core error as a :class:`RejectedInputError` keeping its status hint and field."""
+    return RejectedInputError(reason, e.message, field=e.field, status=e.status)
+
+
+def _quietly(fn: Callable[[], object]) -> None:
+    """Call ``fn``, logging instead of raising (used while tearing down)."""
+    try:
+        fn()
+    except Exception as e:
+        log.debug("zenoh: ignoring error during close: %s", e)
