@@ -1,0 +1,585 @@
+"""The use cases of the service: both front doors (REST and zenoh) call only these.
+
+The engine is the only thing that holds state.  It keeps one immutable
+:class:`~service.snapshot.Snapshot` reference that every query reads without a
+lock, and a private online accumulator (per-cell statistics) that labelled
+observations update in ``O(n_landmarks**2)`` each.  A new snapshot with the
+accumulated statistics is published at most every
+``settings.model.snapshot_every_n`` labelled observations or
+``settings.model.snapshot_every_s`` seconds, whichever comes first.
+
+Model versions and online updates: a trained version ``v`` records the id of
+the newest observation it saw (its *watermark*).  The active model is always
+"version ``v`` plus every labelled observation stored after its watermark",
+so activation and restart rebuild exactly the same statistics by replaying
+those observations from the store, and ``model_version`` in an estimate names
+the trained version the answer came from.
+
+Writers (observe, train's activation, activate) serialise on one lock, so an
+observation is folded into the statistics exactly once even while a new
+version is being activated; readers never take it.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import NDArray
+from pydantic import BaseModel
+
+from service import wire
+from service.core import evaluate
+from service.core.classifier import CellClassifier
+from service.core.errors import BearlocError, InvalidInputError, NotReadyError
+from service.core.stats import CellStats
+from service.core.world import World, preset
+from service.settings import Settings
+from service.snapshot import ClassifierOptions, GraphModel, Snapshot
+from service.store import NewObservation, Store
+from service.telemetry import Telemetry
+
+log = logging.getLogger(__name__)
+
+Listener = Callable[[str, BaseModel], None]
+OnInvalid = Literal["raise", "skip"]
+
+#: when accuracies tie, the simpler measure wins
+_MEASURE_ORDER: tuple[str, ...] = wire.MEASURES
+
+
+@dataclass
+class _Robot:
+    last_seen: float | None = None
+    n_observations: int = 0
+    alive: bool = False
+
+
+@dataclass
+class _Online:
+    """The private accumulator: statistics not yet published, and how many rows they hold beyond the snapshot."""
+
+    stats: CellStats
+    pending: int = 0
+    through: int = 0
+    first_pending_at: float = 0.0
+
+
+def _graph_builder() -> Callable[..., GraphModel] | None:
+    """``service.core.graph.build_graph`` when the graph module exists (it is an optional model part)."""
+    try:
+        from service.core import graph  # type: ignore[attr-defined,unused-ignore]
+    except ImportError:
+        return None
+    builder: Callable[..., GraphModel] | None = getattr(graph, "build_graph", None)
+    return builder
+
+
+class Engine:
+    """Localize, observe, train and manage model versions over one :class:`Store`.
+
+    Call :meth:`start` once (loads the active model, starts the snapshot
+    publisher thread) and :meth:`close` when done.
+    """
+
+    def __init__(self, store: Store, settings: Settings, telemetry: Telemetry | None = None) -> None:
+        self.store = store
+        self.settings = settings
+        self.telemetry = telemetry or Telemetry()
+        self.world: World = preset(settings.model.world)
+        self.options = ClassifierOptions(
+            reg=settings.model.reg, min_samples=settings.model.min_samples, priors=settings.model.priors
+        )
+        self._snapshot: Snapshot | None = None
+        self._online: _Online | None = None
+        self._write_lock = threading.Lock()
+        self._robots_lock = threading.Lock()
+        self._robots: dict[str, _Robot] = {}
+        self._listeners: list[Listener] = []
+        self._stop = threading.Event()
+        self._publisher: threading.Thread | None = None
+
+    # -- life cycle -------------------------------------------------------------------------
+
+    def start(self) -> None:
+        """Restore the active model (version + replayed observations) and the robot table; start publishing."""
+        with self._robots_lock:
+            for r in self.store.robot_summaries():
+                self._robots[r.robot_id] = _Robot(r.last_seen, r.n_observations)
+        active = self.store.active_version()
+        if active is not None:
+            with self._write_lock:
+                self._install(self._load(active))
+        if self._publisher is None:
+            self._publisher = threading.Thread(target=self._publish_loop, name="bearloc-snapshots", daemon=True)
+            self._publisher.start()
+
+    def close(self) -> None:
+        """Publish what is pending and stop the publisher thread (the store is closed by its owner)."""
+        self._stop.set()
+        if self._publisher is not None:
+            self._publisher.join(timeout=5)
+            self._publisher = None
+        with self._write_lock:
+            self._publish_pending()
+
+    @property
+    def snapshot(self) -> Snapshot | None:
+        """The model every query is answered from (``None`` before any version is active)."""
+        return self._snapshot
+
+    @property
+    def ready(self) -> bool:
+        """Whether a model is active, i.e. localize can answer."""
+        return self._snapshot is not None
+
+    def add_listener(self, fn: Listener) -> None:
+        """Call ``fn(kind, message)`` on events: ``"estimate"`` (each observe answer), ``"model"`` (ModelInfo)."""
+        self._listeners.append(fn)
+
+    def _emit(self, kind: str, message: BaseModel) -> None:
+        for fn in list(self._listeners):
+            try:
+                fn(kind, message)
+            except Exception:  # a listener must never break a use case
+                log.exception("listener %r failed on %s", fn, kind)
+
+    # -- localize ---------------------------------------------------------------------------
+
+    def _require_snapshot(self) -> Snapshot:
+        snap = self._snapshot
+        if snap is None:
+            raise NotReadyError("no model is active yet: POST /models/train (or activate a version) first")
+        return snap
+
+    def _resolve_metric(self, snap: Snapshot, metric: str) -> str:
+        if metric == "auto":
+            best = snap.meta.get("best_metric")
+            return str(best) if best in wire.MEASURES else self.settings.model.default_metric
+        if metric not in wire.MEASURES:
+            raise InvalidInputError(
+                f"unknown metric {metric!r}; choose auto or one of {list(wire.MEASURES)}", field="metric"
+            )
+        return metric
+
+    def _check_length(self, snap: Snapshot, x: NDArray[np.float64], field: str) -> None:
+        n = snap.world.n_landmarks
+        if x.shape[0] != n:
+            raise InvalidInputError(f"expected {n} bearings (one per landmark), got {x.shape[0]}", field=field)
+
+    def _estimates(
+        self,
+        snap: Snapshot,
+        X: NDArray[np.float64],
+        metric: str,
+        tags: Sequence[tuple[str | None, float | None]],
+    ) -> list[wire.Estimate]:
+        """Estimates for the rows of ``X`` (``(m, n_landmarks)`` radians) under one measure."""
+        clf = snap.classifier
+        P = clf.predict_proba(X, metric)
+        unknown = clf.unknown(X, self.settings.model.unknown_level)
+        best = np.argmax(P, axis=1) + 1
+        pos = P @ snap.centres
+        return [
+            wire.Estimate(
+                cell=int(best[i]),
+                probabilities=P[i].tolist(),
+                position=wire.Position(x=float(pos[i, 0]), y=float(pos[i, 1])),
+                unknown=bool(unknown[i]),
+                metric=metric,
+                model_version=snap.version,
+                robot_id=tags[i][0],
+                t=tags[i][1],
+            )
+            for i in range(X.shape[0])
+        ]
+
+    def localize(self, q: wire.LocalizeQuery) -> wire.Estimate:
+        """Where ``q.bearings`` were seen, with the active model; NotReadyError (409) before any model."""
+        snap = self._require_snapshot()
+        x = q.radians()
+        self._check_length(snap, x, "bearings")
+        metric = self._resolve_metric(snap, q.metric)
+        return self._estimates(snap, x[None, :], metric, [(q.robot_id, None)])[0]
+
+    def localize_batch(self, b: wire.LocalizeBatch) -> wire.EstimateBatch:
+        """Answers to every query of ``b`` in order, all from the same snapshot (vectorised per measure)."""
+        snap = self._require_snapshot()
+        rows: list[NDArray[np.float64]] = []
+        metrics: list[str] = []
+        for i, q in enumerate(b.queries):
+            x = q.radians()
+            self._check_length(snap, x, f"queries.{i}.bearings")
+            rows.append(x)
+            metrics.append(self._resolve_metric(snap, q.metric))
+        X = np.vstack(rows)
+        out: list[wire.Estimate | None] = [None] * len(rows)
+        for metric in sorted(set(metrics)):
+            idx = [i for i, m in enumerate(metrics) if m == metric]
+            tags = [(b.queries[i].robot_id, None) for i in idx]
+            for i, est in zip(idx, self._estimates(snap, X[idx], metric, tags), strict=True):
+                out[i] = est
+        return wire.EstimateBatch(estimates=[e for e in out if e is not None])
+
+    # -- observe ----------------------------------------------------------------------------
+
+    def _label(self, obs: wire.Observation, field: str) -> int | None:
+        """The 1-based true cell of ``obs`` (given, or the cell of its position), or ``None``."""
+        if obs.cell is not None:
+            if obs.cell > self.world.n_cells:
+                raise InvalidInputError(
+                    f"cell must be in 1..{self.world.n_cells}, got {obs.cell}", field=field + "cell"
+                )
+            return obs.cell
+        if obs.position is not None:
+            return int(self.world.cell_of((obs.position.x, obs.position.y))[0])
+        return None
+
+    def _prepare(self, obs: wire.Observation, field: str, source: str) -> NewObservation:
+        x = obs.radians()
+        n = self.world.n_landmarks
+        if x.shape[0] != n:
+            raise InvalidInputError(
+                f"expected {n} bearings (one per landmark), got {x.shape[0]}", field=field + "bearings"
+            )
+        return NewObservation(
+            robot_id=obs.robot_id,
+            t=obs.t,
+            bearings=x,
+            position=None if obs.position is None else (obs.position.x, obs.position.y),
+            cell=self._label(obs, field),
+            source=source,
+        )
+
+    def observe(self, obs: wire.Observation, *, source: str = "rest") -> wire.Estimate | None:
+        """Store ``obs`` durably, then fold it into the statistics when labelled.
+
+        Returns the estimate made *before* the update (``None`` when no model is active).
+        """
+        return self.observe_many([obs], source=source, single=True)[0]
+
+    def observe_many(
+        self,
+        observations: Sequence[wire.Observation],
+        *,
+        source: str = "rest",
+        on_invalid: OnInvalid = "raise",
+        single: bool = False,
+    ) -> list[wire.Estimate | None]:
+        """Store a batch in ONE transaction, then update the statistics; estimates are made before the update.
+
+        Args:
+            source: front door, for telemetry ("rest" | "zenoh").
+            on_invalid: ``"raise"`` refuses the whole batch on the first bad
+                observation (InvalidInputError naming ``observations.i.field``);
+                ``"skip"`` stores the good ones, counts each bad one as a dropped
+                sample and answers ``None`` for it.
+            single: name fields without the ``observations.i.`` prefix (one observation).
+        """
+        prepared: list[NewObservation | None] = []
+        for i, obs in enumerate(observations):
+            try:
+                prepared.append(self._prepare(obs, "" if single else f"observations.{i}.", source))
+            except BearlocError:
+                self.telemetry.count_bad_sample(source, "invalid")
+                if on_invalid == "raise":
+                    raise
+                prepared.append(None)
+        good = [(i, p) for i, p in enumerate(prepared) if p is not None]
+        answers: list[wire.Estimate | None] = [None] * len(prepared)
+        if not good:
+            return answers
+        snap = self._snapshot
+        if snap is not None and snap.world.n_landmarks == self.world.n_landmarks:
+            X = np.vstack([p.bearings for _, p in good])
+            tags = [(observations[i].robot_id, observations[i].t) for i, _ in good]
+            try:
+                estimates = self._estimates(snap, X, self._resolve_metric(snap, "auto"), tags)
+            except NotReadyError:  # the model cannot score yet: store anyway, answer None
+                estimates = []
+            for (i, _), est in zip(good, estimates, strict=False):
+                answers[i] = est
+        rows = [p for _, p in good]
+        with self._write_lock:
+            ids = self.store.add_observations(rows)
+            self._fold_in(rows, ids)
+        self.telemetry.count_observations(len(rows), source)
+        self._note_robots(rows)
+        for answer in answers:
+            if answer is not None:
+                self._emit("estimate", answer)
+        return answers
+
+    def _fold_in(self, rows: Sequence[NewObservation], ids: Sequence[int]) -> None:
+        """Add the labelled ``rows`` to the online accumulator (caller holds the write lock)."""
+        online = self._online
+        if online is None or not self.settings.model.online_updates:
+            return
+        labelled = [(r, i) for r, i in zip(rows, ids, strict=True) if r.cell is not None and i > online.through]
+        if not labelled:
+            return
+        X = np.vstack([r.bearings for r, _ in labelled])
+        cells = np.array([r.cell for r, _ in labelled], dtype=np.int64)
+        if online.pending == 0:
+            online.first_pending_at = time.monotonic()
+        online.stats = online.stats.update(X, cells)
+        online.pending += len(labelled)
+        online.through = labelled[-1][1]
+        if online.pending >= self.settings.model.snapshot_every_n:
+            self._publish_pending()
+
+    def _publish_pending(self) -> None:
+        """Publish the accumulator as a new snapshot of the same version (caller holds the write lock)."""
+        online, snap = self._online, self._snapshot
+        if online is None or snap is None or online.pending == 0:
+            return
+        self._snapshot = snap.with_online(online.stats, online.pending, online.through)
+        online.pending = 0
+        self.telemetry.count_snapshot()
+
+    def _publish_loop(self) -> None:
+        """Publish pending statistics ``snapshot_every_s`` after the first unpublished observation."""
+        period = self.settings.model.snapshot_every_s
+        tick = min(period / 4.0, 0.25)
+        while not self._stop.wait(tick):
+            online = self._online
+            if online is None or online.pending == 0 or time.monotonic() - online.first_pending_at < period:
+                continue
+            with self._write_lock:
+                self._publish_pending()
+
+    def _note_robots(self, rows: Sequence[NewObservation]) -> None:
+        now = time.time()
+        with self._robots_lock:
+            for r in rows:
+                robot = self._robots.setdefault(r.robot_id, _Robot())
+                robot.last_seen = now
+                robot.n_observations += 1
+
+    # -- robots -----------------------------------------------------------------------------
+
+    def set_robot_alive(self, robot_id: str, alive: bool) -> None:
+        """Record a robot's liveliness (called by the zenoh node)."""
+        with self._robots_lock:
+            self._robots.setdefault(robot_id, _Robot()).alive = alive
+
+    def robots(self) -> wire.RobotList:
+        """Every robot seen (stored observations) or alive (liveliness), by name."""
+        with self._robots_lock:
+            items = sorted(self._robots.items())
+            return wire.RobotList(
+                robots=[
+                    wire.RobotInfo(robot_id=k, alive=r.alive, last_seen=r.last_seen, n_observations=r.n_observations)
+                    for k, r in items
+                ]
+            )
+
+    # -- distance ---------------------------------------------------------------------------
+
+    def distance(self, q: wire.DistanceQuery) -> wire.DistanceAnswer:
+        """Geodesic distance between two bearing vectors; NotReadyError (409) until a model holds a graph."""
+        snap = self._snapshot
+        if snap is None or snap.graph is None:
+            raise NotReadyError(
+                "no geodesic graph model yet: the active model has no graph part; store unlabelled observations "
+                f"(at least graph.min_observations={self.settings.graph.min_observations}) and POST /models/train"
+            )
+        a, b = q.radians()
+        self._check_length(snap, a, "a")
+        self._check_length(snap, b, "b")
+        path = snap.graph.distance(a, b)
+        vertices = []
+        positions = getattr(path, "positions", None)
+        for k, vid in enumerate(path.vertex_ids):
+            bearings = [None if np.isnan(v) else float(v) for v in np.asarray(path.bearings[k], dtype=np.float64)]
+            pos = None
+            if positions is not None:
+                p = np.asarray(positions[k], dtype=np.float64)
+                if p.shape == (2,) and np.all(np.isfinite(p)):
+                    pos = wire.Position(x=float(p[0]), y=float(p[1]))
+            vertices.append(wire.PathVertex(id=int(vid), bearings=bearings, position=pos))
+        return wire.DistanceAnswer(
+            distance=float(path.distance), unit=path.unit, path=vertices, model_version=snap.version
+        )
+
+    # -- models -----------------------------------------------------------------------------
+
+    def _load(self, version: int) -> Snapshot:
+        snap = Snapshot.from_npz_bytes(self.store.model_blob(version), version=version)
+        if snap.world.n_landmarks != self.world.n_landmarks or snap.world.n_cells != self.world.n_cells:
+            raise InvalidInputError(
+                f"model version {version} was trained for another world ({snap.world.name})", field="version"
+            )
+        return snap
+
+    def _install(self, snap: Snapshot) -> None:
+        """Make ``snap`` the active model after replaying observations newer than its watermark (write lock held)."""
+        new = self.store.observation_arrays(self.world.n_landmarks, after_id=snap.watermark, labelled=True)
+        stats = snap.stats
+        if self.settings.model.online_updates and len(new):
+            stats = stats.update(new.X, new.cells)
+            snap = snap.with_online(stats, len(new), int(new.ids[-1]))
+        self._online = _Online(stats=stats, through=max(snap.applied_through, snap.watermark))
+        self._snapshot = snap
+        self.telemetry.set_model_version(snap.version)
+        self.telemetry.count_snapshot()
+        self._emit("model", self._info(snap.version, snap.meta, active=True))
+
+    def _info(self, version: int, meta: dict[str, Any], *, active: bool) -> wire.ModelInfo:
+        return wire.ModelInfo(
+            version=version,
+            created=float(meta.get("created", 0.0)),
+            active=active,
+            parts=list(meta.get("parts", [])),
+            n_observations=int(meta.get("n_observations", 0)),
+            accuracy=dict(meta.get("accuracy", {})),
+        )
+
+    def list_models(self) -> wire.ModelList:
+        """Every stored version, oldest first, and which one is active."""
+        active = self.store.active_version()
+        models = [self._info(r.version, r.meta, active=r.version == active) for r in self.store.list_models()]
+        return wire.ModelList(models=models, active=active)
+
+    def _split(self, m: int) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+        """Indices ``(train, held_out)`` of ``m`` rows (seeded, so reports are reproducible)."""
+        frac = self.settings.model.holdout_fraction
+        n_hold = round(m * frac)
+        if n_hold < 1 or m - n_hold < 1:
+            return np.arange(m), np.arange(0)
+        perm = np.random.default_rng(self.settings.model.holdout_seed).permutation(m)
+        return np.sort(perm[n_hold:]), np.sort(perm[:n_hold])
+
+    def _held_out_report(self, X: NDArray[np.float64], cells: NDArray[np.int64]) -> dict[str, Any]:
+        """Accuracy per measure and confusion matrices on a held-out split (empty when too little data)."""
+        train, hold = self._split(X.shape[0])
+        report: dict[str, Any] = {"n_train": int(train.size), "n_held_out": int(hold.size)}
+        if hold.size == 0:
+            return report
+        clf = CellClassifier(
+            self.world.n_cells, reg=self.options.reg, min_samples=self.options.min_samples, priors=self.options.priors
+        ).fit(X[train], cells[train])
+        try:
+            accuracy = evaluate.accuracy_report(clf, X[hold], cells[hold])
+            report["accuracy"] = {k: float(v) for k, v in accuracy.items()}
+            report["confusion"] = {
+                metric: np.asarray(evaluate.confusion(clf, X[hold], cells[hold], metric)).astype(int).tolist()
+                for metric in wire.MEASURES
+            }
+        except NotReadyError as exc:  # no cell has enough training rows in the split
+            report["note"] = f"no held-out accuracy: {exc.message}"
+        return report
+
+    def _maybe_graph(self, upto: int) -> tuple[GraphModel | None, str | None]:
+        """Build the geodesic graph part from stored observations when allowed; ``(graph, why not)``."""
+        gs = self.settings.graph
+        if not gs.enabled:
+            return None, "graph disabled in settings"
+        builder = _graph_builder()
+        if builder is None:
+            return None, "service.core.graph is not available"
+        data = self.store.observation_arrays(self.world.n_landmarks, upto_id=upto, newest=gs.max_observations)
+        if len(data) < gs.min_observations:
+            return None, f"{len(data)} observations < graph.min_observations={gs.min_observations}"
+        positions = data.positions if np.isfinite(data.positions).all() else None
+        kwargs: dict[str, Any] = {"positions": positions}
+        if gs.step is not None:
+            kwargs["step"] = gs.step
+        return builder(data.X, **kwargs), None
+
+    def train(self, req: wire.TrainRequest) -> wire.TrainAnswer:
+        """Train every part the stored data allows, store it as a new version, activate it when asked."""
+        upto = self.store.max_observation_id()
+        data = self.store.observation_arrays(self.world.n_landmarks, upto_id=upto, labelled=True)
+        if len(data) == 0:
+            raise NotReadyError("no labelled observations stored yet (send observations with a position or cell)")
+        report = self._held_out_report(data.X, data.cells)
+        stats = CellStats.from_data(data.X, data.cells, self.world.n_cells)
+        accuracy: dict[str, float] = report.get("accuracy", {})
+        best: str = self.settings.model.default_metric
+        if accuracy:
+            best = max(_MEASURE_ORDER, key=lambda m: (accuracy.get(m, -1.0), -_MEASURE_ORDER.index(m)))
+        graph, graph_note = self._maybe_graph(upto)
+        report["counts"] = stats.counts.astype(int).tolist()
+        if graph_note:
+            report["graph"] = graph_note
+        meta: dict[str, Any] = {
+            "created": time.time(),
+            "n_observations": len(data),
+            "accuracy": accuracy,
+            "best_metric": best,
+            "watermark": upto,
+            "world": self.world.name,
+            "report": report,
+        }
+        snap = Snapshot.build(self.world, stats, self.options, graph=graph, meta=meta)
+        blob = snap.to_npz_bytes()
+        with self._write_lock:
+            version = self.store.add_model(blob, snap.meta, activate=req.activate)
+            if req.activate:
+                self._install(snap.with_version(version))
+        return wire.TrainAnswer(
+            version=version, parts=snap.parts, n_observations=len(data), accuracy=accuracy, active=req.activate
+        )
+
+    def activate(self, version: int) -> wire.ModelInfo:
+        """Make ``version`` the active model (NotFoundError 404 when it does not exist)."""
+        with self._write_lock:
+            snap = self._load(version)
+            self.store.set_active(version)
+            self._install(snap)
+        return self._info(version, snap.meta, active=True)
+
+    def rollback(self) -> wire.ModelInfo:
+        """Re-activate the version that was active before the current one (NotReadyError when there is none)."""
+        previous = self.store.previous_active()
+        if previous is None:
+            raise NotReadyError("no earlier active version to roll back to", field="version")
+        return self.activate(previous)
+
+    def delete_model(self, version: int) -> None:
+        """Delete a stored version; the active one cannot be deleted (NotReadyError 409)."""
+        with self._write_lock:
+            if version == self.store.active_version():
+                raise NotReadyError(f"version {version} is active; activate another version first", field="version")
+            self.store.delete_model(version)
+
+    def report(self, version: int) -> dict[str, Any]:
+        """Held-out accuracy per measure, confusion matrices (rows = true cell) and counts per cell of ``version``."""
+        record = self.store.model(version)
+        meta = record.meta
+        out: dict[str, Any] = {
+            "version": version,
+            "created": record.created,
+            "active": version == self.store.active_version(),
+            "parts": meta.get("parts", []),
+            "n_observations": meta.get("n_observations", 0),
+            "best_metric": meta.get("best_metric"),
+            "watermark": meta.get("watermark", 0),
+            **meta.get("report", {}),
+        }
+        snap = self._snapshot
+        if snap is not None and snap.version == version:
+            out["online_observations"] = snap.online
+            out["live_counts"] = snap.stats.counts.astype(int).tolist()
+        return out
+
+    # -- world ------------------------------------------------------------------------------
+
+    def world_info(self) -> wire.WorldInfo:
+        """The room, cell grid, landmarks and cell centres the service models."""
+        w = self.world
+        return wire.WorldInfo(
+            name=w.name,
+            width=w.width,
+            height=w.height,
+            rows=w.rows,
+            cols=w.cols,
+            landmarks=[wire.Position(x=float(x), y=float(y)) for x, y in w.landmarks],
+            cell_centres=[wire.Position(x=float(x), y=float(y)) for x, y in w.cell_centres()],
+        )

@@ -1,0 +1,187 @@
+"""One settings object for the whole service (pydantic-settings, prefix ``BEARLOC_``).
+
+Values come, highest priority first, from: keyword arguments (tests), the
+environment (``BEARLOC_API_KEY``, nested groups with ``__``, e.g.
+``BEARLOC_STORE__PATH=/var/lib/bearloc.db``), an optional config file named by
+``BEARLOC_CONFIG`` (``.json`` or ``.toml``, same nesting as the groups below),
+and the defaults written here.  Every field carries a description; the README's
+"Settings" section lists them all with their defaults.
+
+This module imports neither zenoh nor fastapi: the zenoh node turns
+:class:`ZenohSettings` into a ``zenoh.Config`` itself.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, SecretStr
+from pydantic_settings import (
+    BaseSettings,
+    JsonConfigSettingsSource,
+    PydanticBaseSettingsSource,
+    SettingsConfigDict,
+    TomlConfigSettingsSource,
+)
+
+CONFIG_ENV = "BEARLOC_CONFIG"
+
+
+class _Group(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class StoreSettings(_Group):
+    """Where and how observations and model versions are kept."""
+
+    path: Path = Field(
+        default=Path("./data/bearloc.db"),
+        description="SQLite database file; its folder is created on start. WAL journal mode.",
+    )
+    synchronous: Literal["FULL", "NORMAL"] = Field(
+        default="FULL",
+        description=(
+            "SQLite `PRAGMA synchronous`. With WAL, NORMAL already keeps every committed (acknowledged) "
+            "transaction through a process kill (kill -9) because the commit is in the OS page cache; FULL also "
+            "fsyncs the WAL on each commit, so acknowledged data survives power loss and OS crashes too."
+        ),
+    )
+    busy_timeout_ms: int = Field(default=5000, ge=0, description="how long a writer waits for the SQLite lock, ms")
+
+
+class ApiSettings(_Group):
+    """The REST front door."""
+
+    host: str = Field(default="127.0.0.1", description="address uvicorn binds")
+    port: int = Field(default=8000, ge=0, le=65535, description="TCP port uvicorn binds (0 = any free port)")
+    max_body_bytes: int = Field(
+        default=1 << 20, ge=1024, description="request bodies larger than this are refused with 413"
+    )
+    inline_localize_max: int = Field(
+        default=64,
+        ge=0,
+        description="localize batches up to this size run on the event loop; larger ones go to the thread pool",
+    )
+
+
+class ModelSettings(_Group):
+    """The per-cell classifier, its training and its online updates."""
+
+    world: str = Field(default="paper", description="world preset (`service.core.world.PRESETS`)")
+    snapshot_every_n: int = Field(
+        default=200, ge=1, description="publish a new snapshot after this many labelled observations"
+    )
+    snapshot_every_s: float = Field(
+        default=2.0, gt=0, description="... or this many seconds after the first unpublished labelled observation"
+    )
+    online_updates: bool = Field(
+        default=True, description="fold labelled observations into the active model's statistics as they arrive"
+    )
+    unknown_level: float = Field(
+        default=1e-3, gt=0, lt=1, description="significance level of the unknown-place test (chi-square)"
+    )
+    reg: float = Field(default=1e-12, ge=0, description="ridge added to variance/covariance diagonals, rad^2")
+    min_samples: int = Field(
+        default=10, ge=2, description="observations (per landmark pair) a cell needs before it is ever predicted"
+    )
+    priors: Literal["uniform", "counts"] = Field(
+        default="uniform", description="cell prior: uniform over usable cells, or proportional to their counts"
+    )
+    holdout_fraction: float = Field(
+        default=0.2, ge=0, lt=1, description="share of labelled observations held out to measure accuracy"
+    )
+    holdout_seed: int = Field(default=0, description="seed of the held-out split (reproducible reports)")
+    default_metric: Literal["euclidean", "naive_bayes", "mahalanobis"] = Field(
+        default="naive_bayes", description="the measure `auto` uses when no held-out accuracy exists"
+    )
+
+
+class GraphSettings(_Group):
+    """The geodesic graph built from unlabelled observations (optional model part)."""
+
+    enabled: bool = Field(default=True, description="build a graph when training and enough observations exist")
+    min_observations: int = Field(default=200, ge=2, description="observations needed before a graph is built")
+    max_observations: int = Field(
+        default=5000, ge=2, description="most recent observations used to build the graph (bounds training time)"
+    )
+    rebuild_every: int = Field(default=2000, ge=1, description="new observations that make a graph worth rebuilding")
+    method: str = Field(default="grid", description="graph construction method passed to `build_graph`")
+    step: float | None = Field(default=None, gt=0, description="robot step between observations, metres (if known)")
+
+
+class ZenohSettings(_Group):
+    """The zenoh front door (the zenoh node builds its `zenoh.Config` from these)."""
+
+    enabled: bool = Field(default=True, description="start the zenoh node with the service")
+    mode: Literal["peer", "client", "router"] = Field(default="peer", description="zenoh session mode")
+    listen: list[str] = Field(default_factory=lambda: ["tcp/127.0.0.1:7447"], description="endpoints to listen on")
+    connect: list[str] = Field(default_factory=list, description="endpoints to connect to")
+    multicast_scouting: bool = Field(default=False, description="multicast scouting (off: explicit endpoints only)")
+    prefix: str = Field(default="bearloc", description="first chunk of every key expression")
+    username: str | None = Field(default=None, description="zenoh user/password authentication: user")
+    password: SecretStr | None = Field(default=None, description="zenoh user/password authentication: password")
+    queue_size: int = Field(default=10_000, ge=1, description="capacity of the channels between callbacks and workers")
+    workers: int = Field(default=1, ge=1, description="worker threads draining the channels")
+    auth_dictionary_file: Path | None = Field(
+        default=None,
+        description="file of `user:password` lines; when set, sessions connecting to this node must match one",
+    )
+    ingest_batch: int = Field(
+        default=512, ge=1, description="most observations a zenoh worker stores in one transaction"
+    )
+
+    def to_zenoh_config_json5(self) -> str:
+        """The zenoh configuration these settings describe, as JSON5 text for ``zenoh.Config.from_json5``."""
+        cfg: dict[str, Any] = {
+            "mode": self.mode,
+            "listen": {"endpoints": list(self.listen)},
+            "connect": {"endpoints": list(self.connect)},
+            "scouting": {"multicast": {"enabled": self.multicast_scouting}},
+        }
+        if self.username is not None and self.password is not None:
+            cfg["transport"] = {
+                "auth": {"usrpwd": {"user": self.username, "password": self.password.get_secret_value()}}
+            }
+        return json.dumps(cfg)
+
+
+class Settings(BaseSettings):
+    """Everything the service can be told; see the README "Settings" section."""
+
+    model_config = SettingsConfigDict(env_prefix="BEARLOC_", env_nested_delimiter="__", extra="forbid")
+
+    api_key: SecretStr | None = Field(
+        default=None,
+        description="when set, mutating routes need `Authorization: Bearer <key>` (reads stay open); never logged",
+    )
+    store: StoreSettings = Field(default_factory=StoreSettings, description="SQLite store")
+    api: ApiSettings = Field(default_factory=ApiSettings, description="REST front door")
+    model: ModelSettings = Field(default_factory=ModelSettings, description="classifier, training, online updates")
+    graph: GraphSettings = Field(default_factory=GraphSettings, description="geodesic graph")
+    zenoh: ZenohSettings = Field(default_factory=ZenohSettings, description="zenoh front door")
+    log_level: str = Field(default="info", description="log level of the service and uvicorn")
+
+    @classmethod
+    def settings_customise_sources(
+        cls,
+        settings_cls: type[BaseSettings],
+        init_settings: PydanticBaseSettingsSource,
+        env_settings: PydanticBaseSettingsSource,
+        dotenv_settings: PydanticBaseSettingsSource,
+        file_secret_settings: PydanticBaseSettingsSource,
+    ) -> tuple[PydanticBaseSettingsSource, ...]:
+        """Keyword arguments > environment > the ``BEARLOC_CONFIG`` file > defaults."""
+        sources: list[PydanticBaseSettingsSource] = [init_settings, env_settings]
+        config = os.environ.get(CONFIG_ENV)
+        if config:
+            path = Path(config)
+            if not path.is_file():
+                raise FileNotFoundError(f"{CONFIG_ENV}={config!r} is not a file")
+            if path.suffix.lower() == ".toml":
+                sources.append(TomlConfigSettingsSource(settings_cls, toml_file=path))
+            else:
+                sources.append(JsonConfigSettingsSource(settings_cls, json_file=path))
+        return tuple(sources)

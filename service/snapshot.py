@@ -1,0 +1,198 @@
+"""Immutable model snapshots: world + per-cell classifier + optional graph + metadata.
+
+A :class:`Snapshot` is never changed after it is built.  The engine answers
+every query from the one snapshot it holds; training, activation and online
+updates build a *new* snapshot and swap a single reference, so a reader never
+takes a lock and never sees half a model.
+
+Serialisation is one ``.npz`` archive of plain numeric/unicode arrays, read
+back with ``np.load(..., allow_pickle=False)`` (no pickle anywhere a file is
+read).  Array names are namespaced: ``world.*``, ``cells.*`` (the
+:class:`~service.core.stats.CellStats` arrays), ``graph.*`` (the geodesic
+graph's own ``to_arrays``) and ``meta.json`` (the metadata as a unicode scalar).
+"""
+
+from __future__ import annotations
+
+import importlib
+import io
+import json
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
+from typing import Any, Literal, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from service.core.classifier import CellClassifier
+from service.core.errors import InvalidInputError
+from service.core.stats import CellStats
+from service.core.world import World
+
+#: model parts a snapshot may hold, as listed in ``ModelInfo.parts``
+PART_CELLS = "cells"
+PART_GRAPH = "graph"
+
+
+class GraphModel(Protocol):
+    """What the engine needs of a geodesic graph (``service.core.graph.GeodesicGraph``)."""
+
+    def distance(self, a: NDArray[np.float64], b: NDArray[np.float64]) -> Any:
+        """Geodesic path between two bearing vectors (``GeodesicPath``)."""
+        ...
+
+    def to_arrays(self) -> dict[str, NDArray[Any]]:
+        """Plain arrays for npz."""
+        ...
+
+
+def _graph_from_arrays(arrays: Mapping[str, NDArray[Any]]) -> GraphModel:
+    """Rebuild a graph with ``service.core.graph.GeodesicGraph.from_arrays`` (imported only when needed)."""
+    module = importlib.import_module("service.core.graph")
+    graph: GraphModel = module.GeodesicGraph.from_arrays(dict(arrays))
+    return graph
+
+
+def _priors(value: object) -> Literal["uniform", "counts"]:
+    if value == "counts":
+        return "counts"
+    if value == "uniform":
+        return "uniform"
+    raise InvalidInputError(f"unknown prior rule {value!r} in model metadata", field="version")
+
+
+@dataclass(frozen=True)
+class ClassifierOptions:
+    """Options every classifier of a snapshot is built with (recorded in the metadata)."""
+
+    reg: float
+    min_samples: int
+    priors: Literal["uniform", "counts"] = "uniform"
+
+    def build(self, stats: CellStats) -> CellClassifier:
+        """A classifier over ``stats`` with these options, its derived model computed now (not on first query)."""
+        clf = CellClassifier.from_stats(stats, reg=self.reg, min_samples=self.min_samples, priors=self.priors)
+        _ = clf.fitted_  # build the per-measure scorers once, before any reader can share the object
+        return clf
+
+
+@dataclass(frozen=True)
+class Snapshot:
+    """One immutable model: what the engine answers from.
+
+    Attributes:
+        version: stored model version (0 before it is stored).
+        world: the room, cells and landmarks the model was trained for.
+        stats: per-cell statistics; ``classifier`` is built from them.
+        classifier: the per-cell classifier (treated as read-only).
+        options: how ``classifier`` was built from ``stats``.
+        graph: the geodesic graph, or ``None`` when the model has none.
+        meta: JSON-able facts: ``created``, ``n_observations``, ``accuracy``
+            (held-out, per measure), ``best_metric``, ``watermark`` (id of the
+            newest observation the trained version saw), ``report``...
+        online: labelled observations folded in online since training.
+        applied_through: id of the newest observation folded in (training or online).
+    """
+
+    version: int
+    world: World
+    stats: CellStats
+    classifier: CellClassifier
+    options: ClassifierOptions
+    graph: GraphModel | None = None
+    meta: dict[str, Any] = field(default_factory=dict)
+    online: int = 0
+    applied_through: int = 0
+    centres: NDArray[np.float64] = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        centres = self.world.cell_centres()
+        centres.setflags(write=False)
+        object.__setattr__(self, "centres", centres)
+
+    @classmethod
+    def build(
+        cls,
+        world: World,
+        stats: CellStats,
+        options: ClassifierOptions,
+        *,
+        graph: GraphModel | None = None,
+        meta: dict[str, Any] | None = None,
+        version: int = 0,
+    ) -> Snapshot:
+        """A snapshot of ``stats`` (and ``graph``) with a freshly built classifier."""
+        m = dict(meta or {})
+        m.setdefault("created", time.time())
+        m["reg"], m["min_samples"], m["priors"] = options.reg, options.min_samples, options.priors
+        m["parts"] = [PART_CELLS] + ([PART_GRAPH] if graph is not None else [])
+        applied = int(m.get("watermark", 0))
+        return cls(version, world, stats, options.build(stats), options, graph, m, 0, applied)
+
+    # -- derived snapshots ---------------------------------------------------------------
+
+    @property
+    def parts(self) -> list[str]:
+        """Which model parts this snapshot holds, e.g. ``["cells", "graph"]``."""
+        return [PART_CELLS] + ([PART_GRAPH] if self.graph is not None else [])
+
+    @property
+    def watermark(self) -> int:
+        """Id of the newest observation the trained version saw (online updates start after it)."""
+        return int(self.meta.get("watermark", 0))
+
+    def with_version(self, version: int) -> Snapshot:
+        """The same model, numbered ``version`` (after it has been stored)."""
+        return replace(self, version=version)
+
+    def with_online(self, stats: CellStats, added: int, applied_through: int) -> Snapshot:
+        """The same version with online-updated ``stats`` (``added`` more observations)."""
+        return replace(
+            self,
+            stats=stats,
+            classifier=self.options.build(stats),
+            online=self.online + added,
+            applied_through=applied_through,
+        )
+
+    # -- npz ---------------------------------------------------------------------------------
+
+    def to_npz_bytes(self) -> bytes:
+        """The trained model (world, statistics, graph, metadata) as npz bytes (no pickled objects)."""
+        arrays: dict[str, NDArray[Any]] = {
+            "world.size": np.array([self.world.width, self.world.height], dtype=np.float64),
+            "world.grid": np.array([self.world.rows, self.world.cols], dtype=np.int64),
+            "world.landmarks": np.asarray(self.world.landmarks, dtype=np.float64),
+            "world.name": np.array(self.world.name),
+            "meta.json": np.array(json.dumps(self.meta)),
+        }
+        arrays.update({f"cells.{k}": v for k, v in self.stats.to_arrays().items()})
+        if self.graph is not None:
+            arrays.update({f"graph.{k}": np.asarray(v) for k, v in self.graph.to_arrays().items()})
+        buf = io.BytesIO()
+        np.savez(buf, **arrays)  # type: ignore[arg-type]
+        return buf.getvalue()
+
+    @classmethod
+    def from_npz_bytes(cls, blob: bytes, *, version: int) -> Snapshot:
+        """Inverse of :meth:`to_npz_bytes`; raises :class:`InvalidInputError` on a malformed archive."""
+        try:
+            with np.load(io.BytesIO(blob), allow_pickle=False) as npz:
+                arrays = {name: npz[name] for name in npz.files}
+        except (ValueError, OSError, KeyError) as exc:
+            raise InvalidInputError(f"model blob is not a valid npz archive: {exc}", field="version") from None
+        try:
+            width, height = (float(v) for v in arrays["world.size"])
+            rows, cols = (int(v) for v in arrays["world.grid"])
+            world = World(width, height, rows, cols, arrays["world.landmarks"], str(arrays["world.name"]))
+            meta = json.loads(str(arrays["meta.json"]))
+        except KeyError as exc:
+            raise InvalidInputError(f"model blob lacks {exc}", field="version") from None
+        stats = CellStats.from_arrays({k[len("cells.") :]: v for k, v in arrays.items() if k.startswith("cells.")})
+        graph_arrays = {k[len("graph.") :]: v for k, v in arrays.items() if k.startswith("graph.")}
+        graph = _graph_from_arrays(graph_arrays) if graph_arrays else None
+        options = ClassifierOptions(
+            reg=float(meta["reg"]), min_samples=int(meta["min_samples"]), priors=_priors(meta.get("priors", "uniform"))
+        )
+        return cls.build(world, stats, options, graph=graph, meta=meta, version=version)

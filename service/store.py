@@ -1,0 +1,418 @@
+"""The durable store: SQLite holding observations, model versions and the active version.
+
+Durability: the database runs in WAL journal mode and every write is one
+explicit ``BEGIN IMMEDIATE .. COMMIT`` transaction (a whole batch of
+observations is one transaction).  :meth:`Store.add_observations` returns only
+after ``COMMIT``; the front doors acknowledge only after it returns.  With WAL,
+a committed transaction is in the WAL file (at least in the OS page cache) when
+``COMMIT`` returns, so killing the process (``kill -9``) cannot lose it, whatever
+``synchronous`` is; ``synchronous=FULL`` (the default) also fsyncs the WAL at
+each commit, so acknowledged data survives power loss and OS crashes as well.
+``NORMAL`` is faster for heavy ingest and still safe against process kills.
+
+Bearings are stored as little-endian float64 blobs in radians, NaN for an
+unseen landmark; model versions as opaque npz bytes (written and read by
+:mod:`service.snapshot`, never unpickled) plus JSON metadata.
+
+Threads: one write connection behind a lock (SQLite has a single writer
+anyway) and one read connection per reading thread, so reads never wait for a
+commit's fsync.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+import threading
+import time
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from service.core.errors import NotFoundError
+
+SCHEMA_VERSION = 1
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS observations (
+    id          INTEGER PRIMARY KEY AUTOINCREMENT,
+    robot_id    TEXT    NOT NULL,
+    t           REAL,
+    received    REAL    NOT NULL,
+    n_landmarks INTEGER NOT NULL,
+    bearings    BLOB    NOT NULL,
+    x           REAL,
+    y           REAL,
+    cell        INTEGER,
+    source      TEXT    NOT NULL
+);
+CREATE INDEX IF NOT EXISTS observations_robot ON observations (robot_id, id);
+CREATE INDEX IF NOT EXISTS observations_labelled ON observations (id) WHERE cell IS NOT NULL;
+CREATE TABLE IF NOT EXISTS models (
+    version  INTEGER PRIMARY KEY AUTOINCREMENT,
+    created  REAL    NOT NULL,
+    blob     BLOB    NOT NULL,
+    meta     TEXT    NOT NULL
+);
+CREATE TABLE IF NOT EXISTS activations (
+    id       INTEGER PRIMARY KEY AUTOINCREMENT,
+    version  INTEGER NOT NULL,
+    at       REAL    NOT NULL
+);
+CREATE TABLE IF NOT EXISTS state (
+    key      TEXT PRIMARY KEY,
+    value    TEXT NOT NULL
+);
+"""
+
+
+@dataclass(frozen=True)
+class NewObservation:
+    """An observation about to be stored: bearings in radians (NaN = unseen), label already resolved.
+
+    Attributes:
+        robot_id: who saw it.
+        t: the robot's own time stamp, seconds, or ``None``.
+        bearings: ``(n_landmarks,)`` radians, wrapped, NaN where unseen.
+        position: true ``(x, y)`` metres, or ``None``.
+        cell: 1-based true cell (given, or derived from ``position``), or ``None`` (unlabelled).
+        source: the front door it came through ("rest" | "zenoh" | ...).
+    """
+
+    robot_id: str
+    t: float | None
+    bearings: NDArray[np.float64]
+    position: tuple[float, float] | None
+    cell: int | None
+    source: str
+
+
+@dataclass(frozen=True)
+class StoredObservation:
+    """One stored observation as read back; ``bearings`` radians with ``None`` for unseen."""
+
+    id: int
+    robot_id: str
+    t: float | None
+    received: float
+    bearings: list[float | None]
+    position: tuple[float, float] | None
+    cell: int | None
+    source: str
+
+
+@dataclass(frozen=True)
+class ObservationArrays:
+    """Observations as arrays for training or replay.
+
+    Attributes:
+        ids: ``(m,)`` row ids, increasing.
+        X: ``(m, n_landmarks)`` radians, NaN where unseen.
+        cells: ``(m,)`` 1-based labels, 0 where unlabelled.
+        positions: ``(m, 2)`` metres, NaN where unknown.
+    """
+
+    ids: NDArray[np.int64]
+    X: NDArray[np.float64]
+    cells: NDArray[np.int64]
+    positions: NDArray[np.float64]
+
+    def __len__(self) -> int:
+        return int(self.ids.shape[0])
+
+
+@dataclass(frozen=True)
+class ModelRecord:
+    """One stored model version's header (the blob is read separately)."""
+
+    version: int
+    created: float
+    meta: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class RobotSummary:
+    """What the store knows about one robot."""
+
+    robot_id: str
+    last_seen: float
+    n_observations: int
+
+
+def _encode_bearings(b: NDArray[np.float64]) -> bytes:
+    return np.ascontiguousarray(b, dtype="<f8").tobytes()
+
+
+def _decode_bearings(blob: bytes) -> NDArray[np.float64]:
+    return np.frombuffer(blob, dtype="<f8").astype(np.float64)
+
+
+class Store:
+    """SQLite store; safe to share between threads; :meth:`close` when done."""
+
+    def __init__(self, path: str | Path, *, synchronous: str = "FULL", busy_timeout_ms: int = 5000) -> None:
+        if synchronous not in ("FULL", "NORMAL"):
+            raise ValueError(f"synchronous must be FULL or NORMAL, got {synchronous!r}")
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._synchronous = synchronous
+        self._busy_timeout_ms = busy_timeout_ms
+        self._write_lock = threading.Lock()
+        self._readers_lock = threading.Lock()
+        self._readers: list[sqlite3.Connection] = []
+        self._local = threading.local()
+        self._closed = False
+        self._writer = self._connect()
+        with self._write_lock:
+            self._writer.executescript(_SCHEMA)
+            self._writer.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+
+    # -- connections ----------------------------------------------------------------
+
+    def _connect(self) -> sqlite3.Connection:
+        conn = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False)
+        conn.execute("PRAGMA journal_mode = WAL")
+        conn.execute(f"PRAGMA synchronous = {self._synchronous}")
+        conn.execute(f"PRAGMA busy_timeout = {int(self._busy_timeout_ms)}")
+        return conn
+
+    def _reader(self) -> sqlite3.Connection:
+        if self._closed:
+            raise RuntimeError("store is closed")
+        conn: sqlite3.Connection | None = getattr(self._local, "conn", None)
+        if conn is None:
+            conn = self._connect()
+            self._local.conn = conn
+            with self._readers_lock:
+                self._readers.append(conn)
+        return conn
+
+    @contextmanager
+    def _transaction(self) -> Iterator[sqlite3.Connection]:
+        """One ``BEGIN IMMEDIATE .. COMMIT`` on the write connection; rolled back on error."""
+        with self._write_lock:
+            if self._closed:
+                raise RuntimeError("store is closed")
+            conn = self._writer
+            conn.execute("BEGIN IMMEDIATE")
+            try:
+                yield conn
+            except BaseException:
+                conn.execute("ROLLBACK")
+                raise
+            conn.execute("COMMIT")
+
+    def close(self) -> None:
+        """Close every connection (the WAL is checkpointed by SQLite on the last close)."""
+        with self._write_lock:
+            if self._closed:
+                return
+            self._closed = True
+            with self._readers_lock:
+                for conn in self._readers:
+                    conn.close()
+                self._readers.clear()
+            self._writer.close()
+
+    def pragma(self, name: str) -> Any:
+        """The value of ``PRAGMA name`` on a read connection (for tests and diagnostics)."""
+        if not name.isidentifier():
+            raise ValueError(f"bad pragma name {name!r}")
+        return self._reader().execute(f"PRAGMA {name}").fetchone()[0]
+
+    # -- observations ---------------------------------------------------------------
+
+    def add_observations(self, observations: Sequence[NewObservation]) -> list[int]:
+        """Store ``observations`` in one transaction; returns their ids once committed."""
+        now = time.time()
+        rows = [
+            (
+                o.robot_id,
+                o.t,
+                now,
+                int(o.bearings.shape[0]),
+                _encode_bearings(o.bearings),
+                None if o.position is None else float(o.position[0]),
+                None if o.position is None else float(o.position[1]),
+                o.cell,
+                o.source,
+            )
+            for o in observations
+        ]
+        if not rows:
+            return []
+        with self._transaction() as conn:
+            # AUTOINCREMENT hands out seq+1, seq+2, ... inside this (write-locked) transaction.
+            seq = conn.execute("SELECT seq FROM sqlite_sequence WHERE name = 'observations'").fetchone()
+            first = (0 if seq is None else int(seq[0])) + 1
+            conn.executemany(
+                "INSERT INTO observations (robot_id, t, received, n_landmarks, bearings, x, y, cell, source)"
+                " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                rows,
+            )
+        return list(range(first, first + len(rows)))
+
+    def count_observations(self, *, labelled: bool | None = None) -> int:
+        """How many observations are stored (all, only labelled, or only unlabelled)."""
+        where = "" if labelled is None else (" WHERE cell IS NOT NULL" if labelled else " WHERE cell IS NULL")
+        return int(self._reader().execute("SELECT COUNT(*) FROM observations" + where).fetchone()[0])
+
+    def max_observation_id(self) -> int:
+        """The id of the newest observation, 0 when there is none."""
+        return int(self._reader().execute("SELECT COALESCE(MAX(id), 0) FROM observations").fetchone()[0])
+
+    def list_observations(self, robot_id: str | None = None, limit: int = 100) -> list[StoredObservation]:
+        """The newest ``limit`` observations (of ``robot_id`` when given), newest first."""
+        sql = "SELECT id, robot_id, t, received, bearings, x, y, cell, source FROM observations"
+        params: tuple[Any, ...] = ()
+        if robot_id is not None:
+            sql += " WHERE robot_id = ?"
+            params = (robot_id,)
+        sql += " ORDER BY id DESC LIMIT ?"
+        out = []
+        for row in self._reader().execute(sql, (*params, int(limit))):
+            b = _decode_bearings(row[4])
+            out.append(
+                StoredObservation(
+                    id=row[0],
+                    robot_id=row[1],
+                    t=row[2],
+                    received=row[3],
+                    bearings=[None if np.isnan(v) else float(v) for v in b],
+                    position=None if row[5] is None else (row[5], row[6]),
+                    cell=row[7],
+                    source=row[8],
+                )
+            )
+        return out
+
+    def observation_arrays(
+        self,
+        n_landmarks: int,
+        *,
+        after_id: int = 0,
+        upto_id: int | None = None,
+        labelled: bool | None = None,
+        newest: int | None = None,
+    ) -> ObservationArrays:
+        """Observations with ``after_id < id <= upto_id`` as arrays, oldest first.
+
+        Args:
+            n_landmarks: keep only rows of this vector length (another world's rows are skipped).
+            labelled: ``True`` only labelled rows, ``False`` only unlabelled, ``None`` all.
+            newest: keep only the newest this many matching rows.
+        """
+        clauses = ["id > ?", "n_landmarks = ?"]
+        params: list[Any] = [after_id, n_landmarks]
+        if upto_id is not None:
+            clauses.append("id <= ?")
+            params.append(upto_id)
+        if labelled is not None:
+            clauses.append("cell IS NOT NULL" if labelled else "cell IS NULL")
+        sql = "SELECT id, bearings, cell, x, y FROM observations WHERE " + " AND ".join(clauses)
+        if newest is not None:
+            sql = f"SELECT * FROM ({sql} ORDER BY id DESC LIMIT {int(newest)}) ORDER BY id"
+        else:
+            sql += " ORDER BY id"
+        rows = self._reader().execute(sql, params).fetchall()
+        m = len(rows)
+        ids = np.fromiter((r[0] for r in rows), dtype=np.int64, count=m)
+        X = np.frombuffer(b"".join(r[1] for r in rows), dtype="<f8").astype(np.float64).reshape(m, n_landmarks)
+        cells = np.fromiter((0 if r[2] is None else r[2] for r in rows), dtype=np.int64, count=m)
+        positions = np.array(
+            [(np.nan, np.nan) if r[3] is None else (r[3], r[4]) for r in rows], dtype=np.float64
+        ).reshape(m, 2)
+        return ObservationArrays(ids=ids, X=X, cells=cells, positions=positions)
+
+    def robot_summaries(self) -> list[RobotSummary]:
+        """Every robot that has stored observations, with its last time seen and count."""
+        rows = self._reader().execute(
+            "SELECT robot_id, MAX(received), COUNT(*) FROM observations GROUP BY robot_id ORDER BY robot_id"
+        )
+        return [RobotSummary(robot_id=r[0], last_seen=r[1], n_observations=r[2]) for r in rows]
+
+    # -- model versions -------------------------------------------------------------
+
+    def add_model(self, blob: bytes, meta: dict[str, Any], *, activate: bool) -> int:
+        """Store a model version (and make it active when ``activate``) in one transaction; returns its number."""
+        created = float(meta.get("created", time.time()))
+        with self._transaction() as conn:
+            cur = conn.execute(
+                "INSERT INTO models (created, blob, meta) VALUES (?, ?, ?)", (created, blob, json.dumps(meta))
+            )
+            version = int(cur.lastrowid or 0)
+            if activate:
+                self._set_active(conn, version)
+        return version
+
+    def update_model_meta(self, version: int, meta: dict[str, Any]) -> None:
+        """Replace the JSON metadata of ``version`` (e.g. to record its own number)."""
+        with self._transaction() as conn:
+            conn.execute("UPDATE models SET meta = ? WHERE version = ?", (json.dumps(meta), version))
+
+    def model_blob(self, version: int) -> bytes:
+        """The npz bytes of ``version``; :class:`NotFoundError` when there is no such version."""
+        row = self._reader().execute("SELECT blob FROM models WHERE version = ?", (version,)).fetchone()
+        if row is None:
+            raise NotFoundError(f"no model version {version}", field="version")
+        return bytes(row[0])
+
+    def model(self, version: int) -> ModelRecord:
+        """Header of ``version``; :class:`NotFoundError` when there is no such version."""
+        row = (
+            self._reader().execute("SELECT version, created, meta FROM models WHERE version = ?", (version,)).fetchone()
+        )
+        if row is None:
+            raise NotFoundError(f"no model version {version}", field="version")
+        return ModelRecord(version=row[0], created=row[1], meta=json.loads(row[2]))
+
+    def list_models(self) -> list[ModelRecord]:
+        """Every stored version, oldest first."""
+        rows = self._reader().execute("SELECT version, created, meta FROM models ORDER BY version")
+        return [ModelRecord(version=r[0], created=r[1], meta=json.loads(r[2])) for r in rows]
+
+    def delete_model(self, version: int) -> None:
+        """Delete ``version`` (the caller makes sure it is not active)."""
+        with self._transaction() as conn:
+            cur = conn.execute("DELETE FROM models WHERE version = ?", (version,))
+            if cur.rowcount == 0:
+                raise NotFoundError(f"no model version {version}", field="version")
+
+    def active_version(self) -> int | None:
+        """The active version, or ``None`` when no model was ever activated."""
+        row = self._reader().execute("SELECT value FROM state WHERE key = 'active'").fetchone()
+        return None if row is None else int(row[0])
+
+    def set_active(self, version: int) -> None:
+        """Make ``version`` active (atomically; recorded in the activation history)."""
+        with self._transaction() as conn:
+            if conn.execute("SELECT 1 FROM models WHERE version = ?", (version,)).fetchone() is None:
+                raise NotFoundError(f"no model version {version}", field="version")
+            self._set_active(conn, version)
+
+    @staticmethod
+    def _set_active(conn: sqlite3.Connection, version: int) -> None:
+        conn.execute(
+            "INSERT INTO state (key, value) VALUES ('active', ?) ON CONFLICT(key) DO UPDATE SET value = excluded.value",
+            (str(version),),
+        )
+        conn.execute("INSERT INTO activations (version, at) VALUES (?, ?)", (version, time.time()))
+
+    def previous_active(self) -> int | None:
+        """The most recently active version that still exists and is not the active one (for rollback)."""
+        active = self.active_version()
+        row = (
+            self._reader()
+            .execute(
+                "SELECT a.version FROM activations a JOIN models m ON m.version = a.version"
+                " WHERE a.version IS NOT ? ORDER BY a.id DESC LIMIT 1",
+                (active,),
+            )
+            .fetchone()
+        )
+        return None if row is None else int(row[0])
