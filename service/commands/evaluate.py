@@ -1,0 +1,101 @@
+"""``bearloc evaluate``: the paper's cell-accuracy table (Section 2).
+
+Defaults reproduce the paper: the ``paper`` preset, a 16 x 16 training lattice
+per cell (256, "about 250" observations), 250 random test points per cell and
+10 seeds, noise-free bearings.  Prints, per measure, the accuracy (percent) as
+mean +- std over seeds and the most confused cell pairs; ``--json`` prints
+``{"euclidean": {"mean": ..., "std": ..., "per_seed": [...], "most_confused": [...]}, ...}``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from service.core.errors import BearlocError, InvalidInputError
+from service.core.evaluate import ExperimentConfig, MeasureResult, most_confused, run_experiment
+from service.core.world import PRESETS, World, parse_landmarks, preset
+
+PAPER_ACCURACY = {"euclidean": 92.17, "naive_bayes": 97.14, "mahalanobis": 99.32}
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options of ``bearloc evaluate``."""
+    parser.add_argument("--preset", default="paper", choices=sorted(PRESETS), help="world preset (default: paper)")
+    parser.add_argument(
+        "--landmarks", default=None, metavar="X,Y;X,Y;...", help="replace the preset's landmarks (metres)"
+    )
+    parser.add_argument("--noise-deg", type=float, default=0.0, help="bearing noise std, degrees (default 0)")
+    parser.add_argument(
+        "--train", choices=("lattice", "random"), default="lattice", help="training points per cell (default lattice)"
+    )
+    parser.add_argument("--per-side", type=int, default=16, help="training lattice side per cell (default 16 = 256)")
+    parser.add_argument("--per-cell", type=int, default=250, help="random test points per cell (default 250)")
+    parser.add_argument("--seeds", type=int, default=10, help="number of repetitions, seeds 0..N-1 (default 10)")
+    parser.add_argument("--reg", type=float, default=None, help="covariance ridge, rad² (default: the classifier's)")
+    parser.add_argument("--top", type=int, default=3, help="confused cell pairs to list per measure (default 3)")
+    parser.add_argument("--json", action="store_true", help="print machine-readable JSON instead of a table")
+
+
+def world_from_args(args: argparse.Namespace) -> World:
+    """The preset named by ``--preset``, with ``--landmarks`` applied."""
+    world = preset(args.preset)
+    if args.landmarks:
+        world = world.with_landmarks(parse_landmarks(args.landmarks))
+    return world
+
+
+def as_json(results: dict[str, MeasureResult], top: int) -> dict[str, dict[str, object]]:
+    """The JSON document of ``--json``: accuracies in percent, confused pairs as ``[true, predicted, count]``."""
+    return {
+        metric: {
+            "mean": round(r.mean, 4),
+            "std": round(r.std, 4),
+            "per_seed": [round(a, 4) for a in r.per_seed],
+            "most_confused": [list(p) for p in most_confused(r.confusion, top)],
+        }
+        for metric, r in results.items()
+    }
+
+
+def format_table(results: dict[str, MeasureResult], world: World, config: ExperimentConfig, top: int) -> str:
+    """The human-readable report."""
+    n_train = config.per_side**2
+    lines = [
+        f"world {world.name!r}: {world.cols} x {world.rows} cells, {world.n_landmarks} landmarks; "
+        f"train {config.train} {n_train}/cell, test {config.per_cell}/cell, "
+        f"noise {config.noise_deg:g} deg, {len(config.seeds)} seeds",
+        "",
+        f"{'measure':<12} {'accuracy %':>16} {'paper %':>8}   most confused (true->predicted: count)",
+    ]
+    for metric, r in results.items():
+        pairs = ", ".join(f"{t}->{p}: {n}" for t, p, n in most_confused(r.confusion, top)) or "none"
+        paper = f"{PAPER_ACCURACY[metric]:8.2f}" if world.name == "paper" else f"{'':8}"
+        lines.append(f"{metric:<12} {r.mean:8.2f} +- {r.std:4.2f} {paper}   {pairs}")
+    return "\n".join(lines)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the experiment and print the table (or JSON); 2 on bad options."""
+    try:
+        world = world_from_args(args)
+        if args.seeds < 1:
+            raise InvalidInputError("must be at least 1", field="seeds")
+        config = ExperimentConfig(
+            per_side=args.per_side,
+            per_cell=args.per_cell,
+            seeds=tuple(range(args.seeds)),
+            noise_deg=args.noise_deg,
+            train=args.train,
+            reg=args.reg,
+        )
+        results = run_experiment(world, config)
+    except BearlocError as err:
+        print(f"bearloc evaluate: {err}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(as_json(results, args.top), indent=2))
+    else:
+        print(format_table(results, world, config, args.top))
+    return 0
