@@ -1,0 +1,111 @@
+"""What the client subcommands share: connection options, bearing parsing, error printing.
+
+Each subcommand talks to the service over HTTP (``--url``, default
+``$BEARLOC_URL`` or ``http://127.0.0.1:8000``) or, with ``--zenoh ENDPOINT``,
+over zenoh.  A refused request prints the server's reason and exits 1; a
+service that cannot be reached exits 3.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import sys
+from collections.abc import Callable
+from typing import Protocol
+
+from service import wire
+
+from .errors import BearlocClientError, TransportError
+from .http import DEFAULT_URL, HttpClient
+from .zenoh_client import ZenohClient
+
+#: words accepted for an unseen landmark
+UNSEEN_WORDS = frozenset({"null", "none", "nan", "-", "x"})
+
+
+class QueryClient(Protocol):
+    """The part of :class:`HttpClient` and :class:`ZenohClient` the subcommands use."""
+
+    def localize(
+        self,
+        bearings: list[float | None],
+        unit: wire.Unit = ...,
+        metric: wire.Metric = ...,
+        robot_id: str | None = ...,
+    ) -> wire.Estimate: ...
+
+    def distance(self, a: list[float | None], b: list[float | None], unit: wire.Unit = ...) -> wire.DistanceAnswer: ...
+
+    def models(self) -> wire.ModelList: ...
+
+    def close(self) -> None: ...
+
+
+def add_connection_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--url``, ``--api-key``, ``--zenoh``, ``--timeout``, ``--json``."""
+    parser.add_argument(
+        "--url",
+        default=os.environ.get("BEARLOC_URL", DEFAULT_URL),
+        help=f"service URL (default $BEARLOC_URL or {DEFAULT_URL})",
+    )
+    parser.add_argument(
+        "--api-key", default=os.environ.get("BEARLOC_API_KEY"), help="bearer key (default $BEARLOC_API_KEY)"
+    )
+    parser.add_argument(
+        "--zenoh", metavar="ENDPOINT", default=None, help="ask over zenoh instead, e.g. tcp/127.0.0.1:7447"
+    )
+    parser.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for an answer (default 10)")
+    parser.add_argument("--json", action="store_true", help="print the answer as the service's JSON document")
+
+
+def parse_bearing(text: str) -> float | None:
+    """One bearing from the command line; ``null``/``nan``/``-``/``x`` mean "landmark not seen"."""
+    if text.strip().lower() in UNSEEN_WORDS:
+        return None
+    value = float(text)
+    if math.isnan(value):
+        return None
+    return value
+
+
+def bearing_list(texts: list[str]) -> list[float | None]:
+    """Parse every bearing; raises ``ValueError`` naming the one that is not a number."""
+    out: list[float | None] = []
+    for i, t in enumerate(texts):
+        try:
+            out.append(parse_bearing(t))
+        except ValueError:
+            raise ValueError(f"bearing {i + 1} ({t!r}) is not a number (use null for an unseen landmark)") from None
+    return out
+
+
+def open_client(args: argparse.Namespace) -> QueryClient:
+    """An HTTP or zenoh client as the options say."""
+    if args.zenoh:
+        return ZenohClient([args.zenoh], timeout=args.timeout)
+    return HttpClient(args.url, api_key=args.api_key, timeout=args.timeout)
+
+
+def run_with_client(prog: str, args: argparse.Namespace, action: Callable[[QueryClient], str]) -> int:
+    """Open a client, run ``action`` and print what it returns; map failures to exit codes and messages."""
+    try:
+        client = open_client(args)
+    except Exception as e:  # zenoh.open refusing the endpoint, a malformed URL
+        print(f"{prog}: cannot connect: {e}", file=sys.stderr)
+        return 3
+    try:
+        print(action(client))
+        return 0
+    except TransportError as e:
+        print(f"{prog}: {e}", file=sys.stderr)
+        return 3
+    except BearlocClientError as e:
+        print(f"{prog}: the service refused: {e}", file=sys.stderr)
+        return 1
+    except ValueError as e:  # the request did not pass the wire schema here, before it was sent
+        print(f"{prog}: invalid input: {e}", file=sys.stderr)
+        return 1
+    finally:
+        client.close()

@@ -1,0 +1,46 @@
+"""``bearloc localize B1 B2 ... [--deg] [--metric M] [--url URL]``: where were these bearings seen?"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from service import wire
+
+from .cli_common import QueryClient, add_connection_arguments, bearing_list, run_with_client
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Bearings (one per landmark, ``null`` = unseen), unit, measure, connection options."""
+    parser.add_argument(
+        "bearings", nargs="+", help="absolute bearing to each landmark (radians unless --deg); null = unseen"
+    )
+    parser.add_argument("--deg", action="store_true", help="bearings are in degrees")
+    parser.add_argument("--metric", choices=("auto", *wire.MEASURES), default="auto", help="similarity measure")
+    parser.add_argument("--robot-id", default=None, help="tag the query with a robot id")
+    add_connection_arguments(parser)
+
+
+def format_estimate(est: wire.Estimate) -> str:
+    """A short human-readable answer: cell, position, confidence."""
+    p = est.probabilities[est.cell - 1]
+    flag = "  (UNKNOWN place: fits no cell well)" if est.unknown else ""
+    return (
+        f"cell {est.cell}  p={p:.3f}  position ({est.position.x:.2f}, {est.position.y:.2f}) m  "
+        f"metric {est.metric}  model v{est.model_version}{flag}"
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    """Localize once; 0 on an answer, 1 when refused, 3 when the service cannot be reached."""
+    try:
+        bearings = bearing_list(args.bearings)
+    except ValueError as e:
+        print(f"bearloc localize: {e}", file=sys.stderr)
+        return 1
+
+    def action(client: QueryClient) -> str:
+        est = client.localize(bearings, unit="deg" if args.deg else "rad", metric=args.metric, robot_id=args.robot_id)
+        return est.model_dump_json() if args.json else format_estimate(est)
+
+    return run_with_client("bearloc localize", args, action)

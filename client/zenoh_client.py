@@ -1,0 +1,174 @@
+"""Zenoh client of the bearloc service: queries with one ``get``, estimates as a stream.
+
+The service's queryables answer exactly the documents its REST routes answer
+(:mod:`service.wire` models as JSON), so :class:`ZenohClient` mirrors
+:class:`client.http.HttpClient`.  A ``reply_err`` from the service (body: a
+:class:`service.wire.ErrorReply`) raises the matching
+:class:`client.errors.ServiceError`; no reply at all raises
+:class:`client.errors.TransportError`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import queue
+from collections.abc import Iterator, Sequence
+from typing import TYPE_CHECKING, TypeVar
+
+import zenoh
+from pydantic import BaseModel, ValidationError
+
+from service import wire
+
+from .errors import ServiceError, TransportError, from_body
+from .zenoh_config import Mode, session_config
+
+if TYPE_CHECKING:
+    from types import TracebackType
+
+_M = TypeVar("_M", bound=BaseModel)
+
+
+class EstimateStream:
+    """Estimates published for one robot (or all, ``"*"``), in arrival order; iterate or :meth:`get`.
+
+    The zenoh callback only hands each sample to a bounded queue (when the
+    queue is full the newest sample is dropped and counted in ``dropped``);
+    decoding happens in the reader's thread.
+    """
+
+    def __init__(self, session: zenoh.Session, key: str, maxsize: int) -> None:
+        self._queue: queue.Queue[bytes] = queue.Queue(maxsize)
+        self.dropped = 0
+        self.key = key
+        self._subscriber = session.declare_subscriber(key, self._on_sample)
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            self._queue.put_nowait(sample.payload.to_bytes())
+        except queue.Full:
+            self.dropped += 1
+
+    def get(self, timeout: float | None = None) -> wire.Estimate | None:
+        """The next estimate, waiting up to ``timeout`` seconds (forever when ``None``); ``None`` on timeout.
+
+        Raises:
+            TransportError: a published sample is not an Estimate.
+        """
+        try:
+            raw = self._queue.get(timeout=timeout)
+        except queue.Empty:
+            return None
+        try:
+            return wire.Estimate.model_validate_json(raw)
+        except ValidationError as e:
+            raise TransportError(f"a sample on {self.key} is not an Estimate: {e}") from e
+
+    def __iter__(self) -> Iterator[wire.Estimate]:
+        while True:
+            est = self.get()
+            if est is not None:
+                yield est
+
+    def close(self) -> None:
+        """Stop receiving."""
+        self._subscriber.undeclare()
+
+
+class ZenohClient:
+    """A zenoh session talking to a bearloc service; a context manager.
+
+    Args:
+        connect: endpoints to connect to (the service's listener or a router).
+        mode: ``"peer"`` or ``"client"``.
+        prefix: first chunk of every key (the service's ``BEARLOC_ZENOH__PREFIX``).
+        timeout: seconds to wait for a query's reply.
+        listen: endpoints to listen on (``None``: a free loopback port for a peer).
+        username, password: zenoh user/password authentication.
+    """
+
+    def __init__(
+        self,
+        connect: Sequence[str] = ("tcp/127.0.0.1:7447",),
+        mode: Mode = "peer",
+        prefix: str = wire.DEFAULT_PREFIX,
+        timeout: float = 5.0,
+        listen: Sequence[str] | None = None,
+        username: str | None = None,
+        password: str | None = None,
+    ) -> None:
+        self.prefix = prefix
+        self.timeout = timeout
+        self._session = zenoh.open(session_config(connect, listen, mode, username, password))
+        self._streams: list[EstimateStream] = []
+
+    def _query(self, model: type[_M], key: str, body: BaseModel | None) -> _M:
+        """One ``get`` on ``key``; the first reply decoded as ``model`` (or raised as an error)."""
+        payload = body.model_dump_json() if body is not None else None
+        replies = self._session.get(
+            key, payload=payload, encoding=zenoh.Encoding.APPLICATION_JSON, timeout=self.timeout
+        )
+        for reply in replies:
+            if reply.ok is not None:
+                raw = reply.ok.payload.to_bytes()
+                try:
+                    return model.model_validate_json(raw)
+                except ValidationError as e:
+                    raise TransportError(f"the reply on {key} is not a {model.__name__}: {e}") from e
+            if reply.err is not None:
+                error: ServiceError = from_body(422, reply.err.payload.to_bytes())
+                raise error
+        raise TransportError(f"no reply on {key} within {self.timeout:g} s: is the service running and reachable?")
+
+    def localize(
+        self,
+        bearings: Sequence[float | None] | wire.LocalizeQuery,
+        unit: wire.Unit = "rad",
+        metric: wire.Metric = "auto",
+        robot_id: str | None = None,
+    ) -> wire.Estimate:
+        """Which cell ``bearings`` were seen in: one ``get`` on ``{prefix}/localize``."""
+        query = (
+            bearings
+            if isinstance(bearings, wire.LocalizeQuery)
+            else wire.LocalizeQuery(bearings=list(bearings), unit=unit, metric=metric, robot_id=robot_id)
+        )
+        return self._query(wire.Estimate, wire.localize_key(self.prefix), query)
+
+    def localize_batch(self, queries: Sequence[wire.LocalizeQuery]) -> list[wire.Estimate]:
+        """Answers to several queries in order, in one ``get``."""
+        batch = wire.LocalizeBatch(queries=list(queries))
+        return list(self._query(wire.EstimateBatch, wire.localize_key(self.prefix), batch).estimates)
+
+    def distance(
+        self, a: Sequence[float | None], b: Sequence[float | None], unit: wire.Unit = "rad"
+    ) -> wire.DistanceAnswer:
+        """Geodesic distance between two bearing vectors: one ``get`` on ``{prefix}/distance``."""
+        query = wire.DistanceQuery(a=list(a), b=list(b), unit=unit)
+        return self._query(wire.DistanceAnswer, wire.distance_key(self.prefix), query)
+
+    def models(self) -> wire.ModelList:
+        """The service's model versions: one ``get`` on ``{prefix}/models``."""
+        return self._query(wire.ModelList, wire.models_key(self.prefix), None)
+
+    def subscribe_estimates(self, robot_id: str = "*", maxsize: int = 10_000) -> EstimateStream:
+        """A stream of the estimates the service publishes for ``robot_id`` (``"*"``: every robot)."""
+        stream = EstimateStream(self._session, wire.estimate_key(robot_id, self.prefix), maxsize)
+        self._streams.append(stream)
+        return stream
+
+    def close(self) -> None:
+        """Undeclare the streams and close the session."""
+        for stream in self._streams:
+            with contextlib.suppress(zenoh.ZError):
+                stream.close()
+        self._streams.clear()
+        self._session.close()
+
+    def __enter__(self) -> ZenohClient:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()

@@ -1,0 +1,156 @@
+"""``bearloc robot`` / ``python -m sim_robot``: run one simulated robot until N steps or Ctrl-C.
+
+Prints a status line every few seconds (``--json``: one JSON object a line,
+which ``service.demo`` reads) and a final one when it stops.  SIGINT and
+SIGTERM stop it cleanly: the liveliness token is withdrawn and the session closed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import signal
+import sys
+import threading
+import zlib
+from dataclasses import asdict
+from types import FrameType
+
+import numpy as np
+
+from service import wire
+from service.core.errors import BearlocError
+from service.core.world import World, preset
+
+from .noise import BearingSensor
+from .publisher import RobotLink
+from .robot import RobotConfig, SimRobot
+from .tracker import AccuracyReport
+
+#: environment variable holding the zenoh password (kept off the command line)
+PASSWORD_ENV = "BEARLOC_ROBOT_ZENOH_PASSWORD"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Declare the robot's options on ``parser``."""
+    parser.add_argument("--id", dest="robot_id", required=True, help="robot id, 1-64 of [A-Za-z0-9_.-]")
+    parser.add_argument("--survey", action="store_true", help="attach the true position (online training data)")
+    parser.add_argument(
+        "--steps", type=int, default=None, help="stop after this many steps (default: run until stopped)"
+    )
+    parser.add_argument("--speed", type=float, default=0.5, help="walking speed, m/s (default 0.5)")
+    parser.add_argument("--rate", type=float, default=5.0, help="observations per second (default 5)")
+    parser.add_argument("--noise-deg", type=float, default=2.0, help="bearing noise std, degrees (default 2)")
+    parser.add_argument("--p-unseen", type=float, default=0.0, help="probability each landmark is unseen (default 0)")
+    parser.add_argument("--seed", type=int, default=None, help="random seed (default: derived from --id)")
+    parser.add_argument("--world", default="paper", help="world preset to walk in (default paper)")
+    parser.add_argument(
+        "--url",
+        default=None,
+        help="take the world from this service's GET /world instead of --world, e.g. http://127.0.0.1:8000",
+    )
+    parser.add_argument(
+        "--connect",
+        action="append",
+        default=None,
+        help="zenoh endpoint to connect to, repeatable (default tcp/127.0.0.1:7447)",
+    )
+    parser.add_argument("--listen", action="append", default=None, help="zenoh endpoint to listen on, repeatable")
+    parser.add_argument("--mode", choices=("peer", "client"), default="peer", help="zenoh session mode (default peer)")
+    parser.add_argument("--prefix", default=wire.DEFAULT_PREFIX, help="key expression prefix (default bearloc)")
+    parser.add_argument("--zenoh-user", default=None, help=f"zenoh user name (password from ${PASSWORD_ENV})")
+    parser.add_argument(
+        "--wait-service", type=float, default=10.0, help="seconds to wait for the service's liveliness token (0: don't)"
+    )
+    parser.add_argument("--report-every", type=float, default=2.0, help="seconds between status lines (default 2)")
+    parser.add_argument("--json", action="store_true", help="print status lines as JSON objects")
+
+
+def world_from_info(info: wire.WorldInfo) -> World:
+    """The core :class:`World` a service describes at ``GET /world``."""
+    landmarks = np.array([(p.x, p.y) for p in info.landmarks], dtype=np.float64)
+    return World(info.width, info.height, info.rows, info.cols, landmarks, info.name)
+
+
+def seed_for(robot_id: str) -> int:
+    """A stable default seed per robot id, so two robots never walk the same path by accident."""
+    return zlib.crc32(robot_id.encode())
+
+
+def format_report(robot_id: str, survey: bool, r: AccuracyReport) -> str:
+    """One human-readable status line."""
+    acc = "-" if math.isnan(r.accuracy) else f"{100 * r.accuracy:.1f}%"
+    err = "-" if math.isnan(r.mean_error_m) else f"{r.mean_error_m:.2f} m"
+    model = "-" if r.model_version is None else f"v{r.model_version}"
+    role = "survey" if survey else "localize"
+    return f"{robot_id} [{role}] sent {r.sent} estimates {r.estimates} accuracy {acc} mean error {err} model {model}"
+
+
+def json_report(robot_id: str, survey: bool, r: AccuracyReport, final: bool = False) -> str:
+    """One status line as JSON (NaN written as ``null``)."""
+    doc: dict[str, object] = {"robot_id": robot_id, "survey": survey, "final": final}
+    doc.update({k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in asdict(r).items()})
+    return json.dumps(doc)
+
+
+def _load_world(args: argparse.Namespace) -> World:
+    if args.url:
+        from client.http import HttpClient
+
+        with HttpClient(args.url) as http:
+            return world_from_info(http.world())
+    return preset(args.world)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run the robot; 0 on a clean stop, 2 on bad options or an unreachable world source."""
+    try:
+        config = RobotConfig(
+            robot_id=args.robot_id,
+            speed=args.speed,
+            rate=args.rate,
+            survey=args.survey,
+            seed=args.seed if args.seed is not None else seed_for(args.robot_id),
+        )
+        wire.Observation(robot_id=args.robot_id, bearings=[0.0])  # validates the id the way the service will
+        sensor = BearingSensor(args.noise_deg, args.p_unseen)
+        world = _load_world(args)
+    except (ValueError, BearlocError) as e:
+        print(f"bearloc robot: {e}", file=sys.stderr)
+        return 2
+    except Exception as e:  # the world service could not be reached: say so, no traceback
+        print(f"bearloc robot: cannot get the world from {args.url}: {e}", file=sys.stderr)
+        return 2
+
+    stop = threading.Event()
+
+    def _stop(signum: int, frame: FrameType | None) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGINT, _stop)
+    signal.signal(signal.SIGTERM, _stop)
+
+    def emit(r: AccuracyReport, final: bool = False) -> None:
+        line = (
+            json_report(config.robot_id, config.survey, r, final)
+            if args.json
+            else format_report(config.robot_id, config.survey, r)
+        )
+        print(line, flush=True)
+
+    connect = args.connect if args.connect else ["tcp/127.0.0.1:7447"]
+    password = os.environ.get(PASSWORD_ENV) if args.zenoh_user else None
+    with RobotLink(
+        config.robot_id, connect, args.listen, args.mode, args.prefix, username=args.zenoh_user, password=password
+    ) as link:
+        if args.wait_service > 0 and not link.wait_for_service(args.wait_service):
+            print(
+                f"bearloc robot: no service seen on {connect} after {args.wait_service:g} s; publishing anyway",
+                file=sys.stderr,
+            )
+        robot = SimRobot(config, world, sensor, link)
+        final = robot.run(args.steps, stop, emit, args.report_every)
+    emit(final, final=True)
+    return 0

@@ -1,0 +1,115 @@
+"""The robot's zenoh side: publish observations, receive its own estimates, announce itself.
+
+One session per robot.  It declares
+
+* a publisher on ``{prefix}/robot/{id}/observation`` (reliable, ``BLOCK``
+  congestion control, so the service's back-pressure slows the robot down
+  instead of dropping its observations);
+* a subscriber on ``{prefix}/robot/{id}/estimate`` backed by a bounded FIFO
+  channel that the robot's loop drains (the zenoh callback does no work);
+* a liveliness token ``{prefix}/robot/{id}/alive`` while it runs, so the
+  service knows which robots are up.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Sequence
+from typing import TYPE_CHECKING
+
+import zenoh
+from pydantic import ValidationError
+
+from client.zenoh_config import Mode, session_config
+from service import wire
+
+if TYPE_CHECKING:
+    from types import TracebackType
+
+log = logging.getLogger("bearloc.sim_robot")
+
+
+class RobotLink:
+    """A robot's zenoh session and entities; a context manager.
+
+    Args:
+        robot_id: the robot's name (a single key chunk, see ``wire.ROBOT_ID_PATTERN``).
+        connect: endpoints to connect to (the service's peer listener or a router).
+        listen: endpoints to listen on (``None``: a free loopback port for a peer).
+        mode: zenoh session mode.
+        prefix: first chunk of every key.
+        queue_size: estimates buffered between zenoh and the robot's loop.
+    """
+
+    def __init__(
+        self,
+        robot_id: str,
+        connect: Sequence[str],
+        listen: Sequence[str] | None = None,
+        mode: Mode = "peer",
+        prefix: str = wire.DEFAULT_PREFIX,
+        queue_size: int = 1000,
+        username: str | None = None,
+        password: str | None = None,
+    ) -> None:
+        self.robot_id = robot_id
+        self.prefix = prefix
+        self._session = zenoh.open(session_config(connect, listen, mode, username, password))
+        try:
+            self._publisher = self._session.declare_publisher(
+                wire.observation_key(robot_id, prefix),
+                encoding=zenoh.Encoding.APPLICATION_JSON,
+                congestion_control=zenoh.CongestionControl.BLOCK,
+                reliability=zenoh.Reliability.RELIABLE,
+            )
+            self._estimates = self._session.declare_subscriber(
+                wire.estimate_key(robot_id, prefix), zenoh.handlers.FifoChannel(queue_size)
+            )
+            self._token = self._session.liveliness().declare_token(wire.robot_liveliness_key(robot_id, prefix))
+        except BaseException:
+            self._session.close()
+            raise
+
+    def wait_for_service(self, timeout_s: float) -> bool:
+        """Block until the service's liveliness token is visible (or ``timeout_s`` passes); returns whether it is."""
+        deadline = time.monotonic() + timeout_s
+        key = wire.service_liveliness_key(self.prefix)
+        while True:
+            replies = self._session.liveliness().get(key, timeout=min(1.0, max(0.1, deadline - time.monotonic())))
+            if any(r.ok is not None for r in replies):
+                return True
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.2)
+
+    def publish(self, observation: wire.Observation) -> None:
+        """Send one observation to the service."""
+        self._publisher.put(observation.model_dump_json())
+
+    def received_estimates(self) -> list[wire.Estimate]:
+        """Every estimate that has arrived since the last call (never blocks); malformed ones are logged and skipped."""
+        out: list[wire.Estimate] = []
+        while (sample := self._estimates.try_recv()) is not None:
+            try:
+                out.append(wire.Estimate.model_validate_json(sample.payload.to_bytes()))
+            except ValidationError as e:
+                log.warning("ignoring a malformed estimate on %s: %s", sample.key_expr, e)
+        return out
+
+    def close(self) -> None:
+        """Withdraw the liveliness token, undeclare everything and close the session."""
+        for undeclare in (self._token.undeclare, self._estimates.undeclare, self._publisher.undeclare):
+            try:
+                undeclare()
+            except zenoh.ZError as e:
+                log.debug("ignoring error during close: %s", e)
+        self._session.close()
+
+    def __enter__(self) -> RobotLink:
+        return self
+
+    def __exit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        self.close()

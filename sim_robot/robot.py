@@ -1,0 +1,133 @@
+"""One simulated robot: walk, sense, publish, score the estimates that come back.
+
+The loop is paced by a monotonic clock at ``rate`` observations per second.
+Each step the robot moves ``speed / rate`` metres along its random walk, reads
+noisy bearings and publishes a :class:`service.wire.Observation` stamped with
+its own time ``t`` (seconds since it started).  A *survey* robot attaches its
+true position and cell (the service learns from those online); a localizing
+robot sends bearings only and just asks where it is.  Either way the robot
+knows the truth, so it scores every estimate it receives.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from service import wire
+from service.core.world import World
+
+from .noise import BearingSensor
+from .publisher import RobotLink
+from .tracker import AccuracyReport, AccuracyTracker, Truth
+from .walker import Walker
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    """How a simulated robot behaves.
+
+    Attributes:
+        robot_id: its name on the wire.
+        speed: ground speed, metres per second.
+        rate: observations per second.
+        survey: attach the true position and cell (online training data).
+        seed: seed of its random generator (walk and noise).
+        turn_std: heading change per step, radians (std).
+    """
+
+    robot_id: str
+    speed: float = 0.5
+    rate: float = 5.0
+    survey: bool = False
+    seed: int = 0
+    turn_std: float = 0.5
+
+    def __post_init__(self) -> None:
+        if not self.speed > 0:
+            raise ValueError(f"speed must be positive, got {self.speed}")
+        if not self.rate > 0:
+            raise ValueError(f"rate must be positive, got {self.rate}")
+
+
+class SimRobot:
+    """A robot walking in ``world`` and talking to the service through ``link``."""
+
+    def __init__(self, config: RobotConfig, world: World, sensor: BearingSensor, link: RobotLink) -> None:
+        self.config = config
+        self.world = world
+        self.sensor = sensor
+        self.link = link
+        self._rng = np.random.default_rng(config.seed)
+        self.walker = Walker(world, config.speed / config.rate, self._rng, config.turn_std)
+        self.tracker = AccuracyTracker()
+        self.steps = 0
+
+    def step(self, t: float) -> wire.Observation | None:
+        """Move, sense and publish once at robot time ``t`` (s); returns what was sent (``None``: nothing seen)."""
+        xy = self.walker.next_position()
+        self.steps += 1
+        bearings = self.sensor.read(self.world, xy, self._rng)
+        if bearings is None:
+            return None
+        cell = int(self.world.cell_of(xy)[0])
+        position = wire.Position(x=float(xy[0]), y=float(xy[1]))
+        obs = wire.Observation(
+            robot_id=self.config.robot_id,
+            bearings=bearings,
+            t=t,
+            position=position if self.config.survey else None,
+            cell=cell if self.config.survey else None,
+        )
+        self.tracker.sent_observation(t, Truth(position.x, position.y, cell))
+        self.link.publish(obs)
+        return obs
+
+    def collect(self) -> list[wire.Estimate]:
+        """Score the estimates that have arrived; returns them."""
+        estimates = self.link.received_estimates()
+        for est in estimates:
+            self.tracker.received(est)
+        return estimates
+
+    def run(
+        self,
+        steps: int | None,
+        stop: threading.Event,
+        on_report: Callable[[AccuracyReport], None] | None = None,
+        report_every_s: float = 2.0,
+        linger_s: float = 1.0,
+    ) -> AccuracyReport:
+        """Walk ``steps`` steps (forever when ``None``) or until ``stop`` is set.
+
+        Calls ``on_report`` every ``report_every_s`` seconds; after the last
+        step waits up to ``linger_s`` for the outstanding estimates.  Returns
+        the final report.
+        """
+        period = 1.0 / self.config.rate
+        started = time.monotonic()
+        next_at = started
+        last_report = started
+        while not stop.is_set() and (steps is None or self.steps < steps):
+            now = time.monotonic()
+            if now < next_at:
+                stop.wait(next_at - now)
+                continue
+            self.step(round(now - started, 6))
+            next_at += period
+            if next_at < now - period:  # fell far behind (slow machine): do not burst to catch up
+                next_at = now + period
+            self.collect()
+            if on_report is not None and now - last_report >= report_every_s:
+                on_report(self.tracker.report())
+                last_report = now
+        deadline = time.monotonic() + linger_s
+        while self.tracker.estimates < self.tracker.sent and time.monotonic() < deadline and not stop.is_set():
+            stop.wait(0.05)
+            self.collect()
+        self.collect()
+        return self.tracker.report()
