@@ -34,6 +34,7 @@ import re
 import threading
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, TypeVar
 
 import zenoh
@@ -117,19 +118,39 @@ def _validate(model: type[_M], doc: Any) -> _M:
         raise from_validation_error(e) from None
 
 
-def _check_length(bearings: Sequence[float | None], n_landmarks: int | None, field: str) -> None:
-    """Refuse a bearing vector whose length is not the world's landmark count (when known)."""
-    if n_landmarks is not None and len(bearings) != n_landmarks:
-        raise RejectedInputError(
-            "wrong_length", f"{len(bearings)} bearings given, the world has {n_landmarks} landmarks", field=field
-        )
+@dataclass(frozen=True)
+class WorldShape:
+    """What a bearing vector must look like for the service's world: its length and the cell numbers."""
+
+    n_landmarks: int
+    n_cells: int
+
+    @classmethod
+    def of(cls, world: wire.WorldInfo) -> WorldShape:
+        """The shape of ``world`` (as ``Engine.world_info`` reports it)."""
+        return cls(n_landmarks=len(world.landmarks), n_cells=world.rows * world.cols)
+
+    def check(self, obs: wire.Observation, where: str) -> None:
+        """Refuse ``obs`` when its length or its cell label does not fit (``where`` prefixes the field name)."""
+        if len(obs.bearings) != self.n_landmarks:
+            raise RejectedInputError(
+                "wrong_length",
+                f"{len(obs.bearings)} bearings given, the world has {self.n_landmarks} landmarks",
+                field=where + "bearings",
+            )
+        if obs.cell is not None and obs.cell > self.n_cells:
+            raise RejectedInputError(
+                "bad_cell", f"cell must be in 1..{self.n_cells}, got {obs.cell}", field=where + "cell"
+            )
 
 
-def decode_observations(key: str, payload: bytes | None, n_landmarks: int | None) -> list[wire.Observation]:
+def decode_observations(key: str, payload: bytes | None, shape: WorldShape) -> list[wire.Observation]:
     """The observations in one sample published on ``key`` (``{prefix}/robot/{id}/observation``).
 
     The body is one ``Observation`` or an ``ObservationBatch``.  ``robot_id`` may be
-    left out (it is taken from the key); when given it must match the key.
+    left out (it is taken from the key); when given it must match the key.  Length
+    and cell label are checked against ``shape`` here, so one bad observation is
+    dropped with its own reason instead of failing its whole batch in the engine.
     """
     doc = load_json(payload)
     key_robot = wire.robot_id_from_key(key)
@@ -153,7 +174,7 @@ def decode_observations(key: str, payload: bytes | None, n_landmarks: int | None
     else:
         observations = [_validate(wire.Observation, doc)]
     for i, obs in enumerate(observations):
-        _check_length(obs.bearings, n_landmarks, f"observations.{i}.bearings" if batch else "bearings")
+        shape.check(obs, f"observations.{i}." if batch else "")
     return observations
 
 
@@ -200,7 +221,7 @@ class ZenohNode:
         self._token: zenoh.LivelinessToken | None = None
         self._threads: list[threading.Thread] = []
         self._closed = False
-        self._n_landmarks: int | None = None
+        self._shape: WorldShape | None = None
         self._log_drop = _DropLog()
 
     # lifecycle ------------------------------------------------------------------------
@@ -212,7 +233,7 @@ class ZenohNode:
                 raise RuntimeError("this ZenohNode was closed; build a new one")
             if self._session is not None:
                 return self
-            self._n_landmarks = len(self._engine.world_info().landmarks)
+            self._shape = WorldShape.of(self._engine.world_info())
             log.info("zenoh: opening session %s", json.dumps(redacted(config_dict(self._settings))))
             session = zenoh.open(build_config(self._settings))
             self._session = session
@@ -303,11 +324,13 @@ class ZenohNode:
 
     def _ingest(self, samples: Sequence[zenoh.Sample]) -> None:
         """Decode, store (one transaction), publish the estimates."""
+        shape = self._shape
+        assert shape is not None, "start() sets the world shape before any worker runs"
         observations: list[wire.Observation] = []
         for sample in samples:
             key = str(sample.key_expr)
             try:
-                observations += decode_observations(key, sample.payload.to_bytes(), self._n_landmarks)
+                observations += decode_observations(key, sample.payload.to_bytes(), shape)
             except RejectedInputError as r:
                 self._drop(key, r)
         if not observations:
@@ -323,18 +346,8 @@ class ZenohNode:
                 self._publish_estimate(obs.robot_id, est)
 
     def _store(self, observations: list[wire.Observation]) -> list[wire.Estimate | None]:
-        """``engine.observe_many``; if the engine refuses the batch, store one by one to drop only the bad ones."""
-        try:
-            estimates = self._engine.observe_many(observations)
-        except BearlocError:
-            estimates = []
-            for obs in observations:
-                try:
-                    estimates.append(self._engine.observe(obs))
-                except BearlocError as e:
-                    self._drop(wire.observation_key(obs.robot_id, self._prefix), _from_bearloc(e, "rejected"))
-                    estimates.append(None)
-        return estimates
+        """``engine.observe_many`` in one transaction; anything the engine still refuses it skips and counts."""
+        return self._engine.observe_many(observations, source=SOURCE, on_invalid="skip")
 
     def _publish_estimate(self, robot_id: str, estimate: wire.Estimate) -> None:
         session = self._session
