@@ -37,10 +37,11 @@ from service import wire
 from service.core import evaluate
 from service.core.classifier import CellClassifier
 from service.core.errors import BearlocError, InvalidInputError, NotReadyError
+from service.core.graph import GeodesicGraph, build_graph
 from service.core.stats import CellStats
 from service.core.world import World, preset
 from service.settings import Settings
-from service.snapshot import ClassifierOptions, GraphModel, Snapshot
+from service.snapshot import ClassifierOptions, Snapshot
 from service.store import NewObservation, Store
 from service.telemetry import Telemetry
 
@@ -70,14 +71,9 @@ class _Online:
     first_pending_at: float = 0.0
 
 
-def _graph_builder() -> Callable[..., GraphModel] | None:
-    """``service.core.graph.build_graph`` when the graph module exists (it is an optional model part)."""
-    try:
-        from service.core import graph  # type: ignore[attr-defined,unused-ignore]
-    except ImportError:
-        return None
-    builder: Callable[..., GraphModel] | None = getattr(graph, "build_graph", None)
-    return builder
+def _warm_graph(graph: GeodesicGraph) -> None:
+    """Compute a graph's lazily cached all-pairs distances now, before readers share it."""
+    _ = graph.distances_
 
 
 class Engine:
@@ -393,24 +389,27 @@ class Engine:
         self._check_length(snap, a, "a")
         self._check_length(snap, b, "b")
         path = snap.graph.distance(a, b)
+        if not np.isfinite(path.distance):
+            raise NotReadyError("the graph does not connect these two bearing vectors", field="b")
         vertices = []
-        positions = getattr(path, "positions", None)
         for k, vid in enumerate(path.vertex_ids):
-            bearings = [None if np.isnan(v) else float(v) for v in np.asarray(path.bearings[k], dtype=np.float64)]
-            pos = None
-            if positions is not None:
-                p = np.asarray(positions[k], dtype=np.float64)
-                if p.shape == (2,) and np.all(np.isfinite(p)):
-                    pos = wire.Position(x=float(p[0]), y=float(p[1]))
+            p = path.positions[k]
+            pos = wire.Position(x=float(p[0]), y=float(p[1])) if np.all(np.isfinite(p)) else None
+            bearings = [None if np.isnan(v) else float(v) for v in path.bearings[k]]
             vertices.append(wire.PathVertex(id=int(vid), bearings=bearings, position=pos))
         return wire.DistanceAnswer(
-            distance=float(path.distance), unit=path.unit, path=vertices, model_version=snap.version
+            distance=float(path.distance),
+            unit="m" if path.unit == "m" else "steps",
+            path=vertices,
+            model_version=snap.version,
         )
 
     # -- models -----------------------------------------------------------------------------
 
     def _load(self, version: int) -> Snapshot:
         snap = Snapshot.from_npz_bytes(self.store.model_blob(version), version=version)
+        if snap.graph is not None:
+            _warm_graph(snap.graph)
         if snap.world.n_landmarks != self.world.n_landmarks or snap.world.n_cells != self.world.n_cells:
             raise InvalidInputError(
                 f"model version {version} was trained for another world ({snap.world.name})", field="version"
@@ -475,22 +474,30 @@ class Engine:
             report["note"] = f"no held-out accuracy: {exc.message}"
         return report
 
-    def _maybe_graph(self, upto: int) -> tuple[GraphModel | None, str | None]:
-        """Build the geodesic graph part from stored observations when allowed; ``(graph, why not)``."""
+    def _maybe_graph(self, upto: int) -> tuple[GeodesicGraph | None, str | None]:
+        """Build the geodesic graph part from stored observations when allowed; ``(graph, why not)``.
+
+        Vertices are the newest ``graph.max_observations`` observations that see
+        every landmark (labelled or not), grouped into one time-ordered stream
+        per robot; labelled positions give the metre scale when ``graph.step`` is unset.
+        """
         gs = self.settings.graph
         if not gs.enabled:
             return None, "graph disabled in settings"
-        builder = _graph_builder()
-        if builder is None:
-            return None, "service.core.graph is not available"
-        data = self.store.observation_arrays(self.world.n_landmarks, upto_id=upto, newest=gs.max_observations)
-        if len(data) < gs.min_observations:
-            return None, f"{len(data)} observations < graph.min_observations={gs.min_observations}"
-        positions = data.positions if np.isfinite(data.positions).all() else None
-        kwargs: dict[str, Any] = {"positions": positions}
-        if gs.step is not None:
-            kwargs["step"] = gs.step
-        return builder(data.X, **kwargs), None
+        data = self.store.observation_arrays(self.world.n_landmarks, upto_id=upto)
+        complete = np.flatnonzero(np.isfinite(data.X).all(axis=1))[-gs.max_observations :]
+        if complete.size < gs.min_observations:
+            return None, f"{complete.size} complete observations < graph.min_observations={gs.min_observations}"
+        robots = sorted({data.robot_ids[i] for i in complete})
+        index = {r: k for k, r in enumerate(robots)}
+        segments = np.array([index[data.robot_ids[i]] for i in complete], dtype=np.int64)
+        order = np.lexsort((complete, segments))  # one contiguous, time-ordered stream per robot
+        rows = complete[order]
+        graph = build_graph(
+            data.X[rows], segments=segments[order], positions=data.positions[rows], method=gs.method, step=gs.step
+        )
+        _warm_graph(graph)
+        return graph, None
 
     def train(self, req: wire.TrainRequest) -> wire.TrainAnswer:
         """Train every part the stored data allows, store it as a new version, activate it when asked."""

@@ -103,12 +103,16 @@ class GraphSettings(_Group):
     """The geodesic graph built from unlabelled observations (optional model part)."""
 
     enabled: bool = Field(default=True, description="build a graph when training and enough observations exist")
-    min_observations: int = Field(default=200, ge=2, description="observations needed before a graph is built")
+    min_observations: int = Field(
+        default=200, ge=2, description="observations (every landmark seen) needed before a graph is built"
+    )
     max_observations: int = Field(
-        default=5000, ge=2, description="most recent observations used to build the graph (bounds training time)"
+        default=2000,
+        ge=2,
+        description="newest observations used as graph vertices (bounds training time and the n^2 distance table)",
     )
     rebuild_every: int = Field(default=2000, ge=1, description="new observations that make a graph worth rebuilding")
-    method: str = Field(default="grid", description="graph construction method passed to `build_graph`")
+    method: str = Field(default="walk", description="graph method of `service.core.graph.build_graph`: walk|knn|paper")
     step: float | None = Field(default=None, gt=0, description="robot step between observations, metres (if known)")
 
 

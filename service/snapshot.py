@@ -14,44 +14,24 @@ graph's own ``to_arrays``) and ``meta.json`` (the metadata as a unicode scalar).
 
 from __future__ import annotations
 
-import importlib
 import io
 import json
 import time
-from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
-from typing import Any, Literal, Protocol
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
 from service.core.classifier import CellClassifier
 from service.core.errors import InvalidInputError
+from service.core.graph import GeodesicGraph
 from service.core.stats import CellStats
 from service.core.world import World
 
 #: model parts a snapshot may hold, as listed in ``ModelInfo.parts``
 PART_CELLS = "cells"
 PART_GRAPH = "graph"
-
-
-class GraphModel(Protocol):
-    """What the engine needs of a geodesic graph (``service.core.graph.GeodesicGraph``)."""
-
-    def distance(self, a: NDArray[np.float64], b: NDArray[np.float64]) -> Any:
-        """Geodesic path between two bearing vectors (``GeodesicPath``)."""
-        ...
-
-    def to_arrays(self) -> dict[str, NDArray[Any]]:
-        """Plain arrays for npz."""
-        ...
-
-
-def _graph_from_arrays(arrays: Mapping[str, NDArray[Any]]) -> GraphModel:
-    """Rebuild a graph with ``service.core.graph.GeodesicGraph.from_arrays`` (imported only when needed)."""
-    module = importlib.import_module("service.core.graph")
-    graph: GraphModel = module.GeodesicGraph.from_arrays(dict(arrays))
-    return graph
 
 
 def _priors(value: object) -> Literal["uniform", "counts"]:
@@ -100,7 +80,7 @@ class Snapshot:
     stats: CellStats
     classifier: CellClassifier
     options: ClassifierOptions
-    graph: GraphModel | None = None
+    graph: GeodesicGraph | None = None
     meta: dict[str, Any] = field(default_factory=dict)
     online: int = 0
     applied_through: int = 0
@@ -118,7 +98,7 @@ class Snapshot:
         stats: CellStats,
         options: ClassifierOptions,
         *,
-        graph: GraphModel | None = None,
+        graph: GeodesicGraph | None = None,
         meta: dict[str, Any] | None = None,
         version: int = 0,
     ) -> Snapshot:
@@ -191,7 +171,7 @@ class Snapshot:
             raise InvalidInputError(f"model blob lacks {exc}", field="version") from None
         stats = CellStats.from_arrays({k[len("cells.") :]: v for k, v in arrays.items() if k.startswith("cells.")})
         graph_arrays = {k[len("graph.") :]: v for k, v in arrays.items() if k.startswith("graph.")}
-        graph = _graph_from_arrays(graph_arrays) if graph_arrays else None
+        graph = GeodesicGraph.from_arrays(graph_arrays) if graph_arrays else None
         options = ClassifierOptions(
             reg=float(meta["reg"]), min_samples=int(meta["min_samples"]), priors=_priors(meta.get("priors", "uniform"))
         )

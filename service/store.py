@@ -115,12 +115,14 @@ class ObservationArrays:
         X: ``(m, n_landmarks)`` radians, NaN where unseen.
         cells: ``(m,)`` 1-based labels, 0 where unlabelled.
         positions: ``(m, 2)`` metres, NaN where unknown.
+        robot_ids: ``m`` robot names, one per row.
     """
 
     ids: NDArray[np.int64]
     X: NDArray[np.float64]
     cells: NDArray[np.int64]
     positions: NDArray[np.float64]
+    robot_ids: list[str]
 
     def __len__(self) -> int:
         return int(self.ids.shape[0])
@@ -314,7 +316,7 @@ class Store:
             params.append(upto_id)
         if labelled is not None:
             clauses.append("cell IS NOT NULL" if labelled else "cell IS NULL")
-        sql = "SELECT id, bearings, cell, x, y FROM observations WHERE " + " AND ".join(clauses)
+        sql = "SELECT id, bearings, cell, x, y, robot_id FROM observations WHERE " + " AND ".join(clauses)
         if newest is not None:
             sql = f"SELECT * FROM ({sql} ORDER BY id DESC LIMIT {int(newest)}) ORDER BY id"
         else:
@@ -327,7 +329,8 @@ class Store:
         positions = np.array(
             [(np.nan, np.nan) if r[3] is None else (r[3], r[4]) for r in rows], dtype=np.float64
         ).reshape(m, 2)
-        return ObservationArrays(ids=ids, X=X, cells=cells, positions=positions)
+        robot_ids = [r[5] for r in rows]
+        return ObservationArrays(ids=ids, X=X, cells=cells, positions=positions, robot_ids=robot_ids)
 
     def robot_summaries(self) -> list[RobotSummary]:
         """Every robot that has stored observations, with its last time seen and count."""

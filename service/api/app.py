@@ -1,0 +1,50 @@
+"""``create_app(runtime)``: the FastAPI app over one :class:`~service.bootstrap.Runtime`.
+
+The lifespan starts the runtime (loads the active model, starts the zenoh node
+when configured) and closes it on shutdown, so ``uvicorn`` handling SIGINT /
+SIGTERM stops everything cleanly.  Handlers stay thin: parse, call one engine
+use case, serialise.  OpenAPI is served at ``/docs`` and ``/openapi.json``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+
+from service.api import errors, openapi
+from service.api.middleware import BodyLimit, RequestMetrics
+from service.api.routes import info, localize, models, observations
+from service.bootstrap import Runtime
+
+DESCRIPTION = (
+    "Bearing-only robot localization (Keeratipranon & Maire 2005). Bearings are radians unless `unit` is `deg`; "
+    "`null` means a landmark was not seen. When an API key is configured, mutating routes need "
+    "`Authorization: Bearer <key>`."
+)
+
+
+def create_app(runtime: Runtime, *, manage_runtime: bool = True) -> FastAPI:
+    """The REST app over ``runtime``; with ``manage_runtime`` its lifespan starts and closes the runtime."""
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        if manage_runtime:
+            runtime.start()
+        try:
+            yield
+        finally:
+            if manage_runtime:
+                runtime.close()
+
+    app = FastAPI(title="bearloc", version="0.1.0", description=DESCRIPTION, lifespan=lifespan)
+    app.state.runtime = runtime
+    for module in (localize, observations, models, info):
+        app.include_router(module.router)
+    errors.install(app)
+    openapi.install(app)
+    # added last = outermost: metrics see every answer, the 413s of the body limit included
+    app.add_middleware(BodyLimit, max_bytes=runtime.settings.api.max_body_bytes)
+    app.add_middleware(RequestMetrics, telemetry=runtime.telemetry)
+    return app

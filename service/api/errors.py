@@ -1,0 +1,71 @@
+"""Translate errors into HTTP answers, all in FastAPI's validation-error shape.
+
+Every error body is ``{"detail": [{"loc": [where, *field], "msg": ..., "type": ...}]}``
+so clients parse one shape: ``where`` is ``"path"`` or ``"query"`` when the
+field at fault is a path or query parameter, else ``"body"``; ``field`` is the
+core error's dotted field (``observations.3.bearings`` -> ``["observations", 3, "bearings"]``).
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from pydantic import ValidationError
+
+from service.core.errors import BearlocError
+
+_CAMEL = re.compile(r"(?<!^)(?=[A-Z])")
+
+
+def error_type(exc: BearlocError) -> str:
+    """``InvalidInputError`` -> ``"invalid_input"``: a stable machine-readable kind."""
+    name = type(exc).__name__.removesuffix("Error")
+    return _CAMEL.sub("_", name).lower()
+
+
+def field_loc(field: str | None, request: Request) -> list[str | int]:
+    """Where ``field`` lives in ``request``: ``["path", "version"]``, ``["body", "queries", 2, "bearings"]``..."""
+    if not field:
+        return ["body"]
+    parts: list[str | int] = [int(p) if p.isdigit() else p for p in field.split(".")]
+    root = str(parts[0])
+    if root in request.path_params:
+        return ["path", *parts]
+    if root in request.query_params:
+        return ["query", *parts]
+    return ["body", *parts]
+
+
+def detail(loc: list[str | int], msg: str, kind: str) -> dict[str, Any]:
+    """The one error body shape."""
+    return {"detail": [{"loc": loc, "msg": msg, "type": kind}]}
+
+
+def validation_error(exc: ValidationError, *, prefix: tuple[str, ...] = ("body",)) -> RequestValidationError:
+    """A pydantic error raised while parsing a body by hand, located under ``prefix`` like FastAPI's own."""
+    errors = []
+    for e in exc.errors(include_url=False):
+        item: dict[str, Any] = {"loc": (*prefix, *e["loc"]), "msg": e["msg"], "type": e["type"]}
+        value = e.get("input")
+        if isinstance(value, str | int | bool) or (isinstance(value, float) and math.isfinite(value)):
+            item["input"] = value  # echo scalars only (never NaN, which JSON cannot carry)
+        if "ctx" in e:
+            item["ctx"] = {k: str(v) for k, v in e["ctx"].items()}
+        errors.append(item)
+    return RequestValidationError(errors)
+
+
+async def bearloc_error_handler(request: Request, exc: Exception) -> JSONResponse:
+    """A core error -> its status hint (422 / 404 / 409) with the field at fault."""
+    assert isinstance(exc, BearlocError)
+    return JSONResponse(detail(field_loc(exc.field, request), exc.message, error_type(exc)), status_code=exc.status)
+
+
+def install(app: FastAPI) -> None:
+    """Register the handlers on ``app``."""
+    app.add_exception_handler(BearlocError, bearloc_error_handler)

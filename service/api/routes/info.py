@@ -1,0 +1,54 @@
+"""Read-only service facts: world, robots, health, readiness, Prometheus metrics."""
+
+from __future__ import annotations
+
+import json
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, Response
+
+from service import wire
+from service.api.deps import get_engine, json_response
+from service.engine import Engine
+from service.telemetry import CONTENT_TYPE
+
+router = APIRouter(tags=["service"])
+
+EngineDep = Annotated[Engine, Depends(get_engine)]
+
+
+@router.get("/world", response_model=wire.WorldInfo, summary="Room, cell grid, landmarks, cell centres")
+def world(engine: EngineDep) -> Response:
+    """The ground the service models."""
+    return json_response(engine.world_info())
+
+
+@router.get("/robots", response_model=wire.RobotList, summary="Robots seen (observations) and alive (zenoh)")
+def robots(engine: EngineDep) -> Response:
+    """Every robot heard from, with liveliness, last observation time and count."""
+    return json_response(engine.robots())
+
+
+@router.get("/healthz", summary="Liveness: the process answers")
+async def healthz() -> dict[str, str]:
+    """Always ``{"status": "ok"}`` while the process serves HTTP."""
+    return {"status": "ok"}
+
+
+@router.get("/readyz", summary="Readiness: the store answers; says whether a model is active")
+def readyz(engine: EngineDep) -> Response:
+    """200 when the store answers (ingest works), 503 otherwise; ``model_version`` is null until a model is active."""
+    try:
+        engine.store.max_observation_id()
+    except Exception as exc:  # any store failure means "not ready", with its kind
+        reply = wire.ErrorReply(error=f"store unavailable: {type(exc).__name__}", status=503)
+        return json_response(reply, status_code=503)
+    snap = engine.snapshot
+    body = {"ready": True, "model_version": None if snap is None else snap.version}
+    return Response(content=json.dumps(body), media_type="application/json")
+
+
+@router.get("/metrics", summary="Prometheus text exposition")
+def metrics(engine: EngineDep) -> Response:
+    """Requests and latency by route, observations ingested, bad samples dropped, model version."""
+    return Response(content=engine.telemetry.render(), media_type=CONTENT_TYPE)

@@ -1,0 +1,64 @@
+"""``POST /localize`` (one query or a batch) and ``POST /distance``."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Depends, Request, Response
+from starlette.concurrency import run_in_threadpool
+
+from service import wire
+from service.api.body import parse_model, parse_one_or_batch
+from service.api.deps import get_engine, json_response
+from service.api.openapi import body_of
+from service.engine import Engine
+
+router = APIRouter(tags=["localize"])
+
+EngineDep = Annotated[Engine, Depends(get_engine)]
+
+_ERRORS: dict[int | str, dict[str, str]] = {
+    409: {"description": "no model is active yet"},
+    413: {"description": "body over the size limit"},
+    422: {"description": "invalid input, with the field at fault"},
+}
+
+
+@router.post(
+    "/localize",
+    response_model=wire.Estimate | wire.EstimateBatch,
+    openapi_extra=body_of(wire.LocalizeQuery, wire.LocalizeBatch),
+    responses=_ERRORS,
+    summary="Which cell a bearing vector was seen in (one query or {'queries': [...]})",
+)
+async def localize(request: Request, engine: EngineDep) -> Response:
+    """Localize one bearing vector (``LocalizeQuery``) or a batch (``{"queries": [...]}``) with the active model.
+
+    ``metric`` is ``auto`` (the measure with the best held-out accuracy), ``euclidean``,
+    ``naive_bayes`` or ``mahalanobis``; bearings are radians unless ``unit`` is ``deg``.
+    """
+    q = parse_one_or_batch(await request.body(), wire.LocalizeQuery, wire.LocalizeBatch, "queries")
+    if isinstance(q, wire.LocalizeBatch):
+        limit = request.app.state.runtime.settings.api.inline_localize_max
+        if len(q.queries) > limit:
+            return json_response(await run_in_threadpool(engine.localize_batch, q))
+        return json_response(engine.localize_batch(q))
+    return json_response(engine.localize(q))
+
+
+@router.post(
+    "/distance",
+    response_model=wire.DistanceAnswer,
+    responses={409: {"description": "no geodesic graph model exists yet"}, 422: _ERRORS[422]},
+    openapi_extra={
+        "requestBody": {
+            "required": True,
+            "content": {"application/json": {"schema": {"$ref": "#/components/schemas/DistanceQuery"}}},
+        }
+    },
+    summary="Geodesic distance between two bearing vectors (409 until a graph model exists)",
+)
+async def distance(request: Request, engine: EngineDep) -> Response:
+    """Geodesic distance on the bearing manifold between ``a`` and ``b``, with its path through the graph."""
+    q = parse_model(await request.body(), wire.DistanceQuery)
+    return json_response(await run_in_threadpool(engine.distance, q))

@@ -1,0 +1,92 @@
+"""The one composition root: settings in, a wired :class:`Runtime` out.
+
+``build(settings)`` opens the :class:`~service.store.Store`, builds the
+:class:`~service.engine.Engine` over it and, when ``settings.zenoh.enabled``
+and the zenoh front door is installed (``service/zenoh_node.py``), the
+``ZenohNode`` over the same engine.  Nothing else constructs these, so REST and
+zenoh always share one engine and one store.
+"""
+
+from __future__ import annotations
+
+import importlib
+import importlib.util
+import logging
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+from service.engine import Engine
+from service.settings import Settings
+from service.store import Store
+from service.telemetry import Telemetry
+
+log = logging.getLogger(__name__)
+
+ZENOH_NODE_MODULE = "service.zenoh_node"
+
+
+class FrontDoor(Protocol):
+    """What the runtime needs of the zenoh node."""
+
+    def start(self) -> Any:
+        """Open the session, declare everything, start workers."""
+        ...
+
+    def close(self) -> None:
+        """Undeclare, stop workers, close the session."""
+        ...
+
+
+@dataclass
+class Runtime:
+    """Everything one service process runs: store, engine, and optionally the zenoh node."""
+
+    settings: Settings
+    store: Store
+    engine: Engine
+    zenoh: FrontDoor | None = None
+    _started: bool = field(default=False, repr=False)
+
+    @property
+    def telemetry(self) -> Telemetry:
+        """The engine's metrics."""
+        return self.engine.telemetry
+
+    def start(self) -> None:
+        """Load the active model, then open the zenoh front door (REST is served by uvicorn)."""
+        if self._started:
+            return
+        self.engine.start()
+        if self.zenoh is not None:
+            self.zenoh.start()
+        self._started = True
+
+    def close(self) -> None:
+        """Stop the zenoh node, the engine, then the store (safe to call twice)."""
+        try:
+            if self.zenoh is not None and self._started:
+                self.zenoh.close()
+        finally:
+            self.engine.close()
+            self.store.close()
+            self._started = False
+
+
+def zenoh_node_available() -> bool:
+    """Whether the zenoh front door module is installed."""
+    return importlib.util.find_spec(ZENOH_NODE_MODULE) is not None
+
+
+def build(settings: Settings) -> Runtime:
+    """Wire store, engine and (when enabled and installed) the zenoh node; nothing is started yet."""
+    s = settings.store
+    store = Store(s.path, synchronous=s.synchronous, busy_timeout_ms=s.busy_timeout_ms)
+    engine = Engine(store, settings, Telemetry())
+    node: FrontDoor | None = None
+    if settings.zenoh.enabled:
+        if zenoh_node_available():
+            module = importlib.import_module(ZENOH_NODE_MODULE)
+            node = module.ZenohNode(settings.zenoh, engine)
+        else:
+            log.warning("zenoh is enabled but %s is not installed; serving REST only", ZENOH_NODE_MODULE)
+    return Runtime(settings=settings, store=store, engine=engine, zenoh=node)

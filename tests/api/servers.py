@@ -1,0 +1,169 @@
+"""Real servers for the REST tests: uvicorn in a thread (fast) or in a subprocess (killable with -9).
+
+Both listen on a free loopback port and are ready once ``GET /healthz`` answers;
+both stop cleanly.  Waiting helpers poll with a generous deadline and fail only
+if the thing never happens: nothing here asserts on how long it took.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+import uvicorn
+
+from service import wire
+from service.api.app import create_app
+from service.bootstrap import Runtime, build
+from service.core.world import World, noisy_bearings, paper_world
+from service.settings import Settings
+
+DEADLINE_S = 30.0
+REPO = Path(__file__).resolve().parents[2]
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that nothing listens on right now."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def wait_healthy(base_url: str, deadline_s: float = DEADLINE_S, proc: subprocess.Popen[bytes] | None = None) -> None:
+    """Poll ``GET /healthz`` until it answers 200 (or fail when the deadline passes / the process dies)."""
+    end = time.monotonic() + deadline_s
+    while time.monotonic() < end:
+        if proc is not None and proc.poll() is not None:
+            raise RuntimeError(f"server exited with {proc.returncode} before it was healthy")
+        try:
+            if httpx.get(base_url + "/healthz", timeout=1.0).status_code == 200:
+                return
+        except httpx.TransportError:
+            pass
+        time.sleep(0.05)
+    raise TimeoutError(f"{base_url} never became healthy")
+
+
+def settings_for(db: Path, **overrides: Any) -> Settings:
+    """Settings for a test server: its own SQLite file, zenoh off, small graph threshold."""
+    data: dict[str, Any] = {
+        "store": {"path": db},
+        "zenoh": {"enabled": False},
+        "graph": {"min_observations": 100, "max_observations": 400},
+    }
+    for key, value in overrides.items():
+        if isinstance(value, dict) and isinstance(data.get(key), dict):
+            data[key] = {**data[key], **value}
+        else:
+            data[key] = value
+    return Settings(**data)
+
+
+class ThreadServer:
+    """uvicorn serving ``create_app(build(settings))`` in a background thread of this process."""
+
+    def __init__(self, settings: Settings) -> None:
+        self.port = free_port()
+        self.runtime: Runtime = build(settings)
+        self.app = create_app(self.runtime)
+        config = uvicorn.Config(self.app, host="127.0.0.1", port=self.port, log_level="warning", lifespan="on")
+        self.server = uvicorn.Server(config)
+        self.thread = threading.Thread(target=self.server.run, name="uvicorn-test", daemon=True)
+        self.base_url = f"http://127.0.0.1:{self.port}"
+
+    def __enter__(self) -> ThreadServer:
+        self.thread.start()
+        wait_healthy(self.base_url)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.server.should_exit = True
+        self.thread.join(timeout=DEADLINE_S)
+
+
+class ProcessServer:
+    """``python -m service`` in a subprocess, configured by environment variables (kill -9 able)."""
+
+    def __init__(self, db: Path, *, env: dict[str, str] | None = None, port: int | None = None) -> None:
+        self.db = db
+        self.port = port or free_port()
+        self.base_url = f"http://127.0.0.1:{self.port}"
+        self.env = {
+            **os.environ,
+            "BEARLOC_ZENOH__ENABLED": "false",
+            "BEARLOC_LOG_LEVEL": "warning",
+            "PYTHONPATH": str(REPO),
+            **(env or {}),
+        }
+        self.proc: subprocess.Popen[bytes] | None = None
+
+    def start(self) -> ProcessServer:
+        """Start the process and wait until it is healthy."""
+        cmd = [sys.executable, "-m", "service", "--host", "127.0.0.1", "--port", str(self.port), "--db", str(self.db)]
+        self.proc = subprocess.Popen(cmd, env=self.env, cwd=REPO)
+        wait_healthy(self.base_url, proc=self.proc)
+        return self
+
+    def kill9(self) -> None:
+        """SIGKILL: no shutdown code runs at all."""
+        assert self.proc is not None
+        self.proc.send_signal(signal.SIGKILL)
+        self.proc.wait(timeout=DEADLINE_S)
+
+    def stop(self) -> int:
+        """SIGTERM and wait for a clean exit; returns the exit status."""
+        assert self.proc is not None
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout=DEADLINE_S)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        return int(self.proc.returncode)
+
+    def __enter__(self) -> ProcessServer:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+
+# -- data -------------------------------------------------------------------------------
+
+
+def survey(
+    n_per_cell: int, *, seed: int = 0, noise: float = 0.02, robot: str = "surveyor", world: World | None = None
+) -> list[dict[str, Any]]:
+    """Labelled observations (JSON dicts): ``n_per_cell`` noisy bearing vectors at random spots of every cell."""
+    w = world or paper_world()
+    rng = np.random.default_rng(seed)
+    pos, _ = w.random_positions(n_per_cell, rng)
+    X = noisy_bearings(w, pos, noise, rng)
+    return [
+        wire.Observation(
+            robot_id=robot, t=float(i), bearings=list(X[i]), position=wire.Position(x=pos[i, 0], y=pos[i, 1])
+        ).model_dump(mode="json", exclude_none=True)
+        for i in range(len(X))
+    ]
+
+
+def walk(
+    n: int, *, seed: int = 1, noise: float = 0.005, robot: str = "walker", step: float = 0.1
+) -> list[dict[str, Any]]:
+    """Unlabelled observations along one random walk of ``n`` steps."""
+    from service.core.walk import random_walk
+
+    w = paper_world()
+    rng = np.random.default_rng(seed)
+    X = noisy_bearings(w, random_walk(w, n, step, rng), noise, rng)
+    return [{"robot_id": robot, "t": float(i), "bearings": list(map(float, X[i]))} for i in range(n)]
