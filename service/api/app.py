@@ -13,7 +13,7 @@ from contextlib import asynccontextmanager
 
 from fastapi import FastAPI
 
-from service.api import errors, openapi
+from service.api import errors, openapi, routes_dashboard
 from service.api.middleware import BodyLimit, RequestMetrics
 from service.api.routes import info, localize, models, observations
 from service.bootstrap import Runtime
@@ -42,6 +42,7 @@ def create_app(runtime: Runtime, *, manage_runtime: bool = True) -> FastAPI:
     app.state.runtime = runtime
     for module in (localize, observations, models, info):
         app.include_router(module.router)
+    app.include_router(routes_dashboard.router)  # GET / (dashboard page) and GET /events (live stream)
     errors.install(app)
     openapi.install(app)
     # added last = outermost: metrics see every answer, the 413s of the body limit included

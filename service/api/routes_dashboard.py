@@ -1,0 +1,258 @@
+"""The live dashboard: ``GET /`` (a static page, no build step) and ``GET /events`` (server-sent events).
+
+The page draws the room from ``GET /world`` and then follows ``/events``, a
+stream of ``state`` events, each a JSON document (see :meth:`DashboardHub.state`):
+every robot's latest estimate (cell probabilities, position, model version),
+its latest true position when the service knows it (survey robots send it),
+the active model's held-out accuracy per measure, and the running accuracy
+per measure over the newest labelled observations.
+
+Where the data comes from, without touching the use cases:
+
+* estimates: ``engine.add_listener`` (the listener only stores the newest
+  estimate per robot under a lock; it does no other work on the engine's thread);
+* true positions and running accuracy: each refresh reads the labelled
+  observations stored since the last one (``store.observation_arrays``) and
+  scores them with ``engine.localize_batch`` under every measure, off the
+  event loop, at most every :data:`REFRESH_S`; all clients share one hub.
+
+Each stream ends after :data:`STREAM_MAX_S` seconds with a ``retry`` hint, and
+the browser's ``EventSource`` reconnects at once: uvicorn waits for open
+responses before it shuts down, so an endless stream would stall Ctrl-C.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import threading
+import time
+from collections import deque
+from collections.abc import AsyncIterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Depends, HTTPException, Request, Response
+from fastapi.responses import FileResponse, StreamingResponse
+from pydantic import BaseModel
+from starlette.concurrency import run_in_threadpool
+
+from service import wire
+from service.api.deps import get_engine
+from service.core.errors import BearlocError
+from service.engine import Engine
+
+router = APIRouter(tags=["dashboard"])
+
+EngineDep = Annotated[Engine, Depends(get_engine)]
+
+STATIC_DIR = Path(__file__).resolve().parent / "static"
+#: the only files ``/static/{name}`` serves, with their media types
+STATIC_FILES: dict[str, str] = {
+    "index.html": "text/html; charset=utf-8",
+    "app.js": "text/javascript; charset=utf-8",
+    "style.css": "text/css; charset=utf-8",
+}
+#: shortest time between two refreshes of the shared state, seconds
+REFRESH_S = 0.25
+#: how often a stream checks for a new state, seconds
+TICK_S = 0.2
+#: a stream ends after this long; EventSource reconnects after ``RETRY_MS``
+STREAM_MAX_S = 5.0
+RETRY_MS = 500
+#: labelled observations the running accuracy is measured over (per measure), and per robot
+WINDOW = 300
+ROBOT_WINDOW = 100
+#: newest labelled observations scored per refresh at most (bounds the work after a burst)
+MAX_SCORED = 200
+
+
+@dataclass
+class _RobotView:
+    """What the dashboard knows of one robot."""
+
+    estimate: wire.Estimate | None = None
+    truth: tuple[float, float, int] | None = None
+    hits: deque[bool] = field(default_factory=lambda: deque(maxlen=ROBOT_WINDOW))
+
+
+class DashboardHub:
+    """State shared by every dashboard stream of one engine.
+
+    Thread safety: :meth:`on_event` runs on whatever thread the engine emits
+    from; :meth:`refresh` runs in the thread pool; both hold ``_lock`` while
+    they touch the views, and :meth:`state` copies under it.
+    """
+
+    def __init__(self, engine: Engine) -> None:
+        self._engine = engine
+        self._lock = threading.Lock()
+        self._refresh_lock = threading.Lock()
+        self._robots: dict[str, _RobotView] = {}
+        self._running: dict[str, deque[bool]] = {m: deque(maxlen=WINDOW) for m in wire.MEASURES}
+        self._model: wire.ModelInfo | None = None
+        self._after_id = 0
+        self._scored_version: int | None = None
+        self._last_refresh = 0.0
+        self.version = 0
+        self._state: dict[str, Any] = {}
+        engine.add_listener(self.on_event)
+
+    def on_event(self, kind: str, message: BaseModel) -> None:
+        """Engine listener: keep the newest estimate per robot, and the newest model."""
+        with self._lock:
+            if kind == "estimate" and isinstance(message, wire.Estimate) and message.robot_id is not None:
+                self._robots.setdefault(message.robot_id, _RobotView()).estimate = message
+            elif kind == "model" and isinstance(message, wire.ModelInfo):
+                self._model = message
+
+    def refresh(self) -> None:
+        """Bring the shared state up to date (blocking: store reads, localization); at most every REFRESH_S."""
+        with self._refresh_lock:
+            now = time.monotonic()
+            if now - self._last_refresh < REFRESH_S:
+                return
+            self._last_refresh = now
+            models = self._engine.list_models()
+            active = next((m for m in models.models if m.active), None)
+            robots = self._engine.robots()
+            self._score_new_observations()
+            with self._lock:
+                self._model = active
+                for r in robots.robots:
+                    self._robots.setdefault(r.robot_id, _RobotView())
+                self._state = self._build_state(robots)
+                self.version += 1
+
+    def _score_new_observations(self) -> None:
+        """Truths from the labelled observations stored since the last refresh; score them under every measure."""
+        n_landmarks = len(self._engine.world_info().landmarks)
+        arrays = self._engine.store.observation_arrays(n_landmarks, after_id=self._after_id, labelled=True)
+        if len(arrays) == 0:
+            return
+        self._after_id = int(arrays.ids[-1])
+        with self._lock:
+            for i, robot_id in enumerate(arrays.robot_ids):
+                x, y = arrays.positions[i]
+                if not math.isnan(x):
+                    self._robots.setdefault(robot_id, _RobotView()).truth = (float(x), float(y), int(arrays.cells[i]))
+        if not self._engine.ready:
+            return
+        start = max(0, len(arrays) - MAX_SCORED)
+        queries = []
+        rows = range(start, len(arrays))
+        for i in rows:
+            bearings = [None if math.isnan(v) else float(v) for v in arrays.X[i]]
+            if all(b is None for b in bearings):
+                continue
+            queries += [wire.LocalizeQuery(bearings=bearings, metric=m) for m in (*wire.MEASURES, "auto")]  # type: ignore[arg-type]
+        if not queries:
+            return
+        try:
+            estimates = self._engine.localize_batch(wire.LocalizeBatch(queries=queries)).estimates
+        except BearlocError:
+            return  # the model went away or cannot score yet: no running accuracy this time
+        k = len(wire.MEASURES) + 1
+        with self._lock:
+            for j, i in enumerate(i for i in rows if any(not math.isnan(v) for v in arrays.X[i])):
+                truth = int(arrays.cells[i])
+                group = estimates[j * k : (j + 1) * k]
+                for measure, est in zip(wire.MEASURES, group, strict=False):
+                    self._running[measure].append(est.cell == truth)
+                auto = group[-1]
+                self._robots.setdefault(arrays.robot_ids[i], _RobotView()).hits.append(auto.cell == truth)
+
+    def _build_state(self, robots: wire.RobotList) -> dict[str, Any]:
+        """The document a ``state`` event carries (caller holds ``_lock``)."""
+        info = {r.robot_id: r for r in robots.robots}
+        out_robots = []
+        for robot_id in sorted(self._robots):
+            view = self._robots[robot_id]
+            r = info.get(robot_id)
+            est = view.estimate
+            out_robots.append(
+                {
+                    "robot_id": robot_id,
+                    "alive": bool(r.alive) if r else False,
+                    "n_observations": r.n_observations if r else 0,
+                    "truth": None
+                    if view.truth is None
+                    else {"x": view.truth[0], "y": view.truth[1], "cell": view.truth[2]},
+                    "estimate": None if est is None else est.model_dump(),
+                    "running": _share(view.hits),
+                }
+            )
+        model = self._model
+        return {
+            "time": time.time(),
+            "model": None if model is None else model.model_dump(),
+            "n_observations": sum(r.n_observations for r in robots.robots),
+            "robots": out_robots,
+            "running": {m: _share(h) for m, h in self._running.items()},
+        }
+
+    def state(self) -> tuple[int, dict[str, Any]]:
+        """``(version, document)`` of the newest state."""
+        with self._lock:
+            return self.version, self._state
+
+
+def _share(hits: deque[bool]) -> dict[str, float | int | None]:
+    """``{"n": len, "accuracy": share of True}`` (accuracy ``None`` when empty)."""
+    n = len(hits)
+    return {"n": n, "accuracy": (sum(hits) / n) if n else None}
+
+
+_HUBS_LOCK = threading.Lock()
+
+
+def hub_for(request: Request, engine: Engine) -> DashboardHub:
+    """The app's hub, created (and registered as an engine listener) on first use."""
+    state = request.app.state
+    with _HUBS_LOCK:
+        hub: DashboardHub | None = getattr(state, "dashboard_hub", None)
+        if hub is None:
+            hub = DashboardHub(engine)
+            state.dashboard_hub = hub
+    return hub
+
+
+@router.get("/", include_in_schema=False)
+def index() -> FileResponse:
+    """The dashboard page."""
+    return FileResponse(STATIC_DIR / "index.html", media_type=STATIC_FILES["index.html"])
+
+
+@router.get("/static/{name}", include_in_schema=False)
+def static(name: str) -> FileResponse:
+    """One of the dashboard's own files (:data:`STATIC_FILES`); nothing else is served from disk."""
+    media_type = STATIC_FILES.get(name)
+    if media_type is None:
+        raise HTTPException(status_code=404, detail=f"no static file {name!r}")
+    return FileResponse(STATIC_DIR / name, media_type=media_type, headers={"Cache-Control": "no-cache"})
+
+
+@router.get("/events", summary="Live dashboard state as server-sent events (event: state, data: JSON)")
+async def events(request: Request, engine: EngineDep) -> Response:
+    """A stream of ``state`` events while something changes; ends after STREAM_MAX_S (EventSource reconnects)."""
+    hub = hub_for(request, engine)
+
+    async def stream() -> AsyncIterator[str]:
+        yield f"retry: {RETRY_MS}\n\n"
+        sent = -1
+        ends = time.monotonic() + STREAM_MAX_S
+        while time.monotonic() < ends:
+            if await request.is_disconnected():
+                return
+            await run_in_threadpool(hub.refresh)
+            version, doc = hub.state()
+            if version != sent and doc:
+                sent = version
+                yield f"event: state\ndata: {json.dumps(doc, allow_nan=False)}\n\n"
+            await asyncio.sleep(TICK_S)
+
+    return StreamingResponse(
+        stream(), media_type="text/event-stream", headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"}
+    )
