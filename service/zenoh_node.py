@@ -396,9 +396,10 @@ class ZenohNode:
             except zenoh.ZError:
                 return
             started = time.perf_counter()
-            with query:  # leaving the block finalises the query, so the caller's get() ends now
+            with query:  # leaving the block finalises the query, so the caller's get() ends then
                 ok = self._reply(query, answer)
-            self._engine.telemetry.observe_query(key, ok, time.perf_counter() - started)
+                # counted before finalising: once the caller's get() ends, the metrics already show it
+                self._engine.telemetry.observe_query(key, ok, time.perf_counter() - started)
 
     def _reply(self, query: zenoh.Query, answer: Callable[[bytes | None], BaseModel]) -> bool:
         """Compute and send one reply; ``True`` when it was not an error. Never raises."""
