@@ -505,8 +505,13 @@ class Engine:
         data = self.store.observation_arrays(self.world.n_landmarks, upto_id=upto, labelled=True)
         if len(data) == 0:
             raise NotReadyError("no labelled observations stored yet (send observations with a position or cell)")
-        report = self._held_out_report(data.X, data.cells)
         stats = CellStats.from_data(data.X, data.cells, self.world.n_cells)
+        if not self.options.build(stats).usable_.any():
+            raise NotReadyError(
+                f"not enough labelled observations: no cell has model.min_samples={self.options.min_samples} "
+                f"(per landmark pair) yet; {len(data)} labelled rows stored"
+            )
+        report = self._held_out_report(data.X, data.cells)
         accuracy: dict[str, float] = report.get("accuracy", {})
         best: str = self.settings.model.default_metric
         if accuracy:

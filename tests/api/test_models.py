@@ -1,0 +1,97 @@
+"""Model versions over REST: train, list, activate, roll back, delete, report, and /distance with a graph."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import httpx
+
+from service.core.world import paper_world
+from tests.api.servers import ThreadServer, settings_for, survey, walk
+
+WORLD = paper_world()
+
+
+def test_train_needs_labelled_data(client: httpx.Client) -> None:
+    r = client.post("/models/train")
+    assert r.status_code == 409
+    assert "labelled" in r.json()["detail"][0]["msg"]
+
+
+def test_version_life_cycle(client: httpx.Client) -> None:
+    assert client.post("/observations", json={"observations": survey(20, seed=3)}).status_code == 202
+    first = client.post("/models/train", json={}).json()
+    assert first["version"] == 1 and first["active"] is True
+    assert first["parts"] == ["cells", "graph"]  # 300 complete rows >= graph.min_observations (100)
+    assert set(first["accuracy"]) == {"euclidean", "naive_bayes", "mahalanobis"}
+    second = client.post("/models/train", json={"activate": False}).json()
+    assert second["version"] == 2 and second["active"] is False
+    listing = client.get("/models").json()
+    assert listing["active"] == 1
+    assert [m["version"] for m in listing["models"]] == [1, 2]
+    assert client.get("/readyz").json() == {"ready": True, "model_version": 1}
+
+    assert client.post("/models/2/activate").json()["version"] == 2
+    assert client.post("/localize", json={"bearings": survey(1)[0]["bearings"]}).json()["model_version"] == 2
+    r = client.delete("/models/2")
+    assert r.status_code == 409 and r.json()["detail"][0]["loc"] == ["path", "version"]
+    assert client.post("/models/rollback").json()["version"] == 1
+    assert client.get("/models").json()["active"] == 1
+    assert client.delete("/models/2").status_code == 204
+    assert [m["version"] for m in client.get("/models").json()["models"]] == [1]
+    assert client.post("/models/rollback").status_code == 409  # nothing earlier left
+    metrics = client.get("/metrics").text
+    assert "bearloc_model_version 1.0" in metrics
+
+
+def test_report(tclient: httpx.Client) -> None:
+    active = tclient.get("/models").json()["active"]
+    rep = tclient.get(f"/models/{active}/report").json()
+    assert rep["version"] == active and rep["active"] is True
+    n = WORLD.n_cells
+    assert len(rep["counts"]) == n and sum(rep["counts"]) == rep["n_observations"] == 30 * n
+    assert rep["n_held_out"] + rep["n_train"] == 30 * n
+    for metric in ("euclidean", "naive_bayes", "mahalanobis"):
+        matrix = rep["confusion"][metric]
+        assert len(matrix) == n and all(len(row) == n for row in matrix)
+        assert sum(map(sum, matrix)) == rep["n_held_out"]
+        diagonal = sum(matrix[i][i] for i in range(n))
+        assert abs(diagonal / rep["n_held_out"] - rep["accuracy"][metric]) < 1e-9
+
+
+def test_distance_with_a_graph(tclient: httpx.Client) -> None:
+    info = tclient.get("/models").json()
+    assert "graph" in next(m for m in info["models"] if m["active"])["parts"]
+    a = list(map(float, WORLD.bearings((0.5, 0.5))))
+    b = list(map(float, WORLD.bearings((2.5, 4.5))))
+    near = list(map(float, WORLD.bearings((0.6, 0.5))))
+    far = tclient.post("/distance", json={"a": a, "b": b})
+    assert far.status_code == 200, far.text
+    answer = far.json()
+    assert answer["unit"] == "m"  # survey positions give the metre scale
+    assert answer["distance"] > 0 and len(answer["path"]) >= 2
+    close = tclient.post("/distance", json={"a": a, "b": near}).json()
+    assert close["distance"] < answer["distance"]
+    r = tclient.post("/distance", json={"a": a, "b": b[:2]})
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["body", "b"]
+
+
+def test_too_few_rows_for_a_graph_gives_a_cells_only_model_and_distance_stays_409(tmp_path: Path) -> None:
+    settings = settings_for(tmp_path / "db.sqlite", graph={"min_observations": 1000})
+    with ThreadServer(settings) as srv, httpx.Client(base_url=srv.base_url) as c:
+        c.post("/observations", json={"observations": survey(12, seed=5) + walk(50)})
+        trained = c.post("/models/train").json()
+        assert trained["parts"] == ["cells"]
+        report = c.get(f"/models/{trained['version']}/report").json()
+        assert "graph.min_observations=1000" in report["graph"]
+        a = survey(1)[0]["bearings"]
+        r = c.post("/distance", json={"a": a, "b": a})
+        assert r.status_code == 409 and "graph" in r.json()["detail"][0]["msg"]
+
+
+def test_too_few_labelled_rows_per_cell_is_409(client: httpx.Client) -> None:
+    client.post("/observations", json={"observations": survey(3)})
+    r = client.post("/models/train")
+    assert r.status_code == 409
+    assert "min_samples" in r.json()["detail"][0]["msg"]
+    assert client.get("/models").json() == {"models": [], "active": None}

@@ -1,0 +1,104 @@
+"""The SQLite store and the snapshot format, without a server."""
+
+from __future__ import annotations
+
+import io
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from service import wire
+from service.core.errors import InvalidInputError, NotFoundError
+from service.engine import Engine
+from service.snapshot import Snapshot
+from service.store import NewObservation, Store
+from tests.api.servers import settings_for, survey, walk
+
+
+def _obs(i: int, cell: int | None = None) -> NewObservation:
+    return NewObservation("r", float(i), np.array([0.1, np.nan, -3.0, 3.1]), None, cell, "test")
+
+
+def test_wal_and_synchronous(tmp_path: Path) -> None:
+    store = Store(tmp_path / "a" / "b.db", synchronous="FULL")
+    assert store.pragma("journal_mode") == "wal"
+    assert store.pragma("synchronous") == 2  # FULL
+    store.close()
+    store = Store(tmp_path / "a" / "b.db", synchronous="NORMAL")
+    assert store.pragma("synchronous") == 1
+    store.close()
+
+
+def test_observations_round_trip_with_ids(tmp_path: Path) -> None:
+    store = Store(tmp_path / "s.db")
+    assert store.add_observations([_obs(0), _obs(1, cell=3)]) == [1, 2]
+    assert store.add_observations([_obs(2)]) == [3]
+    rows = store.list_observations()
+    assert [r.id for r in rows] == [3, 2, 1]
+    assert rows[0].bearings == [0.1, None, -3.0, 3.1]
+    arrays = store.observation_arrays(4, labelled=True)
+    assert arrays.ids.tolist() == [2] and arrays.cells.tolist() == [3]
+    assert np.isnan(arrays.X[0, 1]) and arrays.X[0, 0] == 0.1
+    assert store.observation_arrays(4, after_id=1).ids.tolist() == [2, 3]
+    assert store.observation_arrays(4, newest=2).ids.tolist() == [2, 3]
+    store.close()
+
+
+def test_a_failing_batch_stores_nothing(tmp_path: Path) -> None:
+    store = Store(tmp_path / "s.db")
+    bad = NewObservation("r", None, np.zeros(4), None, None, "test")
+    object.__setattr__(bad, "robot_id", None)  # violates NOT NULL inside the transaction
+    with pytest.raises(Exception, match="NOT NULL"):
+        store.add_observations([_obs(0), _obs(1), bad])
+    assert store.count_observations() == 0
+    store.close()
+
+
+def test_versions_activation_history(tmp_path: Path) -> None:
+    store = Store(tmp_path / "s.db")
+    v1 = store.add_model(b"one", {"created": 1.0}, activate=True)
+    v2 = store.add_model(b"two", {"created": 2.0}, activate=False)
+    assert (v1, v2, store.active_version()) == (1, 2, 1)
+    store.set_active(2)
+    assert store.previous_active() == 1
+    assert store.model_blob(2) == b"two"
+    store.delete_model(1)
+    assert store.previous_active() is None
+    with pytest.raises(NotFoundError):
+        store.set_active(1)
+    with pytest.raises(NotFoundError):
+        store.model_blob(1)
+    store.close()
+
+
+def test_snapshot_npz_round_trip_without_pickle(tmp_path: Path) -> None:
+    settings = settings_for(tmp_path / "s.db")
+    store = Store(settings.store.path)
+    engine = Engine(store, settings)
+    engine.start()
+    try:
+        engine.observe_many([wire.Observation(**o) for o in survey(15) + walk(150)])  # type: ignore[arg-type]
+        engine.train(wire.TrainRequest())
+        snap = engine.snapshot
+        assert snap is not None and snap.graph is not None
+        blob = snap.to_npz_bytes()
+        with zipfile.ZipFile(io.BytesIO(blob)) as z:
+            for name in z.namelist():
+                with z.open(name) as f:
+                    arr = np.lib.format.read_array(f, allow_pickle=False)
+                    assert arr.dtype != object, name
+        back = Snapshot.from_npz_bytes(blob, version=snap.version)
+        X = np.asarray([o["bearings"] for o in survey(2, seed=4)], dtype=np.float64)
+        for metric in wire.MEASURES:
+            assert np.array_equal(back.classifier.predict_proba(X, metric), snap.classifier.predict_proba(X, metric))
+        a, b = X[0], X[-1]
+        assert back.graph is not None
+        assert back.graph.distance(a, b).distance == snap.graph.distance(a, b).distance
+        assert back.meta == snap.meta
+        with pytest.raises(InvalidInputError):
+            Snapshot.from_npz_bytes(b"not an archive", version=1)
+    finally:
+        engine.close()
+        store.close()
