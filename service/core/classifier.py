@@ -64,11 +64,31 @@ def check_metric(metric: str) -> str:
     return metric
 
 
-def log_softmax(joint: NDArray[np.float64]) -> NDArray[np.float64]:
-    """Normalise joint log-likelihoods ``(m, K)`` row-wise with log-sum-exp; ``-inf`` entries stay ``-inf``."""
-    top = joint.max(axis=1, keepdims=True)
-    shifted = joint - top
-    return shifted - np.log(np.exp(shifted).sum(axis=1, keepdims=True))
+def check_query(X: ArrayLike, n_landmarks: int) -> tuple[NDArray[np.float64], bool]:
+    """Validate query bearings: ``(m, n_landmarks)`` or ``(n_landmarks,)`` numbers, NaN = unseen.
+
+    Returns the bearings as a float array ``(m, n_landmarks)`` and whether any is NaN.
+
+    Values are not wrapped here (every residual is wrapped when scored).
+    Raises :class:`InvalidInputError` (field ``bearings``) for a wrong shape,
+    an infinity, or a vector with no landmark seen.
+    """
+    try:
+        a = np.asarray(X, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InvalidInputError("bearings must be numbers (radians) or NaN for unseen", field="bearings") from None
+    if a.ndim == 1:
+        a = a.reshape(1, -1)
+    if a.ndim != 2 or a.shape[1] != n_landmarks:
+        got = a.shape[1] if a.ndim == 2 else a.shape
+        raise InvalidInputError(f"expected {n_landmarks} bearings per vector, got {got}", field="bearings")
+    if not np.isfinite(a).all():
+        if np.isinf(a).any():
+            raise InvalidInputError("bearings must be finite (use NaN for an unseen landmark)", field="bearings")
+        if np.isnan(a).all(axis=1).any():
+            raise InvalidInputError("every bearing vector must see at least one landmark", field="bearings")
+        return a, True
+    return a, False
 
 
 @dataclass(frozen=True)
@@ -93,6 +113,11 @@ class FittedCells:
     log_prior: NDArray[np.float64]
     scorers: dict[str, GaussianCells]
 
+    @property
+    def any_usable(self) -> bool:
+        """Whether at least one cell can be predicted."""
+        return bool(self.scorers["mahalanobis"].cols.size)
+
     @classmethod
     def from_stats(cls, stats: CellStats, *, reg: float, min_samples: int, priors: PriorRule, ddof: int) -> FittedCells:
         """Derive the snapshot from ``stats`` under the rules of this module."""
@@ -111,9 +136,9 @@ class FittedCells:
         diag_cov[:, np.arange(L), np.arange(L)] = var
         iso_cov = np.broadcast_to(pooled * np.eye(L), (K, L, L)).copy()
         scorers = {
-            "euclidean": GaussianCells(means, iso_cov, usable, reg),
-            "naive_bayes": GaussianCells(means, diag_cov, usable, reg),
-            "mahalanobis": GaussianCells(means, cov, usable, reg),
+            "euclidean": GaussianCells(means, iso_cov, usable, log_prior, reg),
+            "naive_bayes": GaussianCells(means, diag_cov, usable, log_prior, reg),
+            "mahalanobis": GaussianCells(means, cov, usable, log_prior, reg),
         }
         return cls(means, var, cov, pooled, usable, log_prior, scorers)
 
@@ -243,28 +268,30 @@ class CellClassifier:
 
     # -- inference -----------------------------------------------------------------
 
-    def _ready(self, X: ArrayLike) -> tuple[FittedCells, NDArray[np.float64]]:
-        fitted = self.fitted_
-        if not fitted.usable.any():
+    def _ready(self, X: ArrayLike, metric: str = "mahalanobis") -> tuple[FittedCells, NDArray[np.float64], bool]:
+        """The snapshot, validated bearings ``(m, n_landmarks)`` and whether any is NaN; or a typed error."""
+        if metric not in MEASURES:
+            check_metric(metric)
+        fitted = self._fitted if self._fitted is not None else self.fitted_
+        if not fitted.any_usable:
             raise NotReadyError(f"no cell has the {self.min_samples} samples it needs yet", field="model")
-        Xv = validate_bearings(X, self.n_landmarks_)
-        if Xv.shape[0] and np.isnan(Xv).all(axis=1).any():
-            raise InvalidInputError("every bearing vector must see at least one landmark", field="bearings")
-        return fitted, Xv
+        Xv, has_nan = check_query(X, self.n_landmarks_)
+        return fitted, Xv, has_nan
 
     def joint_log_likelihood(self, X: ArrayLike, metric: str) -> NDArray[np.float64]:
         """``log p(x | cell) + log prior`` under ``metric``: ``(m, n_cells)``; ``-inf`` for unusable cells."""
-        check_metric(metric)
-        fitted, Xv = self._ready(X)
-        return fitted.scorers[metric].log_likelihood(Xv) + fitted.log_prior
+        fitted, Xv, has_nan = self._ready(X, metric)
+        return fitted.scorers[metric].score(Xv, "joint", has_nan)
 
     def predict_log_proba(self, X: ArrayLike, metric: str) -> NDArray[np.float64]:
         """Log posterior of each cell, ``(m, n_cells)``, for bearing vectors ``X`` ``(m, n_landmarks)``."""
-        return log_softmax(self.joint_log_likelihood(X, metric))
+        fitted, Xv, has_nan = self._ready(X, metric)
+        return fitted.scorers[metric].score(Xv, "log_proba", has_nan)
 
     def predict_proba(self, X: ArrayLike, metric: str) -> NDArray[np.float64]:
         """Posterior probability of each cell, ``(m, n_cells)``; rows sum to 1."""
-        return np.exp(self.predict_log_proba(X, metric))
+        fitted, Xv, has_nan = self._ready(X, metric)
+        return fitted.scorers[metric].score(Xv, "proba", has_nan)
 
     def predict(self, X: ArrayLike, metric: str) -> NDArray[np.int64]:
         """Most probable cell (1-based) of each vector, ``(m,)``."""
@@ -275,7 +302,7 @@ class CellClassifier:
 
         Unusable cells get ``inf``.
         """
-        fitted, Xv = self._ready(X)
+        fitted, Xv, _ = self._ready(X)
         d2, _ = fitted.scorers["mahalanobis"].squared_distances(Xv)
         d2[:, ~fitted.usable] = np.inf
         return d2
@@ -291,11 +318,10 @@ class CellClassifier:
         """
         if not (0.0 < level < 1.0):
             raise InvalidInputError(f"level must lie in (0, 1), got {level!r}", field="level")
-        fitted, Xv = self._ready(X)
+        fitted, Xv, has_nan = self._ready(X)
         scorer = fitted.scorers["mahalanobis"]
-        d2, log_norm = scorer.squared_distances(Xv)
-        joint = log_norm - 0.5 * d2 + fitted.log_prior
-        best = np.argmax(joint, axis=1)
+        d2, _ = scorer.squared_distances(Xv)
+        best = np.argmax(scorer.score(Xv, "joint", has_nan), axis=1)
         d2_best = d2[np.arange(d2.shape[0]), best]
         dof = np.sum(~np.isnan(Xv), axis=1)
         return np.asarray(chi2.sf(d2_best, dof) < level, dtype=np.bool_)

@@ -30,16 +30,22 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 from numpy.typing import NDArray
 
-from .angles import circular_mean, wrap
+from .angles import TWO_PI, circular_mean, wrap
 
 LOG_2PI = math.log(2.0 * math.pi)
 
 #: rows scored per block: keeps the temporaries in cache
-BLOCK_ROWS = 8192
+BLOCK_ROWS = 2048
+
+#: log-probabilities are clipped here before exp(): below about -708 exp() is subnormal and slow
+EXP_FLOOR = -700.0
+
+_ONE = np.ones(1)
 
 
 def factor_covariances(cov: NDArray[np.float64], reg: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -76,45 +82,60 @@ def factor_covariances(cov: NDArray[np.float64], reg: float) -> tuple[NDArray[np
     return precision, logdet
 
 
+Output = Literal["joint", "log_proba", "proba"]
+
+
 @dataclass(frozen=True)
 class _Marginal:
-    """One missing-pattern's marginal Gaussians: everything the scorer needs for rows seeing ``idx``."""
+    """One missing-pattern's marginal Gaussians: everything the scorer needs for rows seeing ``idx``.
+
+    ``K`` is all cells, ``U`` the usable ones (columns ``cols``), ``s`` the seen landmarks.
+    """
 
     idx: NDArray[np.intp]  # seen landmarks, (s,)
+    all_seen: bool  # idx is every landmark
     mean: NDArray[np.float64]  # (K, s) rad
     precision: NDArray[np.float64]  # (K, s, s) rad⁻²
     log_norm: NDArray[np.float64]  # (K,) -0.5 * (s log 2pi + log|C_SS|)
     d2_weights: NDArray[np.float64]  # (n_features, K): features @ weights = squared Mahalanobis distance
+    joint_weights_t: NDArray[np.float64]  # (U, n_features): weights @ features = log p(x|cell) + log prior
+    joint_const: NDArray[np.float64]  # (U,) log_norm + log prior of the usable cells
     pairs: tuple[NDArray[np.intp], NDArray[np.intp]]  # upper-triangle indices of the features
+    centre: NDArray[np.float64]  # (s,) chart centre of the seen landmarks, rad
     bound: NDArray[np.float64]  # (s,) |y_j| below this -> no residual wraps
 
 
 @dataclass(frozen=True)
 class GaussianCells:
-    """Per-cell Gaussians over wrapped bearing residuals, ready to score.
+    """Per-cell Gaussians over wrapped bearing residuals, with priors, ready to score.
 
     Attributes (``K`` cells, ``L`` landmarks):
         mean: ``(K, L)`` circular mean bearings, radians.
         cov: ``(K, L, L)`` covariance of each cell's Gaussian, rad².
         usable: ``(K,)`` cells that may be predicted; the others score ``-inf``.
+        log_prior: ``(K,)`` log prior of each cell (used by :meth:`score`).
         reg: ridge added to every (sub-)covariance diagonal, rad².
     """
 
     mean: NDArray[np.float64]
     cov: NDArray[np.float64]
     usable: NDArray[np.bool_]
+    log_prior: NDArray[np.float64]
     reg: float
     centre: NDArray[np.float64] = field(init=False, repr=False)
+    cols: NDArray[np.intp] = field(init=False, repr=False)
     _cache: dict[bytes, _Marginal] = field(init=False, repr=False, default_factory=dict)
 
     def __post_init__(self) -> None:
-        mean = np.where(self.usable[:, None], self.mean, np.nan)
-        centre = circular_mean(mean, axis=0)
+        usable = self.usable & np.isfinite(self.log_prior)
+        object.__setattr__(self, "usable", usable)
+        object.__setattr__(self, "cols", np.flatnonzero(usable))
+        centre = circular_mean(np.where(usable[:, None], self.mean, np.nan), axis=0)
         object.__setattr__(self, "centre", np.where(np.isnan(centre), 0.0, centre))
         # Unusable cells get harmless numbers so the algebra stays finite; they are masked to -inf.
         L = self.mean.shape[1]
-        safe_mean = np.where(self.usable[:, None], np.nan_to_num(self.mean), 0.0)
-        safe_cov = np.where(self.usable[:, None, None], np.nan_to_num(self.cov), np.eye(L))
+        safe_mean = np.where(usable[:, None], np.nan_to_num(self.mean), 0.0)
+        safe_cov = np.where(usable[:, None, None], np.nan_to_num(self.cov), np.eye(L))
         object.__setattr__(self, "mean", safe_mean)
         object.__setattr__(self, "cov", safe_cov)
 
@@ -122,6 +143,11 @@ class GaussianCells:
     def n_cells(self) -> int:
         """Number of cells ``K``."""
         return int(self.mean.shape[0])
+
+    @property
+    def _all_seen_key(self) -> bytes:
+        """Cache key of the pattern "every landmark seen"."""
+        return b"\x01" * self.mean.shape[1]
 
     def marginal(self, seen: NDArray[np.bool_]) -> _Marginal:
         """The marginal Gaussians over the landmarks flagged in ``seen`` (``(L,)``), cached per pattern."""
@@ -135,25 +161,140 @@ class GaussianCells:
         precision, logdet = factor_covariances(cov, self.reg)
         s = idx.size
         log_norm = -0.5 * (s * LOG_2PI + logdet)
-        delta = wrap(mean - self.centre[idx])  # (K, s)
+        centre = self.centre[idx]
+        delta = wrap(mean - centre)  # (K, s)
         iu = np.triu_indices(s)
         twice_off = np.where(iu[0] == iu[1], 1.0, 2.0)
         p_delta = np.einsum("kij,kj->ki", precision, delta)
-        weights = np.empty((iu[0].size + s + 1, self.n_cells))
-        weights[: iu[0].size] = (precision[:, iu[0], iu[1]] * twice_off).T
-        weights[iu[0].size : -1] = -2.0 * p_delta.T
-        weights[-1] = np.einsum("ki,ki->k", delta, p_delta)
-        active = np.abs(delta[self.usable]) if self.usable.any() else np.zeros((1, s))
+        d2_weights = np.empty((iu[0].size + s + 1, self.n_cells))
+        d2_weights[: iu[0].size] = (precision[:, iu[0], iu[1]] * twice_off).T
+        d2_weights[iu[0].size : -1] = -2.0 * p_delta.T
+        d2_weights[-1] = np.einsum("ki,ki->k", delta, p_delta)
+        joint_const = log_norm[self.cols] + self.log_prior[self.cols]
+        joint_weights = -0.5 * d2_weights[:, self.cols]
+        joint_weights[-1] += joint_const
+        active = np.abs(delta[self.cols]) if self.cols.size else np.zeros((1, s))
         bound = np.pi - active.max(axis=0) - 1e-9
-        found = _Marginal(idx, mean, precision, log_norm, weights, (iu[0], iu[1]), bound)
+        found = _Marginal(
+            idx=idx,
+            all_seen=bool(seen.all()),
+            mean=mean,
+            precision=precision,
+            log_norm=log_norm,
+            d2_weights=d2_weights,
+            joint_weights_t=np.ascontiguousarray(joint_weights.T),
+            joint_const=joint_const,
+            pairs=(iu[0], iu[1]),
+            centre=centre,
+            bound=bound,
+        )
         self._cache[key] = found
         return found
 
-    def squared_distances(self, X: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """Squared Mahalanobis distances under each cell's (marginal) Gaussian.
+    def _groups(
+        self, X: NDArray[np.float64], has_nan: bool | None = None
+    ) -> list[tuple[_Marginal, NDArray[np.intp] | None]]:
+        """Rows of ``X`` grouped by missing pattern: ``(marginal, row indices or None for all rows)``.
+
+        ``has_nan=False`` (the caller knows every bearing is seen) skips the scan.
+        """
+        if has_nan is False:
+            full = self._cache.get(self._all_seen_key)
+            return [(full if full is not None else self.marginal(np.ones(X.shape[1], dtype=bool)), None)]
+        nan = np.isnan(X)
+        if not nan.any():
+            return [(self.marginal(~nan[0]), None)]
+        patterns, inverse = np.unique(~nan, axis=0, return_inverse=True)
+        inverse = inverse.ravel()
+        return [(self.marginal(patterns[g]), np.flatnonzero(inverse == g)) for g in range(patterns.shape[0])]
+
+    def score(
+        self, X: NDArray[np.float64], output: Output = "joint", has_nan: bool | None = None
+    ) -> NDArray[np.float64]:
+        """Score bearing vectors against every cell, ``(m, K)``.
 
         Args:
-            X: ``(m, L)`` wrapped bearings, NaN = unseen, every row seeing at least one landmark.
+            X: ``(m, L)`` bearings (radians, any real value; NaN = unseen), each
+                row seeing at least one landmark.
+            output: ``"joint"`` for ``log p(x | cell) + log prior``,
+                ``"log_proba"`` / ``"proba"`` for the posterior (log-sum-exp
+                normalised).  Unusable cells get ``-inf`` (probability 0).
+            has_nan: ``False`` when the caller knows no bearing is NaN (skips a scan).
+        """
+        m, K = X.shape[0], self.n_cells
+        full = self.cols.size == K
+        out = np.empty((m, K)) if full else np.full((m, K), 0.0 if output == "proba" else -np.inf)
+        for marg, rows in self._groups(X, has_nan):
+            n = m if rows is None else rows.size
+            for start in range(0, n, BLOCK_ROWS):
+                stop = min(start + BLOCK_ROWS, n)
+                if rows is None:
+                    sub = X[start:stop] if marg.all_seen else X[start:stop, marg.idx]
+                else:
+                    sub = X[np.ix_(rows[start:stop], marg.idx)]
+                z = self._joint_block(sub, marg)  # (U, B): cells along rows keeps the reductions fast
+                if output != "joint":
+                    z -= z.max(axis=0)
+                    # The clip (see EXP_FLOOR) changes a probability below 1e-304 by less than 1e-304.
+                    np.maximum(z, EXP_FLOOR, out=z)
+                    if output == "proba":
+                        np.exp(z, out=z)
+                        z *= 1.0 / z.sum(axis=0)
+                    else:
+                        z -= np.log(np.exp(z).sum(axis=0))
+                if rows is None:
+                    if full:
+                        out[start:stop] = z.T
+                    else:
+                        out[start:stop, self.cols] = z.T
+                elif full:
+                    out[rows[start:stop]] = z.T
+                else:
+                    out[np.ix_(rows[start:stop], self.cols)] = z.T
+        return out
+
+    def _joint_block(self, sub: NDArray[np.float64], marg: _Marginal) -> NDArray[np.float64]:
+        """``log p(x | cell) + log prior``, ``(U, B)``, of one block of fully seen sub-vectors ``sub`` ``(B, s)``."""
+        if sub.shape[0] == 1:
+            return self._joint_one(sub[0], marg)
+        # Chart coordinates y = wrap(x - centre), landmarks along rows: (s, B).
+        y = np.subtract(sub.T, marg.centre[:, None], order="C")
+        y -= TWO_PI * np.rint(y * (1.0 / TWO_PI))
+        n_pairs = marg.pairs[0].size
+        B = y.shape[1]
+        feats = np.empty((marg.joint_weights_t.shape[1], B))
+        if B <= 64:
+            np.multiply(y[marg.pairs[0]], y[marg.pairs[1]], out=feats[:n_pairs])
+        else:  # row by row beats fancy indexing on long rows
+            for f, (j, l) in enumerate(zip(marg.pairs[0], marg.pairs[1], strict=True)):
+                np.multiply(y[j], y[l], out=feats[f])
+        feats[n_pairs:-1] = y
+        feats[-1] = 1.0
+        z = marg.joint_weights_t @ feats
+        unsafe = np.flatnonzero((np.abs(y) >= marg.bound[:, None]).any(axis=0))
+        if unsafe.size:
+            cols = self.cols
+            r = wrap(sub[unsafe, None, :] - marg.mean[None, cols, :])  # (u, U, s)
+            d2 = np.einsum("uki,kij,ukj->ku", r, marg.precision[cols], r)
+            z[:, unsafe] = marg.joint_const[:, None] - 0.5 * d2
+        return z
+
+    def _joint_one(self, x: NDArray[np.float64], marg: _Marginal) -> NDArray[np.float64]:
+        """:meth:`_joint_block` for a single vector ``x`` ``(s,)``, with fewer, smaller numpy calls."""
+        y = x - marg.centre
+        y -= TWO_PI * np.rint(y * (1.0 / TWO_PI))
+        if (np.abs(y) >= marg.bound).any():
+            r = wrap(x - marg.mean[self.cols])  # (U, s)
+            d2 = np.einsum("ki,kij,kj->k", r, marg.precision[self.cols], r)
+            return (marg.joint_const - 0.5 * d2)[:, None]
+        feats = np.concatenate((y[marg.pairs[0]] * y[marg.pairs[1]], y, _ONE))
+        return (marg.joint_weights_t @ feats)[:, None]
+
+    def squared_distances(self, X: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Squared Mahalanobis distances under each cell's (marginal) Gaussian, direct path.
+
+        Args:
+            X: ``(m, L)`` bearings, NaN = unseen, every row seeing at least one landmark.
 
         Returns:
             ``(d2 (m, K), log_norm (m, K))``: the quadratic forms and the
@@ -162,48 +303,10 @@ class GaussianCells:
         m = X.shape[0]
         d2 = np.empty((m, self.n_cells))
         log_norm = np.empty((m, self.n_cells))
-        nan = np.isnan(X)
-        if not nan.any():
-            groups: list[tuple[NDArray[np.bool_], NDArray[np.intp] | None]] = [(~nan[0], None)]
-        else:
-            patterns, inverse = np.unique(~nan, axis=0, return_inverse=True)
-            groups = [(patterns[g], np.flatnonzero(inverse.ravel() == g)) for g in range(patterns.shape[0])]
-        for pattern, rows in groups:
-            marg = self.marginal(pattern)
+        for marg, rows in self._groups(X):
+            target = slice(None) if rows is None else rows
             sub = X[:, marg.idx] if rows is None else X[np.ix_(rows, marg.idx)]
-            part = self._quadratic(sub, marg)
-            if rows is None:
-                d2[:] = part
-                log_norm[:] = marg.log_norm
-            else:
-                d2[rows] = part
-                log_norm[rows] = marg.log_norm
+            r = wrap(sub[:, None, :] - marg.mean[None, :, :])  # (m, K, s)
+            d2[target] = np.einsum("mki,kij,mkj->mk", r, marg.precision, r)
+            log_norm[target] = marg.log_norm
         return d2, log_norm
-
-    def log_likelihood(self, X: NDArray[np.float64]) -> NDArray[np.float64]:
-        """``log p(x | cell)`` for each row of ``X`` (``(m, L)`` wrapped radians) and cell: ``(m, K)``."""
-        d2, log_norm = self.squared_distances(X)
-        out = log_norm - 0.5 * d2
-        out[:, ~self.usable] = -np.inf
-        return out
-
-    def _quadratic(self, sub: NDArray[np.float64], marg: _Marginal) -> NDArray[np.float64]:
-        """Squared distances ``(m, K)`` of fully seen sub-vectors ``sub`` (``(m, s)``)."""
-        m = sub.shape[0]
-        y = wrap(sub - self.centre[marg.idx])
-        out = np.empty((m, self.n_cells))
-        n_pairs = marg.pairs[0].size
-        for start in range(0, m, BLOCK_ROWS):
-            yb = y[start : start + BLOCK_ROWS]
-            feats = np.empty((yb.shape[0], marg.d2_weights.shape[0]))
-            np.multiply(yb[:, marg.pairs[0]], yb[:, marg.pairs[1]], out=feats[:, :n_pairs])
-            feats[:, n_pairs:-1] = yb
-            feats[:, -1] = 1.0
-            out[start : start + yb.shape[0]] = feats @ marg.d2_weights
-        unsafe = np.flatnonzero(np.any(np.abs(y) >= marg.bound, axis=1))
-        if unsafe.size:
-            r = wrap(sub[unsafe, None, :] - marg.mean[None, :, :])  # (u, K, s)
-            out[unsafe] = np.einsum("uki,kij,ukj->uk", r, marg.precision, r)
-        # The expanded form can round a true zero to a tiny negative number.
-        np.maximum(out, 0.0, out=out)
-        return out

@@ -143,6 +143,8 @@ def test_fast_and_direct_paths_agree_with_scipy_densities(paper_train: Data) -> 
     # Uniform bearings on the whole circle: many rows take the direct (wrapping) path.
     probes = rng.uniform(-np.pi, np.pi, size=(300, 4))
     got = clf.joint_log_likelihood(probes, "mahalanobis") - np.log(1 / 15)
+    one_by_one = np.vstack([clf.joint_log_likelihood(p, "mahalanobis") for p in probes[:40]]) - np.log(1 / 15)
+    np.testing.assert_allclose(one_by_one, got[:40], rtol=1e-9, atol=1e-7)
     for k in range(15):
         mean, cov = clf.means_[k], clf.covariances_[k] + clf.reg * np.eye(4)
         residual = wrap(probes - mean)

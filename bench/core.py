@@ -1,0 +1,85 @@
+"""Benchmark: the Mahalanobis CellClassifier against scikit-learn's QDA, same run, same data.
+
+Measures (1) single-vector latency of ``predict_proba`` and (2) batch
+throughput on 100,000 vectors, on the paper's world (15 cells, 4 landmarks,
+16 x 16 training lattice per cell, noise-free bearings), and prints the ratios
+(sklearn time / bearloc time: above 1 means bearloc is faster).  Targets: at
+least 10x on both.  Run with ``make bench`` or ``python bench/core.py``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from collections.abc import Callable
+
+import numpy as np
+from sklearn.discriminant_analysis import QuadraticDiscriminantAnalysis
+
+from service.core.classifier import CellClassifier
+from service.core.world import paper_world
+
+TARGET = 10.0
+
+
+def best_of(fn: Callable[[], object], repeat: int, number: int) -> float:
+    """Best mean seconds per call over ``repeat`` rounds of ``number`` calls (least disturbed by other load)."""
+    fn()
+    best = float("inf")
+    for _ in range(repeat):
+        start = time.perf_counter()
+        for _ in range(number):
+            fn()
+        best = min(best, (time.perf_counter() - start) / number)
+    return best
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--batch", type=int, default=100_000, help="vectors in the batch test (default 100000)")
+    parser.add_argument("--repeat", type=int, default=5, help="timing rounds, best kept (default 5)")
+    args = parser.parse_args()
+
+    world = paper_world()
+    train_xy, train_cells = world.lattice_positions(16)
+    X_train = world.bearings(train_xy)
+    rng = np.random.default_rng(0)
+    test_xy, _ = world.random_positions(-(-args.batch // world.n_cells), rng)
+    X_batch = world.bearings(test_xy)[: args.batch]
+    x_one = X_batch[:1]
+
+    ours = CellClassifier(world.n_cells).fit(X_train, train_cells)
+    qda = QuadraticDiscriminantAnalysis(reg_param=0.0, tol=0.0, priors=np.full(world.n_cells, 1 / world.n_cells))
+    qda.fit(X_train, train_cells)
+    agree = np.mean(ours.predict(X_batch, "mahalanobis") == qda.predict(X_batch))
+    max_diff = np.abs(ours.predict_proba(X_batch, "mahalanobis") - qda.predict_proba(X_batch)).max()
+
+    single_ours = best_of(lambda: ours.predict_proba(x_one, "mahalanobis"), args.repeat, 2000)
+    single_qda = best_of(lambda: qda.predict_proba(x_one), args.repeat, 300)
+    batch_ours = best_of(lambda: ours.predict_proba(X_batch, "mahalanobis"), args.repeat, 3)
+    batch_qda = best_of(lambda: qda.predict_proba(X_batch), args.repeat, 1)
+
+    # The same comparison without the exp() of predict_proba (scikit-learn's exp() of very negative
+    # log-probabilities runs into slow subnormal results; this line shows the ratio without that effect).
+    joint_ours = best_of(lambda: ours.joint_log_likelihood(X_batch, "mahalanobis"), args.repeat, 3)
+    joint_qda = best_of(lambda: qda.decision_function(X_batch), args.repeat, 1)
+
+    single_ratio = single_qda / single_ours
+    batch_ratio = batch_qda / batch_ours
+    print(f"data: paper world, {world.n_cells} cells, {world.n_landmarks} landmarks, batch {X_batch.shape[0]} vectors")
+    print(f"agreement with QDA: predictions {100 * agree:.3f}%, max |proba diff| {max_diff:.2e}")
+    print(f"single vector  bearloc {1e6 * single_ours:9.1f} us   sklearn QDA {1e6 * single_qda:9.1f} us")
+    print(f"   ratio {single_ratio:6.1f}x  (target >= {TARGET:g}x)")
+    print(
+        f"batch          bearloc {X_batch.shape[0] / batch_ours:12,.0f} vec/s   "
+        f"sklearn QDA {X_batch.shape[0] / batch_qda:12,.0f} vec/s"
+    )
+    print(f"   ratio {batch_ratio:6.1f}x  (target >= {TARGET:g}x)")
+    print(
+        f"batch, log-likelihoods only (joint_log_likelihood vs decision_function): ratio {joint_qda / joint_ours:6.1f}x"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
