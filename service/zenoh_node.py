@@ -35,6 +35,7 @@ import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from functools import partial
 from typing import TYPE_CHECKING, Any, TypeVar
 
 import zenoh
@@ -54,6 +55,8 @@ log = logging.getLogger("bearloc.zenoh")
 
 #: telemetry ``source`` label of everything that arrives through this node
 SOURCE = "zenoh"
+#: most waiting localize queries answered by one vectorised ``engine.localize_batch``
+LOCALIZE_COALESCE = 64
 #: how long :meth:`ZenohNode.close` waits for each worker thread, seconds
 JOIN_TIMEOUT_S = 10.0
 _JSON = zenoh.Encoding.APPLICATION_JSON
@@ -256,8 +259,10 @@ class ZenohNode:
         for i in range(self._settings.workers):
             self._spawn(f"zenoh-ingest-{i}", self._ingest_loop, observations.handler)
         self._spawn("zenoh-liveliness", self._liveliness_loop, robots.handler)
+        localize = session.declare_queryable(wire.localize_key(p), zenoh.handlers.FifoChannel(size))
+        self._entities.append(localize)
+        self._spawn("zenoh-query-localize", self._localize_loop, localize.handler, wire.localize_key(p))
         answers: dict[str, Callable[[bytes | None], BaseModel]] = {
-            wire.localize_key(p): self._answer_localize,
             wire.distance_key(p): self._answer_distance,
             wire.models_key(p): self._answer_models,
         }
@@ -396,16 +401,74 @@ class ZenohNode:
             except zenoh.ZError:
                 return
             started = time.perf_counter()
-            with query:  # leaving the block finalises the query, so the caller's get() ends then
-                ok = self._reply(query, answer)
-                # counted before finalising: once the caller's get() ends, the metrics already show it
-                self._engine.telemetry.observe_query(key, ok, time.perf_counter() - started)
+            self._respond(query, key, started, partial(answer, _payload(query)))
 
-    def _reply(self, query: zenoh.Query, answer: Callable[[bytes | None], BaseModel]) -> bool:
+    def _localize_loop(self, channel: zenoh.handlers.Handler[zenoh.Query], key: str) -> None:
+        """Answer localize queries; single queries already waiting in the channel are answered together.
+
+        Up to :data:`LOCALIZE_COALESCE` waiting ``LocalizeQuery`` bodies go through
+        one ``engine.localize_batch`` (one vectorised pass over the same snapshot)
+        instead of one ``engine.localize`` each.  A caller with one query in flight
+        sees no difference; many concurrent callers get several times the rate.
+        Answers equal the one-by-one ones up to floating-point rounding (a
+        vectorised pass may differ in the last bits), and a query the batch
+        refuses (wrong length...) makes the group fall back to one call each,
+        so every caller gets its own answer or its own reason.
+        """
+        while True:
+            try:
+                queries = [channel.recv()]
+                while len(queries) < LOCALIZE_COALESCE:
+                    more = channel.try_recv()
+                    if more is None:
+                        break
+                    queries.append(more)
+            except zenoh.ZError:
+                return
+            started = time.perf_counter()
+            singles: list[tuple[zenoh.Query, wire.LocalizeQuery]] = []
+            for query in queries:
+                try:
+                    request = read_localize(_payload(query))
+                except RejectedInputError as r:
+                    self._respond(query, key, started, _raiser(r))
+                    continue
+                if isinstance(request, wire.LocalizeBatch):
+                    self._respond(query, key, started, partial(self._engine.localize_batch, request))
+                else:
+                    singles.append((query, request))
+            if singles:
+                answers = self._localize_together([q for _, q in singles])
+                for (query, _), result in zip(singles, answers, strict=True):
+                    compute = _raiser(result) if isinstance(result, Exception) else partial(_same, result)
+                    self._respond(query, key, started, compute)
+
+    def _localize_together(self, queries: list[wire.LocalizeQuery]) -> list[wire.Estimate | Exception]:
+        """One estimate (or the error for that query) per query, vectorised when there are several."""
+        if len(queries) > 1:
+            try:
+                return list(self._engine.localize_batch(wire.LocalizeBatch(queries=queries)).estimates)
+            except Exception:
+                pass  # one bad query (or no model): answer each alone so each gets its own reason
+        out: list[wire.Estimate | Exception] = []
+        for q in queries:
+            try:
+                out.append(self._engine.localize(q))
+            except Exception as e:
+                out.append(e)
+        return out
+
+    def _respond(self, query: zenoh.Query, key: str, started: float, compute: Callable[[], BaseModel]) -> None:
+        """Reply with ``compute()`` (or its error), count it, finalise the query. Never raises."""
+        with query:  # leaving the block finalises the query, so the caller's get() ends then
+            ok = self._reply(query, compute)
+            # counted before finalising: once the caller's get() ends, the metrics already show it
+            self._engine.telemetry.observe_query(key, ok, time.perf_counter() - started)
+
+    def _reply(self, query: zenoh.Query, compute: Callable[[], BaseModel]) -> bool:
         """Compute and send one reply; ``True`` when it was not an error. Never raises."""
         try:
-            payload = query.payload
-            body = answer(payload.to_bytes() if payload is not None else None).model_dump_json()
+            body = compute().model_dump_json()
         except RejectedInputError as r:
             return self._reply_err(query, r.reply())
         except BearlocError as e:
@@ -429,17 +492,37 @@ class ZenohNode:
 
     # answers -------------------------------------------------------------------------
 
-    def _answer_localize(self, payload: bytes | None) -> BaseModel:
-        doc = load_json(payload)
-        if isinstance(doc, dict) and "queries" in doc:
-            return self._engine.localize_batch(_validate(wire.LocalizeBatch, doc))
-        return self._engine.localize(_validate(wire.LocalizeQuery, doc))
-
     def _answer_distance(self, payload: bytes | None) -> BaseModel:
         return self._engine.distance(_validate(wire.DistanceQuery, load_json(payload)))
 
     def _answer_models(self, payload: bytes | None) -> BaseModel:
         return self._engine.list_models()
+
+
+def read_localize(payload: bytes | None) -> wire.LocalizeQuery | wire.LocalizeBatch:
+    """A localize body: a ``LocalizeBatch`` when it has ``queries``, else one ``LocalizeQuery``."""
+    doc = load_json(payload)
+    if isinstance(doc, dict) and "queries" in doc:
+        return _validate(wire.LocalizeBatch, doc)
+    return _validate(wire.LocalizeQuery, doc)
+
+
+def _payload(query: zenoh.Query) -> bytes | None:
+    payload = query.payload
+    return payload.to_bytes() if payload is not None else None
+
+
+def _same(model: BaseModel) -> BaseModel:
+    return model
+
+
+def _raiser(error: Exception) -> Callable[[], BaseModel]:
+    """A thunk that raises ``error`` (so a known failure goes through the same reply path)."""
+
+    def compute() -> BaseModel:
+        raise error
+
+    return compute
 
 
 def _from_bearloc(e: BearlocError, reason: str) -> RejectedInputError:

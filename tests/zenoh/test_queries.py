@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import json
+import threading
 
 import pytest
 import zenoh
 
 from service import wire
 
-from .conftest import Service, ask, connect, err_json, metric_value, ok_json, survey
+from .conftest import DEADLINE_S, Service, ask, connect, err_json, metric_value, ok_json, survey
 
 BEARINGS: list[float | None] = [-1.9, -1.0, 1.0, 1.9]
 GOOD = {"bearings": BEARINGS}
@@ -86,3 +87,61 @@ def test_queries_are_counted_in_telemetry(trained: Service, client: zenoh.Sessio
     key = wire.localize_key()
     assert metric_value(text, "bearloc_zenoh_queries_total", key=key, ok="true") == 1
     assert metric_value(text, "bearloc_zenoh_queries_total", key=key, ok="false") == 1
+
+
+def _assert_same_estimate(got: wire.Estimate, expected: wire.Estimate) -> None:
+    """Equal, except that vectorised and one-row arithmetic may differ in the last bits of the floats."""
+    assert got.model_dump(exclude={"probabilities", "position"}) == expected.model_dump(
+        exclude={"probabilities", "position"}
+    )
+    assert got.probabilities == pytest.approx(expected.probabilities, rel=1e-9, abs=1e-15)
+    assert (got.position.x, got.position.y) == pytest.approx((expected.position.x, expected.position.y), rel=1e-9)
+
+
+BAD_IN_GROUP = {3: json.dumps({"bearings": [0.1]}), 5: "{"}
+
+
+@pytest.mark.parametrize("with_bad", [False, True], ids=["all-valid", "two-bad"])
+def test_waiting_queries_are_answered_together_each_with_its_own_answer(
+    trained: Service, client: zenoh.Session, monkeypatch: pytest.MonkeyPatch, with_bad: bool
+) -> None:
+    engine = trained.engine
+    gate, first_in = threading.Event(), threading.Event()
+    real_localize, real_batch = engine.localize, engine.localize_batch
+    batch_sizes: list[int] = []
+
+    def held_localize(q: wire.LocalizeQuery) -> wire.Estimate:
+        first_in.set()
+        gate.wait(DEADLINE_S)  # hold the worker so the next queries pile up in its channel
+        return real_localize(q)
+
+    def spy_batch(b: wire.LocalizeBatch) -> wire.EstimateBatch:
+        batch_sizes.append(len(b.queries))
+        return real_batch(b)
+
+    monkeypatch.setattr(engine, "localize", held_localize)
+    monkeypatch.setattr(engine, "localize_batch", spy_batch)
+    first = client.get(wire.localize_key(), payload=json.dumps(GOOD), timeout=DEADLINE_S)
+    assert first_in.wait(DEADLINE_S)
+    monkeypatch.setattr(engine, "localize", real_localize)
+    bodies = [json.dumps({"bearings": o.bearings, "robot_id": f"r{i}"}) for i, o in enumerate(survey(1, seed=8)[:8])]
+    if with_bad:
+        for i, body in BAD_IN_GROUP.items():
+            bodies[i] = body
+    pending = [client.get(wire.localize_key(), payload=b, timeout=DEADLINE_S) for b in bodies]
+    # all 8 sit in the localize channel once a later query on another key is answered (one link, in order)
+    ask(client, wire.models_key())
+    gate.set()
+    assert len(list(first)) == 1
+    replies = [list(h) for h in pending]
+    assert all(len(r) == 1 for r in replies)
+    for i, (body, (reply,)) in enumerate(zip(bodies, replies, strict=True)):
+        if with_bad and i == 3:
+            assert (err_json(reply).field, err_json(reply).status) == ("bearings", 422)
+        elif with_bad and i == 5:
+            assert "not JSON" in err_json(reply).error
+        else:
+            expected = real_localize(wire.LocalizeQuery.model_validate_json(body))
+            _assert_same_estimate(wire.Estimate.model_validate(ok_json(reply)), expected)
+    # one vectorised call for every parseable query (the unparseable one never reaches the engine)
+    assert batch_sizes == [7 if with_bad else 8]
