@@ -4,7 +4,8 @@ Defaults reproduce the paper: the ``paper`` preset, a 16 x 16 training lattice
 per cell (256, "about 250" observations), 250 random test points per cell and
 10 seeds, noise-free bearings.  Prints, per measure, the accuracy (percent) as
 mean +- std over seeds and the most confused cell pairs; ``--json`` prints
-``{"euclidean": {"mean": ..., "std": ..., "per_seed": [...], "most_confused": [...]}, ...}``.
+``{"euclidean": {"mean": ..., "std": ..., "per_seed": [...], "most_confused": [...]}, ...}``;
+``--sweep`` prints the markdown table of the README (noise levels x training layouts).
 """
 
 from __future__ import annotations
@@ -12,12 +13,15 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import replace
 
 from service.core.errors import BearlocError, InvalidInputError
 from service.core.evaluate import ExperimentConfig, MeasureResult, most_confused, run_experiment
 from service.core.world import PRESETS, World, parse_landmarks, preset
 
 PAPER_ACCURACY = {"euclidean": 92.17, "naive_bayes": 97.14, "mahalanobis": 99.32}
+SWEEP_NOISE_DEG = (0.0, 0.1, 0.5, 2.0)
+MEASURE_TITLES = {"euclidean": "Euclidean", "naive_bayes": "Naive Bayes", "mahalanobis": "Mahalanobis"}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -36,6 +40,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--reg", type=float, default=None, help="covariance ridge, rad² (default: the classifier's)")
     parser.add_argument("--top", type=int, default=3, help="confused cell pairs to list per measure (default 3)")
     parser.add_argument("--json", action="store_true", help="print machine-readable JSON instead of a table")
+    parser.add_argument(
+        "--sweep",
+        action="store_true",
+        help=f"print a markdown table over noise {', '.join(f'{n:g}' for n in SWEEP_NOISE_DEG)} deg "
+        "x lattice/random training instead (ignores --noise-deg and --train)",
+    )
 
 
 def world_from_args(args: argparse.Namespace) -> World:
@@ -59,8 +69,24 @@ def as_json(results: dict[str, MeasureResult], top: int) -> dict[str, dict[str, 
     }
 
 
-def format_table(results: dict[str, MeasureResult], world: World, config: ExperimentConfig, top: int) -> str:
-    """The human-readable report."""
+def format_sweep(world: World, base: ExperimentConfig) -> str:
+    """Markdown table of mean +- std accuracy (percent) per measure over noise levels and training layouts."""
+    header = "| noise (deg) | training | " + " | ".join(MEASURE_TITLES[m] for m in PAPER_ACCURACY) + " | best |"
+    lines = [header, "|" + "---|" * (len(PAPER_ACCURACY) + 3)]
+    for noise in SWEEP_NOISE_DEG:
+        for train in ("lattice", "random"):
+            config = replace(base, noise_deg=noise, train=train)
+            results = run_experiment(world, config)
+            cells = " | ".join(f"{results[m].mean:.2f} +- {results[m].std:.2f}" for m in PAPER_ACCURACY)
+            best = max(results, key=lambda m: results[m].mean)
+            lines.append(f"| {noise:g} | {train} | {cells} | {MEASURE_TITLES[best]} |")
+    return "\n".join(lines)
+
+
+def format_table(
+    results: dict[str, MeasureResult], world: World, config: ExperimentConfig, top: int, show_paper: bool
+) -> str:
+    """The human-readable report; ``show_paper`` adds the paper's figures (only meaningful for its setting)."""
     n_train = config.per_side**2
     lines = [
         f"world {world.name!r}: {world.cols} x {world.rows} cells, {world.n_landmarks} landmarks; "
@@ -71,7 +97,7 @@ def format_table(results: dict[str, MeasureResult], world: World, config: Experi
     ]
     for metric, r in results.items():
         pairs = ", ".join(f"{t}->{p}: {n}" for t, p, n in most_confused(r.confusion, top)) or "none"
-        paper = f"{PAPER_ACCURACY[metric]:8.2f}" if world.name == "paper" else f"{'':8}"
+        paper = f"{PAPER_ACCURACY[metric]:8.2f}" if show_paper else f"{'-':>8}"
         lines.append(f"{metric:<12} {r.mean:8.2f} +- {r.std:4.2f} {paper}   {pairs}")
     return "\n".join(lines)
 
@@ -90,6 +116,9 @@ def run(args: argparse.Namespace) -> int:
             train=args.train,
             reg=args.reg,
         )
+        if args.sweep:
+            print(format_sweep(world, config))
+            return 0
         results = run_experiment(world, config)
     except BearlocError as err:
         print(f"bearloc evaluate: {err}", file=sys.stderr)
@@ -97,5 +126,6 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(as_json(results, args.top), indent=2))
     else:
-        print(format_table(results, world, config, args.top))
+        paper_setting = args.preset == "paper" and not args.landmarks and config.noise_deg == 0
+        print(format_table(results, world, config, args.top, paper_setting and config.train == "lattice"))
     return 0

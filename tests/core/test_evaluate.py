@@ -111,3 +111,11 @@ def test_plot_command_writes_one_png_per_measure(tmp_path: Path, capsys: pytest.
         data = (out / f"{metric}.png").read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n"
     assert "Mahalanobis" in capsys.readouterr().out
+
+
+def test_evaluate_sweep_prints_a_markdown_row_per_noise_and_layout(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["evaluate", "--sweep", "--seeds", "1", "--per-side", "4", "--per-cell", "20"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert lines[0].startswith("| noise (deg) | training | Euclidean | Naive Bayes | Mahalanobis")
+    rows = [line.split(" | ")[:2] for line in lines[2:]]
+    assert rows == [[f"| {n}", t] for n in ("0", "0.1", "0.5", "2") for t in ("lattice", "random")]
