@@ -43,7 +43,7 @@ from typing import Any, Literal, Self
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
-from scipy.stats import chi2
+from scipy.special import chdtrc
 
 from .errors import InvalidInputError, NotReadyError
 from .metrics import GaussianCells
@@ -324,4 +324,5 @@ class CellClassifier:
         best = np.argmax(scorer.score(Xv, "joint", has_nan), axis=1)
         d2_best = d2[np.arange(d2.shape[0]), best]
         dof = np.sum(~np.isnan(Xv), axis=1)
-        return np.asarray(chi2.sf(d2_best, dof) < level, dtype=np.bool_)
+        # chdtrc is chi2.sf as a plain ufunc, without scipy.stats' per-call framework overhead.
+        return np.asarray(chdtrc(dof, d2_best) < level, dtype=np.bool_)

@@ -115,6 +115,9 @@ class GaussianCells:
         usable: ``(K,)`` cells that may be predicted; the others score ``-inf``.
         log_prior: ``(K,)`` log prior of each cell (used by :meth:`score`).
         reg: ridge added to every (sub-)covariance diagonal, rad².
+
+    Immutable but for a cache of marginals per missing pattern, filled on first
+    use; concurrent readers may at worst factor the same marginal twice.
     """
 
     mean: NDArray[np.float64]

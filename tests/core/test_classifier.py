@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from numpy.typing import NDArray
-from scipy.stats import multivariate_normal
+from scipy.stats import chi2, multivariate_normal
 from sklearn.discriminant_analysis import QuadraticDiscriminantAnalysis
 from sklearn.naive_bayes import GaussianNB
 
@@ -221,6 +221,13 @@ def test_unknown_flags_far_away_vectors_and_keeps_in_room_ones(paper: World) -> 
     assert clf.unknown(inside, level=1e-3).mean() < 0.05
     outside = paper.bearings(np.array([[10.0, 2.5], [-6.0, 2.5], [1.5, 20.0], [1.5, -9.0]]))
     assert clf.unknown(outside, level=1e-3).all()
+    # The rule itself: chi-square tail of d² to the Mahalanobis prediction, dof = seen landmarks.
+    probes = np.vstack([inside[:50], outside])
+    probes[::7, 1] = np.nan
+    d2 = clf.mahalanobis_sq(probes)
+    best = clf.predict(probes, "mahalanobis")
+    tail = chi2.sf(d2[np.arange(probes.shape[0]), best - 1], np.sum(~np.isnan(probes), axis=1))
+    np.testing.assert_array_equal(clf.unknown(probes, level=0.01), tail < 0.01)
     # A stricter level flags no more than a looser one.
     assert clf.unknown(inside, level=1e-6).sum() <= clf.unknown(inside, level=1e-1).sum()
 
