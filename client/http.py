@@ -87,9 +87,9 @@ class HttpClient:
         return self._call(wire.Estimate, "POST", "/localize", query)
 
     def localize_batch(self, queries: Sequence[wire.LocalizeQuery]) -> list[wire.Estimate]:
-        """Answers to several queries in order: ``POST /localize/batch``."""
+        """Answers to several queries in order: ``POST /localize`` with ``{"queries": [...]}``."""
         batch = wire.LocalizeBatch(queries=list(queries))
-        return list(self._call(wire.EstimateBatch, "POST", "/localize/batch", batch).estimates)
+        return list(self._call(wire.EstimateBatch, "POST", "/localize", batch).estimates)
 
     def distance(
         self, a: Sequence[float | None], b: Sequence[float | None], unit: wire.Unit = "rad"

@@ -82,10 +82,14 @@ def seed_for(robot_id: str) -> int:
 def format_report(robot_id: str, survey: bool, r: AccuracyReport) -> str:
     """One human-readable status line."""
     acc = "-" if math.isnan(r.accuracy) else f"{100 * r.accuracy:.1f}%"
+    recent = "-" if math.isnan(r.recent_accuracy) else f"{100 * r.recent_accuracy:.1f}%"
     err = "-" if math.isnan(r.mean_error_m) else f"{r.mean_error_m:.2f} m"
     model = "-" if r.model_version is None else f"v{r.model_version}"
     role = "survey" if survey else "localize"
-    return f"{robot_id} [{role}] sent {r.sent} estimates {r.estimates} accuracy {acc} mean error {err} model {model}"
+    return (
+        f"{robot_id} [{role}] sent {r.sent} estimates {r.estimates} accuracy {acc} (recent {recent}) "
+        f"mean error {err} model {model}"
+    )
 
 
 def json_report(robot_id: str, survey: bool, r: AccuracyReport, final: bool = False) -> str:

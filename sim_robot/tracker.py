@@ -11,7 +11,7 @@ are ignored.
 from __future__ import annotations
 
 import math
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from dataclasses import dataclass
 
 from service import wire
@@ -35,6 +35,8 @@ class AccuracyReport:
         estimates: estimates received and matched to a sent observation.
         hits: estimates whose cell was the true cell.
         accuracy: ``hits / estimates`` (NaN before the first estimate).
+        recent_accuracy: share of hits among the newest ``window`` estimates
+            (NaN before the first): shows the model getting better while it learns.
         mean_error_m: mean distance between estimated and true position, metres (NaN before any).
         unknown: estimates flagged ``unknown`` (fits no cell).
         model_version: model version of the latest estimate (``None`` before any).
@@ -44,6 +46,7 @@ class AccuracyReport:
     estimates: int
     hits: int
     accuracy: float
+    recent_accuracy: float
     mean_error_m: float
     unknown: int
     model_version: int | None
@@ -55,10 +58,12 @@ class AccuracyTracker:
     Args:
         capacity: truths remembered at most (the oldest are forgotten first),
             so a robot whose estimates never come back uses bounded memory.
+        window: estimates the recent accuracy is measured over.
     """
 
-    def __init__(self, capacity: int = 10_000) -> None:
+    def __init__(self, capacity: int = 10_000, window: int = 100) -> None:
         self._capacity = capacity
+        self._recent: deque[bool] = deque(maxlen=window)
         self._pending: OrderedDict[float, Truth] = OrderedDict()
         self.sent = 0
         self.estimates = 0
@@ -80,7 +85,9 @@ class AccuracyTracker:
         if truth is None:
             return False
         self.estimates += 1
-        self.hits += int(estimate.cell == truth.cell)
+        hit = estimate.cell == truth.cell
+        self.hits += int(hit)
+        self._recent.append(hit)
         self.unknown += int(estimate.unknown)
         self._error_sum += math.hypot(estimate.position.x - truth.x, estimate.position.y - truth.y)
         self.model_version = estimate.model_version
@@ -94,6 +101,7 @@ class AccuracyTracker:
             estimates=n,
             hits=self.hits,
             accuracy=self.hits / n if n else math.nan,
+            recent_accuracy=sum(self._recent) / len(self._recent) if self._recent else math.nan,
             mean_error_m=self._error_sum / n if n else math.nan,
             unknown=self.unknown,
             model_version=self.model_version,
