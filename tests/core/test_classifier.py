@@ -193,10 +193,15 @@ def test_cells_with_too_few_samples_are_never_predicted(paper_train: Data, paper
     keep = (cells != 8) | (np.arange(cells.size) % 64 < 5)  # cell 8 keeps 5 samples < min_samples
     clf = CellClassifier(15, min_samples=10).fit(X[keep], cells[keep])
     assert not clf.usable_[7] and clf.usable_.sum() == 14
+    partly_seen = XT.copy()
+    partly_seen[::2, 0] = np.nan  # two missing patterns in one batch
     for metric in MEASURES:
-        proba = clf.predict_proba(XT, metric)
-        assert np.all(proba[:, 7] == 0.0)
-        assert not np.any(clf.predict(XT, metric) == 8)
+        for batch in (XT, partly_seen):
+            proba = clf.predict_proba(batch, metric)
+            assert np.all(proba[:, 7] == 0.0)
+            np.testing.assert_allclose(proba.sum(axis=1), 1.0)
+            assert np.all(np.isneginf(clf.predict_log_proba(batch, metric)[:, 7]))
+            assert not np.any(clf.predict(batch, metric) == 8)
     # With a lower threshold the cell comes back.
     assert CellClassifier(15, min_samples=5).fit(X[keep], cells[keep]).usable_[7]
 
