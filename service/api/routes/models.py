@@ -17,7 +17,9 @@ from service.engine import Engine
 router = APIRouter(prefix="/models", tags=["models"])
 
 EngineDep = Annotated[Engine, Depends(get_engine)]
-Version = Annotated[int, Path(ge=1, description="model version")]
+#: SQLite INTEGER is 64-bit signed; a larger path number must be a 422, not an OverflowError (500)
+MAX_VERSION = 2**63 - 1
+Version = Annotated[int, Path(ge=1, le=MAX_VERSION, description="model version")]
 _AUTH = [Depends(require_api_key)]
 
 
@@ -32,7 +34,10 @@ def list_models(engine: EngineDep) -> Response:
     response_model=wire.TrainAnswer,
     dependencies=_AUTH,
     openapi_extra=body_of(wire.TrainRequest, required=False),
-    responses={409: {"description": "no labelled observations stored yet"}},
+    responses={
+        409: {"description": "no labelled observations stored yet"},
+        422: {"description": "invalid body, with the field at fault"},
+    },
     summary="Train every part the stored data allows; activates it unless activate=false",
 )
 async def train(request: Request, engine: EngineDep) -> Response:
