@@ -234,7 +234,12 @@ def static(name: str) -> FileResponse:
     return FileResponse(STATIC_DIR / name, media_type=media_type, headers={"Cache-Control": "no-cache"})
 
 
-@router.get("/events", summary="Live dashboard state as server-sent events (event: state, data: JSON)")
+@router.get(
+    "/events",
+    summary="Live dashboard state as server-sent events (event: state, data: JSON)",
+    response_class=StreamingResponse,
+    responses={200: {"content": {"text/event-stream": {}}}},
+)
 async def events(request: Request, engine: EngineDep) -> Response:
     """A stream of ``state`` events while something changes; ends after STREAM_MAX_S (EventSource reconnects)."""
     hub = hub_for(request, engine)

@@ -48,7 +48,12 @@ def readyz(engine: EngineDep) -> Response:
     return Response(content=json.dumps(body), media_type="application/json")
 
 
-@router.get("/metrics", summary="Prometheus text exposition")
+@router.get(
+    "/metrics",
+    summary="Prometheus text exposition",
+    response_class=Response,
+    responses={200: {"content": {CONTENT_TYPE.split(";")[0]: {"schema": {"type": "string"}}}}},
+)
 def metrics(engine: EngineDep) -> Response:
     """Requests and latency by route, observations ingested, bad samples dropped, model version."""
     return Response(content=engine.telemetry.render(), media_type=CONTENT_TYPE)

@@ -46,7 +46,11 @@ class ObservationPage(BaseModel):
     response_model=wire.Accepted,
     dependencies=[Depends(require_api_key)],
     openapi_extra=body_of(wire.Observation, wire.ObservationBatch),
-    responses={401: {"description": "API key required"}, 413: {"description": "body too large"}},
+    responses={
+        401: {"description": "API key required"},
+        413: {"description": "body too large"},
+        422: {"description": "invalid input, with the field at fault"},
+    },
     summary="Store observations (one or {'observations': [...]}); 202 once committed",
 )
 async def post_observations(request: Request, engine: EngineDep) -> Response:
