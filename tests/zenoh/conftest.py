@@ -92,11 +92,12 @@ def survey(n_per_cell: int, seed: int = 0, robot_id: str = "surveyor") -> list[w
 
 
 class Service:
-    """A running service: store + engine + zenoh node, and the port the node listens on."""
+    """A running service: store + engine + zenoh node, and the port test sessions connect to."""
 
     def __init__(self, settings: Settings) -> None:
         self.settings = settings
-        self.port = int(settings.zenoh.listen[0].rsplit(":", 1)[1])
+        endpoints = settings.zenoh.listen or settings.zenoh.connect
+        self.port = int(endpoints[0].rsplit(":", 1)[1])  # where test sessions connect: the node or its router
         self.store = Store(settings.store.path, synchronous=settings.store.synchronous)
         self.engine = Engine(self.store, settings)
         self.engine.start()
