@@ -178,14 +178,17 @@ class Engine:
         """Estimates for the rows of ``X`` (``(m, n_landmarks)`` radians) under one measure."""
         clf = snap.classifier
         P = clf.predict_proba(X, metric)
-        unknown = clf.unknown(X, self.settings.model.unknown_level)
         best = np.argmax(P, axis=1) + 1
+        unknown = clf.unknown(X, self.settings.model.unknown_level)
         pos = P @ snap.centres
+        # model_construct: every value below is computed here from a validated model, so re-validating the
+        # 1 + n_cells floats of each estimate would only cost time on the hot path
+        position = wire.Position.model_construct
         return [
-            wire.Estimate(
+            wire.Estimate.model_construct(
                 cell=int(best[i]),
                 probabilities=P[i].tolist(),
-                position=wire.Position(x=float(pos[i, 0]), y=float(pos[i, 1])),
+                position=position(x=float(pos[i, 0]), y=float(pos[i, 1])),
                 unknown=bool(unknown[i]),
                 metric=metric,
                 model_version=snap.version,

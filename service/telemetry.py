@@ -7,6 +7,8 @@ errors, and ``GET /metrics`` shows exactly one service's numbers.
 
 from __future__ import annotations
 
+from typing import Any
+
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
 
 #: latency buckets, seconds: sub-millisecond resolution for /localize, seconds for training
@@ -64,6 +66,7 @@ class Telemetry:
             registry=r,
         )
         self._model_version = Gauge("bearloc_model_version", "active model version (0 = none)", registry=r)
+        self._request_children: dict[tuple[str, str, int], tuple[Any, Any]] = {}
         self._snapshots = Counter(
             "bearloc_snapshots_published", "model snapshots published (training, activation, online)", registry=r
         )
@@ -79,8 +82,16 @@ class Telemetry:
 
     def observe_request(self, route: str, method: str, status: int, seconds: float) -> None:
         """One HTTP request on route template ``route`` answered ``status`` after ``seconds``."""
-        self._requests.labels(route=route, method=method, status=str(status)).inc()
-        self._latency.labels(route=route, method=method).observe(seconds)
+        key = (route, method, status)
+        children = self._request_children.get(key)
+        if children is None:  # labels() costs a lock and a dict walk; cache the children per label set
+            children = (
+                self._requests.labels(route=route, method=method, status=str(status)),
+                self._latency.labels(route=route, method=method),
+            )
+            self._request_children[key] = children
+        children[0].inc()
+        children[1].observe(seconds)
 
     def observe_query(self, key: str, ok: bool, seconds: float) -> None:
         """One zenoh query on ``key`` answered (``ok`` = not ``reply_err``) after ``seconds``."""

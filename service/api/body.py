@@ -1,11 +1,14 @@
 """Parse "one item or a batch" JSON bodies by hand, fast and with FastAPI-shaped 422s.
 
 ``POST /localize`` takes a ``LocalizeQuery`` or ``{"queries": [...]}``,
-``POST /observations`` an ``Observation`` or ``{"observations": [...]}``.  The
-body is decoded once with :func:`json.loads` (which still accepts ``NaN``
-literals, so the models' own ``allow_inf_nan=False`` can refuse them *naming
-the field*), then validated against the single or the batch model depending
-on whether the batch key is present.
+``POST /observations`` an ``Observation`` or ``{"observations": [...]}``.
+
+Fast path: the body is validated straight from bytes by pydantic-core
+(``model_validate_json``) against the batch model when the batch key occurs in
+it, else the single one.  Only when that fails because the bytes are not
+strict JSON (e.g. a ``NaN`` literal) is the body decoded with
+:func:`json.loads`, which accepts ``NaN``, so that the models' own
+``allow_inf_nan=False`` refuses it *naming the field*, as for any other 422.
 """
 
 from __future__ import annotations
@@ -32,12 +35,22 @@ def decode_json(raw: bytes) -> Any:
         ) from None
 
 
+def _is_json_error(exc: ValidationError) -> bool:
+    return any(e["type"] == "json_invalid" for e in exc.errors(include_url=False))
+
+
 def parse_one_or_batch(raw: bytes, single: type[Single], batch: type[Batch], key: str) -> Single | Batch:
     """``batch`` when the document is an object with ``key``, else ``single``; 422 on any validation error."""
-    doc = decode_json(raw)
-    model: type[BaseModel] = batch if isinstance(doc, dict) and key in doc else single
+    model: type[Single] | type[Batch] = batch if f'"{key}"'.encode() in raw else single
     try:
-        return model.model_validate(doc)  # type: ignore[return-value]
+        return model.model_validate_json(raw)
+    except ValidationError as exc:
+        if not _is_json_error(exc):
+            raise validation_error(exc) from None
+    doc = decode_json(raw)  # not strict JSON: decode leniently to name the field (NaN) or report the syntax error
+    model = batch if isinstance(doc, dict) and key in doc else single
+    try:
+        return model.model_validate(doc)
     except ValidationError as exc:
         raise validation_error(exc) from None
 

@@ -31,15 +31,17 @@ _ERRORS: dict[int | str, dict[str, str]] = {
     responses=_ERRORS,
     summary="Which cell a bearing vector was seen in (one query or {'queries': [...]})",
 )
-async def localize(request: Request, engine: EngineDep) -> Response:
+async def localize(request: Request) -> Response:
     """Localize one bearing vector (``LocalizeQuery``) or a batch (``{"queries": [...]}``) with the active model.
 
     ``metric`` is ``auto`` (the measure with the best held-out accuracy), ``euclidean``,
     ``naive_bayes`` or ``mahalanobis``; bearings are radians unless ``unit`` is ``deg``.
     """
+    runtime = request.app.state.runtime  # no Depends() on the hot path: dependency resolution costs more than it saves
+    engine: Engine = runtime.engine
     q = parse_one_or_batch(await request.body(), wire.LocalizeQuery, wire.LocalizeBatch, "queries")
     if isinstance(q, wire.LocalizeBatch):
-        limit = request.app.state.runtime.settings.api.inline_localize_max
+        limit = runtime.settings.api.inline_localize_max
         if len(q.queries) > limit:
             return json_response(await run_in_threadpool(engine.localize_batch, q))
         return json_response(engine.localize_batch(q))

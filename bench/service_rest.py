@@ -1,0 +1,228 @@
+"""REST benchmark: ``POST /localize`` of the real service against a bare FastAPI route, same run, same serving.
+
+Both servers are uvicorn subprocesses on loopback with the same options
+(``access_log`` off, default event loop and HTTP parser); the bare one answers a
+constant JSON document from ``POST /localize`` without looking at the body.  A
+closed-loop client (``connections`` threads, each with its own keep-alive
+``httpx.Client``, each sending the next request as soon as the last one is
+answered) sends a bounded number of identical single-vector queries.  The
+target is a service throughput of at least 70 % of the bare baseline.
+
+Run alone: ``.venv/bin/python bench/service_rest.py`` (or via ``bench/service.py``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import httpx
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+TARGET_RATIO = 0.70
+
+
+@dataclass(frozen=True)
+class Result:
+    """Throughput and latency of one closed-loop run."""
+
+    name: str
+    requests: int
+    seconds: float
+    p50_ms: float
+    p99_ms: float
+
+    @property
+    def rps(self) -> float:
+        """Requests answered per second."""
+        return self.requests / self.seconds
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _wait_healthy(url: str, proc: subprocess.Popen[bytes], deadline_s: float = 60.0) -> None:
+    end = time.monotonic() + deadline_s
+    while time.monotonic() < end:
+        if proc.poll() is not None:
+            raise RuntimeError(f"server exited with {proc.returncode}")
+        try:
+            if httpx.get(url + "/healthz", timeout=1.0).status_code == 200:
+                return
+        except httpx.TransportError:
+            pass
+        time.sleep(0.05)
+    raise TimeoutError(url)
+
+
+def serve_bare(port: int) -> None:
+    """The baseline: a bare FastAPI app whose ``POST /localize`` returns a constant (uvicorn, same options)."""
+    import uvicorn
+    from fastapi import FastAPI
+
+    app = FastAPI()
+    constant = {"cell": 8, "model_version": 1}
+
+    @app.post("/localize")
+    async def localize() -> dict[str, int]:
+        return constant
+
+    @app.get("/healthz")
+    async def healthz() -> dict[str, str]:
+        return {"status": "ok"}
+
+    uvicorn.run(app, host="127.0.0.1", port=port, log_level="warning", access_log=False, lifespan="on")
+
+
+def prepare_store(db: Path) -> None:
+    """A store with a survey of the paper world and an active trained model (cells only: graph off)."""
+    from service import wire
+    from service.core.world import noisy_bearings, paper_world
+    from service.engine import Engine
+    from service.settings import Settings
+    from service.store import Store
+
+    settings = Settings(store={"path": db}, zenoh={"enabled": False}, graph={"enabled": False})  # type: ignore[arg-type]
+    world = paper_world()
+    rng = np.random.default_rng(0)
+    pos, _ = world.random_positions(40, rng)
+    X = noisy_bearings(world, pos, 0.02, rng)
+    store = Store(db)
+    engine = Engine(store, settings)
+    engine.start()
+    try:
+        engine.observe_many(
+            [
+                wire.Observation(robot_id="survey", bearings=list(x), position=wire.Position(x=p[0], y=p[1]))
+                for x, p in zip(X, pos, strict=True)
+            ]
+        )
+        engine.train(wire.TrainRequest())
+    finally:
+        engine.close()
+        store.close()
+
+
+def _start(cmd: list[str], port: int, env: dict[str, str]) -> subprocess.Popen[bytes]:
+    proc = subprocess.Popen(cmd, cwd=REPO, env=env)
+    _wait_healthy(f"http://127.0.0.1:{port}", proc)
+    return proc
+
+
+def _stop(proc: subprocess.Popen[bytes]) -> None:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def closed_loop(name: str, url: str, body: dict[str, Any], *, connections: int, requests: int, warmup: int) -> Result:
+    """``connections`` threads each send ``requests // connections`` requests back to back; latency per request."""
+    per = max(1, requests // connections)
+    latencies: list[list[float]] = [[] for _ in range(connections)]
+    errors: list[str] = []
+    barrier = threading.Barrier(connections + 1)
+
+    def worker(k: int) -> None:
+        with httpx.Client(base_url=url, timeout=30.0) as c:
+            for _ in range(max(1, warmup // connections)):
+                c.post("/localize", json=body)
+            barrier.wait()
+            out = latencies[k]
+            for _ in range(per):
+                t0 = time.perf_counter()
+                r = c.post("/localize", json=body)
+                out.append(time.perf_counter() - t0)
+                if r.status_code != 200:
+                    errors.append(f"{r.status_code}: {r.text[:200]}")
+
+    threads = [threading.Thread(target=worker, args=(k,)) for k in range(connections)]
+    for t in threads:
+        t.start()
+    barrier.wait()
+    t0 = time.perf_counter()
+    for t in threads:
+        t.join()
+    seconds = time.perf_counter() - t0
+    if errors:
+        raise RuntimeError(f"{name}: {len(errors)} failed requests, first: {errors[0]}")
+    flat = sorted(x for xs in latencies for x in xs)
+    p99 = flat[min(len(flat) - 1, int(0.99 * len(flat)))]
+    return Result(name, len(flat), seconds, statistics.median(flat) * 1e3, p99 * 1e3)
+
+
+def run(*, connections: int = 4, requests: int = 4000, warmup: int = 400, rounds: int = 2) -> dict[str, Any]:
+    """Benchmark both servers (alternating ``rounds`` times) and print the ratio; returns the figures."""
+    from service.core.world import paper_world
+
+    query = {"bearings": list(map(float, paper_world().bearings((1.3, 2.7)))), "metric": "auto"}
+    env = {**os.environ, "PYTHONPATH": str(REPO), "BEARLOC_LOG_LEVEL": "warning", "BEARLOC_ZENOH__ENABLED": "false"}
+    with tempfile.TemporaryDirectory() as tmp:
+        db = Path(tmp) / "bench.db"
+        prepare_store(db)
+        bare_port, svc_port = _free_port(), _free_port()
+        bare = _start([sys.executable, __file__, "--serve-bare", str(bare_port)], bare_port, env)
+        svc = _start(
+            [sys.executable, "-m", "service", "--port", str(svc_port), "--db", str(db), "--no-zenoh"], svc_port, env
+        )
+        try:
+            results: dict[str, list[Result]] = {"bare": [], "service": []}
+            for _ in range(rounds):
+                for name, port in (("bare", bare_port), ("service", svc_port)):
+                    url = f"http://127.0.0.1:{port}"
+                    kw = {"connections": connections, "requests": requests, "warmup": warmup}
+                    results[name].append(closed_loop(name, url, query, **kw))
+        finally:
+            _stop(bare)
+            _stop(svc)
+    best = {name: max(rs, key=lambda r: r.rps) for name, rs in results.items()}
+    ratio = best["service"].rps / best["bare"].rps
+    print(f"REST POST /localize, {connections} connections, {requests} requests x {rounds} rounds (best round shown)")
+    for r in best.values():
+        print(f"  {r.name:8s} {r.rps:8.0f} req/s   p50 {r.p50_ms:6.2f} ms   p99 {r.p99_ms:6.2f} ms")
+    verdict = "OK" if ratio >= TARGET_RATIO else "BELOW TARGET"
+    print(f"  ratio service/bare = {ratio:.2f} (target >= {TARGET_RATIO:.2f}): {verdict}")
+    return {
+        "ratio": ratio,
+        "target": TARGET_RATIO,
+        **{f"{n}_{k}": getattr(r, k) for n, r in best.items() for k in ("rps", "p50_ms", "p99_ms")},
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Command line: run the benchmark, or (internally) serve the bare baseline."""
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0] if __doc__ else None)
+    p.add_argument("--serve-bare", type=int, metavar="PORT", help=argparse.SUPPRESS)
+    p.add_argument("--connections", type=int, default=4)
+    p.add_argument("--requests", type=int, default=4000)
+    p.add_argument("--rounds", type=int, default=2)
+    args = p.parse_args(argv)
+    if args.serve_bare:
+        serve_bare(args.serve_bare)
+        return 0
+    run(connections=args.connections, requests=args.requests, rounds=args.rounds)
+    return 0
+
+
+if __name__ == "__main__":
+    if str(REPO) not in sys.path:
+        sys.path.insert(0, str(REPO))
+    raise SystemExit(main())
