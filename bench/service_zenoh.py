@@ -29,6 +29,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
+from functools import partial
 from pathlib import Path
 from typing import Any, cast
 
@@ -190,8 +191,17 @@ def _queries_per_second(session: zenoh.Session, key: str, body: bytes, n: int, w
     return n / (time.perf_counter() - start)
 
 
-def _best(fn: Callable[[], float], repeat: int) -> float:
-    return max(fn() for _ in range(repeat))
+def _interleaved_best(cases: dict[tuple[str, int], Callable[[], float]], repeat: int) -> dict[tuple[str, int], float]:
+    """Best rate of each case over ``repeat`` rounds, each round running every case once in turn.
+
+    Interleaving keeps a change in the machine's load (2 shared cores) from
+    landing on one case only, so the ratios compare like with like.
+    """
+    best = dict.fromkeys(cases, 0.0)
+    for _ in range(repeat):
+        for case, fn in cases.items():
+            best[case] = max(best[case], fn())
+    return best
 
 
 def _ingest(session: zenoh.Session, store: Store, bodies: list[bytes]) -> tuple[float, float, int]:
@@ -221,10 +231,10 @@ def _ingest(session: zenoh.Session, store: Store, bodies: list[bytes]) -> tuple[
 def measure(
     workdir: Path,
     *,
-    queries: int = 3000,
+    queries: int = 1500,
     window: int = 16,
     observations: int = 30_000,
-    repeat: int = 3,
+    repeat: int = 5,
     synchronous: str = "FULL",
 ) -> ZenohBenchResult:
     """Run both measurements with a fresh store under ``workdir``; see the module docstring."""
@@ -262,13 +272,17 @@ def measure(
             while not list(client.get(ECHO_KEY, payload=body, timeout=10)):
                 time.sleep(0.05)  # the echo queryable's declaration has reached the client
 
-            def rate(key: str, w: int) -> float:
-                return _best(lambda: _queries_per_second(client, key, body, queries, w), repeat)
-
-            echo_serial, localize_serial = rate(ECHO_KEY, 1), rate(wire.localize_key(), 1)
-            echo_window, localize_window = rate(ECHO_KEY, window), rate(wire.localize_key(), window)
             plumbing_key = wire.localize_key(PLUMBING_PREFIX)
-            plumbing_serial, plumbing_window = rate(plumbing_key, 1), rate(plumbing_key, window)
+            cases = [(k, w) for w in (1, window) for k in (ECHO_KEY, wire.localize_key(), plumbing_key)]
+            best = _interleaved_best(
+                {case: partial(_queries_per_second, client, case[0], body, queries, case[1]) for case in cases}, repeat
+            )
+            echo_serial, localize_serial, plumbing_serial = (
+                best[(k, 1)] for k in (ECHO_KEY, wire.localize_key(), plumbing_key)
+            )
+            echo_window, localize_window, plumbing_window = (
+                best[(k, window)] for k in (ECHO_KEY, wire.localize_key(), plumbing_key)
+            )
 
             # room for every estimate, so this channel never pushes back on the client's receive path
             received = client.declare_subscriber(wire.estimate_key("bench"), zenoh.handlers.FifoChannel(observations))
@@ -327,10 +341,10 @@ def report(r: ZenohBenchResult) -> str:
 
 def run(
     *,
-    queries: int = 3000,
+    queries: int = 1500,
     window: int = 16,
     observations: int = 30_000,
-    repeat: int = 3,
+    repeat: int = 5,
     synchronous: str = "FULL",
 ) -> dict[str, object]:
     """Measure in a temporary folder, print the report, return every figure (ratios and ``ok`` included)."""
@@ -354,10 +368,10 @@ def run(
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--queries", type=int, default=3000, help="gets per timing round (default 3000)")
+    parser.add_argument("--queries", type=int, default=1500, help="gets per case and round (default 1500)")
     parser.add_argument("--window", type=int, default=16, help="outstanding gets in the windowed test (default 16)")
     parser.add_argument("--observations", type=int, default=30_000, help="observations published (default 30000)")
-    parser.add_argument("--repeat", type=int, default=3, help="query timing rounds, best kept (default 3)")
+    parser.add_argument("--repeat", type=int, default=5, help="interleaved timing rounds, best kept (default 5)")
     parser.add_argument("--synchronous", choices=["FULL", "NORMAL"], default="FULL", help="SQLite synchronous")
     parser.add_argument("--json", action="store_true", help="also print the figures as one JSON line")
     args = parser.parse_args(argv)
