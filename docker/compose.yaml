@@ -43,7 +43,7 @@ services:
   # prints a status line every few seconds (the same loop as `make demo`).
   trainer:
     <<: *bearloc
-    command: ["python", "-m", "service.demo", "--attach", "http://service:8000"]
+    command: ["python", "-m", "service.demo", "--attach", "http://service:8000", "--train-at", "100"]
     depends_on:
       service:
         condition: service_healthy
@@ -51,14 +51,14 @@ services:
   robot-survey:
     <<: *bearloc
     command:
-      ["bearloc", "robot", "--id", "r1", "--survey", "--mode", "client", "--connect", "tcp/router:7447", "--wait-service", "60"]
+      ["bearloc", "robot", "--id", "r1", "--survey", "--rate", "10", "--mode", "client", "--connect", "tcp/router:7447", "--wait-service", "60"]
     depends_on:
       - router
       - service
 
   robot-localize:
     <<: *bearloc
-    command: ["bearloc", "robot", "--id", "r2", "--mode", "client", "--connect", "tcp/router:7447", "--wait-service", "60"]
+    command: ["bearloc", "robot", "--id", "r2", "--rate", "10", "--mode", "client", "--connect", "tcp/router:7447", "--wait-service", "60"]
     depends_on:
       - router
       - service

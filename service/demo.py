@@ -224,7 +224,7 @@ class Demo:
         """Train the first model once ``--train-at`` labelled observations exist, then every ``--retrain-every`` s."""
         now = time.monotonic()
         first = self.last_model is None
-        if first and self._labelled_observations(robots) < self.args.train_at:
+        if first and (self._labelled_observations(robots) < self.args.train_at or now - self.last_train < 2.0):
             return
         if not first and (self.args.retrain_every <= 0 or now - self.last_train < self.args.retrain_every):
             return

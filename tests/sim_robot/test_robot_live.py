@@ -1,0 +1,104 @@
+"""Simulated robots talking to a real service over zenoh on loopback."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from client.http import HttpClient
+from service.core.world import paper_world
+from sim_robot.noise import BearingSensor
+from sim_robot.publisher import RobotLink
+from sim_robot.robot import RobotConfig, SimRobot
+from tests.e2e.harness import REPO, ServiceThread, child_env, survey_observations, wait_for
+
+
+@pytest.fixture(scope="module")
+def service(tmp_path_factory: pytest.TempPathFactory) -> Iterator[ServiceThread]:
+    with ServiceThread(tmp_path_factory.mktemp("robots") / "bearloc.db") as svc:
+        yield svc
+
+
+def alive(svc: ServiceThread, robot_id: str) -> bool | None:
+    robots = {r.robot_id: r for r in svc.runtime.engine.robots().robots}
+    return robots[robot_id].alive if robot_id in robots else None
+
+
+def test_survey_robot_feeds_labelled_observations_and_announces_itself(service: ServiceThread) -> None:
+    stop = threading.Event()
+    with RobotLink("surv", [service.zenoh_endpoint]) as link:
+        assert link.wait_for_service(10)
+        robot = SimRobot(
+            RobotConfig("surv", speed=1.0, rate=50, survey=True, seed=1), paper_world(), BearingSensor(), link
+        )
+        walker = threading.Thread(target=robot.run, args=(150, stop), kwargs={"linger_s": 0})
+        walker.start()
+        try:
+            wait_for(lambda: alive(service, "surv"), "the service sees surv's liveliness token")
+        finally:
+            walker.join()
+    wait_for(lambda: alive(service, "surv") is False, "the token is withdrawn when the robot closes")
+    with HttpClient(service.url) as http:
+        stored = wait_for(
+            lambda: [r for r in http.robots().robots if r.robot_id == "surv" and r.n_observations == 150],
+            "all 150 observations stored",
+        )
+        assert stored
+        rows = http.get_json("/observations?robot=surv&limit=200")["observations"]
+    world = paper_world()
+    for row in rows:
+        assert row["position"] is not None
+        assert row["cell"] == int(world.cell_of((row["position"]["x"], row["position"]["y"]))[0])
+
+
+def test_localizing_robot_cli_scores_its_estimates(service: ServiceThread, tmp_path: Path) -> None:
+    with HttpClient(service.url) as http:
+        http.observe(survey_observations(20, robot_id="trainer"))
+        http.train()
+    cmd = [
+        sys.executable,
+        "-m",
+        "sim_robot",
+        "--id",
+        "loc1",
+        "--steps",
+        "100",
+        "--rate",
+        "40",
+        "--speed",
+        "4",
+        "--json",
+    ]
+    cmd += ["--connect", service.zenoh_endpoint, "--url", service.url, "--report-every", "0.2"]
+    out = subprocess.run(cmd, env=child_env(), cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    lines = [json.loads(line) for line in out.stdout.splitlines()]
+    final = lines[-1]
+    assert final["final"] and final["robot_id"] == "loc1" and not final["survey"]
+    assert final["sent"] == 100
+    assert final["estimates"] > 50  # estimates came back over zenoh and matched the robot's own observations
+    assert final["accuracy"] > 0.6
+    assert final["mean_error_m"] < 1.0
+    assert final["model_version"] == 1
+    with HttpClient(service.url) as http:
+        rows = http.get_json("/observations?robot=loc1&limit=100")["observations"]
+    assert rows and all(r["position"] is None and r["cell"] is None for r in rows)  # no truth on the wire
+
+
+def test_robot_cli_refuses_a_bad_id_and_an_unreachable_world(tmp_path: Path) -> None:
+    bad = subprocess.run(
+        [sys.executable, "-m", "sim_robot", "--id", "no spaces", "--steps", "1"],
+        env=child_env(), cwd=REPO, capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert bad.returncode == 2 and "robot_id" in bad.stderr
+    unreachable = subprocess.run(
+        [sys.executable, "-m", "sim_robot", "--id", "r", "--url", "http://127.0.0.1:9", "--steps", "1"],
+        env=child_env(), cwd=REPO, capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert unreachable.returncode == 2 and "cannot get the world" in unreachable.stderr
