@@ -99,6 +99,8 @@ class Engine:
         self._listeners: list[Listener] = []
         self._stop = threading.Event()
         self._publisher: threading.Thread | None = None
+        self._retrainer: threading.Thread | None = None
+        self._retrain_lock = threading.Lock()
 
     # -- life cycle -------------------------------------------------------------------------
 
@@ -118,6 +120,10 @@ class Engine:
     def close(self) -> None:
         """Publish what is pending and stop the publisher thread (the store is closed by its owner)."""
         self._stop.set()
+        with self._retrain_lock:
+            retrainer = self._retrainer
+        if retrainer is not None:
+            retrainer.join()
         if self._publisher is not None:
             self._publisher.join(timeout=5)
             self._publisher = None
@@ -309,6 +315,7 @@ class Engine:
             self._fold_in(rows, ids)
         self.telemetry.count_observations(len(rows), source)
         self._note_robots(rows)
+        self._maybe_retrain(ids[-1])
         for answer in answers:
             if answer is not None:
                 self._emit("estimate", answer)
@@ -331,6 +338,31 @@ class Engine:
         online.through = labelled[-1][1]
         if online.pending >= self.settings.model.snapshot_every_n:
             self._publish_pending()
+
+    def _maybe_retrain(self, newest_id: int) -> None:
+        """Start a background training run when ``graph.rebuild_every`` observations arrived after the active version.
+
+        Only once some version is active (the first training is always asked for),
+        and never two runs at once.  The run stores and activates a new version
+        like ``POST /models/train``; a failure is logged and tried again at the
+        next threshold crossing.
+        """
+        every = self.settings.graph.rebuild_every
+        snap = self._snapshot
+        if every is None or snap is None or self._stop.is_set() or newest_id - snap.watermark < every:
+            return
+        with self._retrain_lock:
+            if self._retrainer is not None and self._retrainer.is_alive():
+                return
+            self._retrainer = threading.Thread(target=self._retrain, name="bearloc-retrain", daemon=True)
+            self._retrainer.start()
+
+    def _retrain(self) -> None:
+        try:
+            answer = self.train(wire.TrainRequest(activate=True))
+            log.info("background retrain: version %d active (%s)", answer.version, ", ".join(answer.parts))
+        except Exception:  # keep serving the current model; the next threshold crossing tries again
+            log.exception("background retrain failed")
 
     def _publish_pending(self) -> None:
         """Publish the accumulator as a new snapshot of the same version (caller holds the write lock)."""

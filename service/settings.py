@@ -111,7 +111,14 @@ class GraphSettings(_Group):
         ge=2,
         description="newest observations used as graph vertices (bounds training time and the n^2 distance table)",
     )
-    rebuild_every: int = Field(default=2000, ge=1, description="new observations that make a graph worth rebuilding")
+    rebuild_every: int | None = Field(
+        default=2000,
+        ge=1,
+        description=(
+            "retrain (cells + graph) in the background and activate the result once this many observations have "
+            "been stored after the active version's training data; null = train only on POST /models/train"
+        ),
+    )
     method: str = Field(default="walk", description="graph method of `service.core.graph.build_graph`: walk|knn|paper")
     step: float | None = Field(default=None, gt=0, description="robot step between observations, metres (if known)")
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import httpx
@@ -95,3 +96,20 @@ def test_too_few_labelled_rows_per_cell_is_409(client: httpx.Client) -> None:
     assert r.status_code == 409
     assert "min_samples" in r.json()["detail"][0]["msg"]
     assert client.get("/models").json() == {"models": [], "active": None}
+
+
+def test_background_retrain_after_rebuild_every_new_observations(tmp_path: Path) -> None:
+    settings = settings_for(tmp_path / "db.sqlite", graph={"rebuild_every": 300, "min_observations": 100})
+    with ThreadServer(settings) as srv, httpx.Client(base_url=srv.base_url) as c:
+        c.post("/observations", json={"observations": survey(12)})
+        assert c.post("/models/train").json()["version"] == 1
+        c.post("/observations", json={"observations": walk(299)})
+        assert [m["version"] for m in c.get("/models").json()["models"]] == [1]  # 299 < 300: no retrain
+        c.post("/observations", json={"observations": walk(1, seed=2)})  # the 300th: a retrain starts
+        deadline = time.monotonic() + 60
+        while c.get("/models").json()["active"] != 2 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        listing = c.get("/models").json()
+        assert listing["active"] == 2
+        report = c.get("/models/2/report").json()
+        assert report["parts"] == ["cells", "graph"] and report["watermark"] == 12 * 15 + 300
