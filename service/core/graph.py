@@ -12,9 +12,11 @@ Units.  Lengths are metres (``unit == "m"``) when a scale is known -- from the
 robot's ``step`` length, or else from a few labelled ``positions`` -- and robot
 steps (``unit == "steps"``) otherwise.
 
-Attach rule.  A query vector ``x`` that is not a vertex is joined to its
-``n_attach`` nearest vertices ``v`` under each vertex's own metric,
-``d(x, v) = sqrt(r^T M_v r)`` with ``r = wrap(x - b_v)``.  The distance between
+Attach rule.  A query vector ``x`` is joined to its ``n_attach`` nearest
+vertices ``v`` under the same metric the edges use,
+``d(x, v) = sqrt(r^T (M_x + M_v) / 2 r)`` with ``r = wrap(x - b_v)`` and
+``M_x`` the metric of the vertex nearest to ``x`` under the vertices' own
+metrics.  The distance between
 two query vectors is the shortest ``d(a, u) + D(u, v) + d(v, b)`` over their
 attach vertices, or their direct metric length when ``b`` lies within ``a``'s
 attach radius (or vice versa), so two close vectors are not forced through
@@ -122,8 +124,13 @@ class GeodesicGraph:
 
     @cached_property
     def distances_(self) -> NDArray[np.float64]:
-        """All-pairs geodesic distances ``(n, n)`` in ``unit`` (``inf`` between components); computed once."""
-        return np.asarray(shortest_path(self.adjacency_, method="D", directed=False), dtype=np.float64)
+        """All-pairs geodesic distances ``(n, n)`` in ``unit`` (``inf`` between components); computed once.
+
+        Made exactly symmetric (``min`` of ``D`` and ``D.T``: both are lengths of
+        real paths, they differ only by summation rounding).
+        """
+        D = np.asarray(shortest_path(self.adjacency_, method="D", directed=False), dtype=np.float64)
+        return np.minimum(D, D.T)
 
     @cached_property
     def n_components(self) -> int:
@@ -135,16 +142,29 @@ class GeodesicGraph:
     # -- queries ----------------------------------------------------------------
 
     def attach(self, x: ArrayLike) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
-        """The ``n_attach`` nearest vertices of one vector ``x`` ``(L,)`` under their own metrics: ``(ids, lengths)``.
+        """The ``n_attach`` nearest vertices of one vector ``x`` ``(L,)``: ``(ids, lengths)``, nearest first.
 
-        Sorted nearest first; lengths in ``unit``.
+        Lengths (in ``unit``) follow the edge rule ``sqrt(r^T (M_x + M_v) / 2 r)``
+        with ``M_x`` the metric of ``x``'s nearest vertex under the vertices' own
+        metrics, so a vertex's bearings attach to it at 0 and to its
+        neighbours at exactly their edge lengths.
         """
         v = self._vector(x, "x")
-        d = metric_lengths(wrapped_residual(v[None, :], self.vertices), self.metrics)
+        ids, lengths = self._attach_many(v[None, :])
+        return ids[0], lengths[0]
+
+    def _attach_many(self, Q: NDArray[np.float64]) -> tuple[NDArray[np.int64], NDArray[np.float64]]:
+        """Attach rule for query rows ``Q`` ``(m, L)`` -> ``(ids (m, k), lengths (m, k))``, sorted by length."""
+        R = wrapped_residual(Q[:, None, :], self.vertices[None, :, :])  # (m, n, L)
+        q_v = np.einsum("mni,nij,mnj->mn", R, self.metrics, R)
+        own = self.metrics[np.argmin(q_v, axis=1)]  # (m, L, L): M_x
+        q_x = np.einsum("mni,mij,mnj->mn", R, own, R)
+        d = np.sqrt(np.maximum(0.5 * (q_v + q_x), 0.0))
         k = min(self.n_attach, self.n_vertices)
-        ids = np.argpartition(d, k - 1)[:k] if k < self.n_vertices else np.arange(self.n_vertices)
-        ids = ids[np.argsort(d[ids], kind="stable")]
-        return ids.astype(np.int64), d[ids]
+        ids = np.argpartition(d, k - 1, axis=1)[:, :k] if k < self.n_vertices else np.tile(np.arange(k), (len(Q), 1))
+        dk = np.take_along_axis(d, ids, axis=1)
+        order = np.argsort(dk, axis=1, kind="stable")
+        return np.take_along_axis(ids, order, axis=1).astype(np.int64), np.take_along_axis(dk, order, axis=1)
 
     def distance(self, a: ArrayLike, b: ArrayLike) -> GeodesicPath:
         """Geodesic between bearing vectors ``a`` and ``b`` (each ``(L,)`` radians, finite), with its path."""
@@ -153,8 +173,10 @@ class GeodesicGraph:
         ib, db = self.attach(vb)
         D = self.distances_
         total = da[:, None] + D[np.ix_(ia, ib)] + db[None, :]
-        ua, vb_ = np.unravel_index(int(np.argmin(total)), total.shape)
-        best = float(total[ua, vb_])
+        best = float(total.min())
+        # among equally short routes, prefer the shortest attach hops (a vertex's own bearings start at it)
+        hops = np.where(total <= best * (1 + 1e-12), da[:, None] + db[None, :], np.inf)
+        ua, vb_ = np.unravel_index(int(np.argmin(hops)), hops.shape) if np.isfinite(best) else (0, 0)
         direct = float(metric_lengths(wrapped_residual(vb, va), 0.5 * (self.metrics[ia[0]] + self.metrics[ib[0]])))
         if direct <= max(float(da[-1]), float(db[-1])) and direct <= best:
             return self._path(direct, [])
@@ -184,15 +206,9 @@ class GeodesicGraph:
         if Q.ndim != 2 or Q.shape[1] != self.n_landmarks or not np.all(np.isfinite(Q)):
             raise InvalidInputError(f"X must be finite with shape (m, {self.n_landmarks})", field="X")
         out = np.empty((len(Q), self.n_vertices))
-        k = min(self.n_attach, self.n_vertices)
         D = self.distances_
         for s in range(0, len(Q), _CHUNK):
-            q = Q[s : s + _CHUNK]
-            d = metric_lengths(wrapped_residual(q[:, None, :], self.vertices[None, :, :]), self.metrics[None])
-            ids = (
-                np.argpartition(d, k - 1, axis=1)[:, :k] if k < self.n_vertices else np.tile(np.arange(k), (len(q), 1))
-            )
-            dk = np.take_along_axis(d, ids, axis=1)
+            ids, dk = self._attach_many(Q[s : s + _CHUNK])
             out[s : s + _CHUNK] = np.min(dk[:, :, None] + D[ids], axis=1)
         return out
 

@@ -10,11 +10,11 @@ Automatic ``theta``: the median over vertices of the distance to the
 ``theta_k``-th nearest neighbour (default 8), so a typical vertex has about
 ``theta_k`` candidate neighbours and therefore many 4-cycles to choose from.
 
-The state of the search is the edge set of ``H`` itself, not a multiset of
-cycles: a move picks a 4-cycle of ``G_theta``; if all four of its edges are in
-``H`` the move proposes removing them, otherwise it proposes adding the missing
-ones.  Adding a cycle that ``H`` already contains is therefore a no-op (see
-:func:`cycle_edges_to_add`), so redundant cycles cannot pile up and fill ``H``.
+The state of the search is a set of selected 4-cycles of ``G_theta`` and
+``H`` is the union of their edges, as the paper suggests.  Adding a cycle whose
+edges are all in ``H`` already is a no-op (see :func:`cycle_edges_to_add`):
+were it selected, the move would be free, redundant cycles would pile up, and
+their shared edges could never leave ``H``.
 
 Measured on random-walk data (README, "Geodesic graph and SOM"): ``H`` breaks
 into many components and its distances rank worse than plain Euclidean ones.
@@ -77,9 +77,13 @@ def four_cycles(n: int, edges: NDArray[np.int64], max_cycles: int, rng: np.rando
     return cycles
 
 
-def cycle_edges_to_add(in_h: NDArray[np.bool_], cycle: NDArray[np.int64]) -> NDArray[np.int64]:
-    """Edge ids of ``cycle`` that adding it to ``H`` would insert: empty when ``H`` already holds the cycle."""
-    return cycle[~in_h[cycle]]
+def cycle_edges_to_add(cover: NDArray[np.int64], cycle: NDArray[np.int64]) -> NDArray[np.int64]:
+    """Edge ids that adding ``cycle`` would insert into ``H`` (``cover[e]`` = selected cycles holding edge ``e``).
+
+    Empty when ``H`` already holds every edge of the cycle: such an add is a
+    no-op and the cycle is not selected.
+    """
+    return cycle[cover[cycle] == 0]
 
 
 def degree_energy(degrees: NDArray[np.int64]) -> int:
@@ -96,32 +100,42 @@ def anneal(
     sweeps: float = 20.0,
     t_start: float = 4.0,
     t_end: float = 0.05,
-) -> NDArray[np.bool_]:
-    """Simulated annealing over 4-cycles; returns ``(m,)`` bool: which edges of ``G_theta`` are in ``H``.
+) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
+    """Simulated annealing over 4-cycles -> ``(selected (c,) bool, in_h (m,) bool)``.
 
-    ``sweeps * len(cycles)`` moves with a geometric temperature schedule from
-    ``t_start`` to ``t_end``; Metropolis acceptance on the change in
-    :func:`degree_energy`.  A move toggles one cycle (adds its missing edges, or
-    removes all four when ``H`` already holds it).
+    The state is a set ``S`` of selected cycles; ``H`` is the union of their
+    edges (an edge stays while any selected cycle holds it).  A move picks a
+    random cycle: a selected one is proposed for removal, an unselected one for
+    addition -- unless ``H`` already holds all its edges, in which case the
+    move does nothing (selecting it would change no degree, be accepted for
+    free, and pile up cycles that pin ``H`` full).  ``sweeps * len(cycles)``
+    moves, geometric temperatures from ``t_start`` to ``t_end``, Metropolis
+    acceptance on the change in :func:`degree_energy`.
     """
-    in_h = np.zeros(len(edges), dtype=bool)
+    selected = np.zeros(len(cycles), dtype=bool)
     if len(cycles) == 0:
-        return in_h
+        return selected, np.zeros(len(edges), dtype=bool)
     ends = edges.tolist()
     cyc = cycles.tolist()
     deg = [0] * n
-    state = [False] * len(edges)
+    cover = [0] * len(edges)
+    chosen = [False] * len(cyc)
     n_moves = max(1, int(sweeps * len(cyc)))
     picks = rng.integers(0, len(cyc), size=n_moves).tolist()
     coins = rng.random(n_moves).tolist()
     ratio = (t_end / t_start) ** (1.0 / max(n_moves - 1, 1))
     temp = t_start
     for pick, coin in zip(picks, coins, strict=True):
+        temp *= ratio
         c = cyc[pick]
-        missing = [e for e in c if not state[e]]
-        toggled, sign = (missing, 1) if missing else (c, -1)
+        if chosen[pick]:
+            sign, flips = -1, [e for e in c if cover[e] == 1]
+        else:
+            sign, flips = 1, [e for e in c if cover[e] == 0]
+            if not flips:
+                continue  # H already holds this cycle: adding it changes nothing
         change: dict[int, int] = {}
-        for e in toggled:
+        for e in flips:
             i, j = ends[e]
             change[i] = change.get(i, 0) + sign
             change[j] = change.get(j, 0) + sign
@@ -132,11 +146,11 @@ def anneal(
         if delta <= 0 or coin < math.exp(-delta / temp):
             for v, dv in change.items():
                 deg[v] += dv
-            for e in toggled:
-                state[e] = sign > 0
-        temp *= ratio
-    in_h[:] = state
-    return in_h
+            for e in c:
+                cover[e] += sign
+            chosen[pick] = sign > 0
+    selected[:] = chosen
+    return selected, np.asarray(cover, dtype=np.int64) > 0
 
 
 def paper_graph(
@@ -155,13 +169,14 @@ def paper_graph(
     th = auto_theta(X, theta_k) if theta is None else float(theta)
     g_edges, g_weights = theta_graph(X, th)
     cycles = four_cycles(n, g_edges, max_cycles, rng)
-    in_h = anneal(n, g_edges, cycles, rng, sweeps=sweeps)
+    selected, in_h = anneal(n, g_edges, cycles, rng, sweeps=sweeps)
     edges, weights = g_edges[in_h], g_weights[in_h]
     deg = np.bincount(edges.ravel(), minlength=n)
     info = {
         "theta": th,
         "g_theta_edges": float(len(g_edges)),
         "cycles": float(len(cycles)),
+        "selected_cycles": float(selected.sum()),
         "h_edges": float(len(edges)),
         "isolated": float(np.sum(deg == 0)),
         "degree_energy": float(degree_energy(deg)),
