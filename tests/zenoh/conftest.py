@@ -19,6 +19,7 @@ import pytest
 import zenoh
 
 from service import wire
+from service.core.walk import random_walk
 from service.core.world import noisy_bearings, preset
 from service.engine import Engine
 from service.settings import GraphSettings, Settings, StoreSettings, ZenohSettings
@@ -68,11 +69,11 @@ def recv(handler: zenoh.handlers.Handler[T], what: str) -> T:
     return wait_for(handler.try_recv, what)
 
 
-def make_settings(db: Path, port: int, **zenoh_fields: object) -> Settings:
-    """Service settings on ``db`` with the node listening on ``tcp/127.0.0.1:port``; graph off (quick training)."""
+def make_settings(db: Path, port: int, *, graph: bool = False, **zenoh_fields: object) -> Settings:
+    """Service settings on ``db`` with the node listening on ``tcp/127.0.0.1:port``; graph off unless asked."""
     return Settings(
         store=StoreSettings(path=db, synchronous="NORMAL"),
-        graph=GraphSettings(enabled=False),
+        graph=GraphSettings(enabled=graph, min_observations=200),
         zenoh=ZenohSettings(listen=[f"tcp/127.0.0.1:{port}"], **zenoh_fields),  # type: ignore[arg-type]
     )
 
@@ -83,6 +84,20 @@ def survey(n_per_cell: int, seed: int = 0, robot_id: str = "surveyor") -> list[w
     rng = np.random.default_rng(seed)
     xy, _cells = world.random_positions(n_per_cell, rng)
     bearings = noisy_bearings(world, xy, 0.05, rng)
+    return [
+        wire.Observation(
+            robot_id=robot_id, bearings=b.tolist(), position=wire.Position(x=float(p[0]), y=float(p[1])), t=float(i)
+        )
+        for i, (b, p) in enumerate(zip(bearings, xy, strict=True))
+    ]
+
+
+def walk(n: int, seed: int = 0, robot_id: str = "walker") -> list[wire.Observation]:
+    """``n`` time-ordered observations of a 0.2 m-step random walk in the paper world (0.01 rad noise)."""
+    world = preset("paper")
+    rng = np.random.default_rng(seed)
+    xy = random_walk(world, n, 0.2, rng)
+    bearings = noisy_bearings(world, xy, 0.01, rng)
     return [
         wire.Observation(
             robot_id=robot_id, bearings=b.tolist(), position=wire.Position(x=float(p[0]), y=float(p[1])), t=float(i)

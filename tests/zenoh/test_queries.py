@@ -4,13 +4,26 @@ from __future__ import annotations
 
 import json
 import threading
+from pathlib import Path
 
 import pytest
 import zenoh
 
 from service import wire
 
-from .conftest import DEADLINE_S, Service, ask, connect, err_json, metric_value, ok_json, survey
+from .conftest import (
+    DEADLINE_S,
+    Service,
+    ask,
+    connect,
+    err_json,
+    free_port,
+    make_settings,
+    metric_value,
+    ok_json,
+    survey,
+    walk,
+)
 
 BEARINGS: list[float | None] = [-1.9, -1.0, 1.0, 1.9]
 GOOD = {"bearings": BEARINGS}
@@ -78,6 +91,24 @@ def test_distance_is_not_ready_without_a_graph(client: zenoh.Session) -> None:
     assert "graph" in err.error
     bad = err_json(ask(client, wire.distance_key(), json.dumps({"a": GOOD["bearings"]})))
     assert (bad.status, bad.field) == (422, "b")
+
+
+def test_distance_answers_once_a_graph_model_exists(tmp_path: Path) -> None:
+    svc = Service(make_settings(tmp_path / "bearloc.db", free_port(), graph=True))
+    try:
+        svc.node.start()
+        walked = walk(300)
+        with connect(svc.port) as session:
+            query = {"a": walked[0].bearings, "b": walked[60].bearings}
+            before = err_json(ask(session, wire.distance_key(), json.dumps(query)))
+            assert before.status == 409
+            svc.engine.observe_many(walked)
+            assert "graph" in svc.engine.train(wire.TrainRequest()).parts
+            got = wire.DistanceAnswer.model_validate(ok_json(ask(session, wire.distance_key(), json.dumps(query))))
+        assert got == svc.engine.distance(wire.DistanceQuery.model_validate(query))
+        assert got.distance > 0 and len(got.path) >= 2
+    finally:
+        svc.close()
 
 
 def test_queries_are_counted_in_telemetry(trained: Service, client: zenoh.Session) -> None:
