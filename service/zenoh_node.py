@@ -400,8 +400,7 @@ class ZenohNode:
                 query = channel.recv()
             except zenoh.ZError:
                 return
-            started = time.perf_counter()
-            self._respond(query, key, started, partial(answer, _payload(query)))
+            self._respond(query, key, time.perf_counter(), partial(answer, _payload(query)))
 
     def _localize_loop(self, channel: zenoh.handlers.Handler[zenoh.Query], key: str) -> None:
         """Answer localize queries; single queries already waiting in the channel are answered together.
@@ -425,23 +424,30 @@ class ZenohNode:
                     queries.append(more)
             except zenoh.ZError:
                 return
-            started = time.perf_counter()
-            singles: list[tuple[zenoh.Query, wire.LocalizeQuery]] = []
-            for query in queries:
-                try:
-                    request = read_localize(_payload(query))
-                except RejectedInputError as r:
-                    self._respond(query, key, started, _raiser(r))
-                    continue
-                if isinstance(request, wire.LocalizeBatch):
-                    self._respond(query, key, started, partial(self._engine.localize_batch, request))
-                else:
-                    singles.append((query, request))
-            if singles:
-                answers = self._localize_together([q for _, q in singles])
-                for (query, _), result in zip(singles, answers, strict=True):
-                    compute = _raiser(result) if isinstance(result, Exception) else partial(_same, result)
-                    self._respond(query, key, started, compute)
+            try:
+                self._answer_localize_group(queries, key)
+            except Exception:  # a bug must not stop the worker; unanswered queries end empty when dropped
+                log.exception("zenoh: localize group of %d queries failed", len(queries))
+
+    def _answer_localize_group(self, queries: list[zenoh.Query], key: str) -> None:
+        """Answer queries received together; the single ones through one vectorised engine call."""
+        started = time.perf_counter()
+        singles: list[tuple[zenoh.Query, wire.LocalizeQuery]] = []
+        for query in queries:
+            try:
+                request = read_localize(_payload(query))
+            except RejectedInputError as r:
+                self._respond(query, key, started, _raiser(r))
+                continue
+            if isinstance(request, wire.LocalizeBatch):
+                self._respond(query, key, started, partial(self._engine.localize_batch, request))
+            else:
+                singles.append((query, request))
+        if singles:
+            answers = self._localize_together([q for _, q in singles])
+            for (query, _), result in zip(singles, answers, strict=True):
+                compute = _raiser(result) if isinstance(result, Exception) else partial(_same, result)
+                self._respond(query, key, started, compute)
 
     def _localize_together(self, queries: list[wire.LocalizeQuery]) -> list[wire.Estimate | Exception]:
         """One estimate (or the error for that query) per query, vectorised when there are several."""
@@ -463,7 +469,10 @@ class ZenohNode:
         with query:  # leaving the block finalises the query, so the caller's get() ends then
             ok = self._reply(query, compute)
             # counted before finalising: once the caller's get() ends, the metrics already show it
-            self._engine.telemetry.observe_query(key, ok, time.perf_counter() - started)
+            try:
+                self._engine.telemetry.observe_query(key, ok, time.perf_counter() - started)
+            except Exception:
+                log.exception("zenoh: telemetry for %s failed", key)
 
     def _reply(self, query: zenoh.Query, compute: Callable[[], BaseModel]) -> bool:
         """Compute and send one reply; ``True`` when it was not an error. Never raises."""

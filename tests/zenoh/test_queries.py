@@ -176,3 +176,18 @@ def test_waiting_queries_are_answered_together_each_with_its_own_answer(
             _assert_same_estimate(wire.Estimate.model_validate(ok_json(reply)), expected)
     # one vectorised call for every parseable query (the unparseable one never reaches the engine)
     assert batch_sizes == [7 if with_bad else 8]
+
+
+def test_an_engine_failure_answers_500_and_the_worker_goes_on(
+    trained: Service, client: zenoh.Session, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    real = trained.engine.list_models
+
+    def broken() -> wire.ModelList:
+        raise RuntimeError("store unreachable")
+
+    monkeypatch.setattr(trained.engine, "list_models", broken)
+    err = err_json(ask(client, wire.models_key()))
+    assert (err.status, err.error) == (500, "internal error")  # no internals leak to the caller
+    monkeypatch.setattr(trained.engine, "list_models", real)
+    assert wire.ModelList.model_validate(ok_json(ask(client, wire.models_key()))) == real()
