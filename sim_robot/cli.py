@@ -156,5 +156,9 @@ def run(args: argparse.Namespace) -> int:
             )
         robot = SimRobot(config, world, sensor, link)
         final = robot.run(args.steps, stop, emit, args.report_every)
+        # Stopping now: a second Ctrl-C must not turn a clean exit into a kill (Python restores the
+        # default handlers while it finalises, so it would); ignored handlers are left alone.
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
     emit(final, final=True)
     return 0

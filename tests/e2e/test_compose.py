@@ -1,0 +1,71 @@
+"""The docker deployment: ``docker-compose config`` validation and the files it names.
+
+No Docker engine runs here; :mod:`tests.e2e.test_compose_loopback` runs the
+containers' commands on loopback instead.  The config test needs Debian's
+``docker-compose`` binary (``.ci/system-deps`` installs it) and skips, saying
+so, when it is absent.
+"""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+
+import pytest
+import yaml
+import zenoh
+
+from tests.e2e.harness import REPO
+
+DOCKER = REPO / "docker"
+
+
+@pytest.mark.skipif(
+    shutil.which("docker-compose") is None,
+    reason="docker-compose binary not installed (apt-get install docker-compose)",
+)
+def test_docker_compose_config_accepts_the_file() -> None:
+    out = subprocess.run(
+        ["docker-compose", "-f", str(DOCKER / "compose.yaml"), "config"], capture_output=True, text=True, timeout=60
+    )
+    assert out.returncode == 0, out.stderr
+    resolved = yaml.safe_load(out.stdout)
+    services = resolved["services"]
+    assert set(services) == {"router", "service", "trainer", "robot-survey", "robot-localize"}
+    assert services["router"]["image"].startswith("eclipse/zenoh:")
+    assert services["service"]["build"]["dockerfile"] == "docker/Dockerfile"
+    assert any(int(p["target"]) == 8000 for p in services["service"]["ports"])
+    assert any(v["target"] == "/data" and v["type"] == "volume" for v in _volumes(services["service"]))
+    for name in ("robot-survey", "robot-localize"):
+        command = services[name]["command"]
+        assert command[command.index("--connect") + 1] == "tcp/router:7447"
+    assert services["service"]["environment"]["BEARLOC_ZENOH__CONNECT"] == '["tcp/router:7447"]'
+
+
+def _volumes(service: dict[str, object]) -> list[dict[str, str]]:
+    out = []
+    for v in service.get("volumes", []):  # type: ignore[attr-defined]
+        if isinstance(v, str):  # short syntax "source:target[:mode]"
+            source, target = v.split(":")[:2]
+            out.append(
+                {"source": source, "target": target, "type": "bind" if source.startswith((".", "/")) else "volume"}
+            )
+        else:
+            out.append(v)
+    return out
+
+
+def test_router_config_is_a_valid_zenoh_router_config_without_multicast() -> None:
+    cfg = zenoh.Config.from_file(str(DOCKER / "zenoh-router.json5"))
+    assert cfg.get_json("mode") == '"router"'
+    assert cfg.get_json("scouting/multicast/enabled") == "false"
+    assert cfg.get_json("listen/endpoints") == '["tcp/0.0.0.0:7447"]'
+
+
+def test_image_is_slim_non_root_and_health_checked() -> None:
+    lines = [line.strip() for line in (DOCKER / "Dockerfile").read_text().splitlines()]
+    assert any(line.startswith("FROM python:") and line.endswith("-slim") for line in lines)
+    users = [line.split()[1] for line in lines if line.startswith("USER ")]
+    assert users and users[-1] not in ("root", "0")
+    assert any(line.startswith("HEALTHCHECK") for line in lines)
+    assert "/healthz" in (DOCKER / "Dockerfile").read_text()
