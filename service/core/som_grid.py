@@ -63,7 +63,8 @@ def widths(epochs: int, start: float, end: float) -> NDArray[np.float64]:
 def classical_mds(D: NDArray[np.float64], dims: int = 2) -> NDArray[np.float64]:
     """Classical (Torgerson) MDS of a finite distance matrix ``D (N, N)`` -> ``(N, dims)`` coordinates.
 
-    Axes come out sorted by decreasing eigenvalue, i.e. the longest extent first.
+    Axes come out sorted by decreasing eigenvalue, i.e. the longest extent
+    first, with a deterministic sign.
     """
     n = len(D)
     D2 = D**2
@@ -71,9 +72,13 @@ def classical_mds(D: NDArray[np.float64], dims: int = 2) -> NDArray[np.float64]:
     if n <= dims + 1:
         lam, V = np.linalg.eigh(B)
     else:
-        lam, V = eigsh(B, k=dims, which="LA")
+        start = np.sin(np.arange(1, n + 1, dtype=np.float64))  # fixed start vector: ARPACK's is random
+        lam, V = eigsh(B, k=dims, which="LA", v0=start)
     order = np.argsort(lam)[::-1][:dims]
-    return np.asarray(V[:, order] * np.sqrt(np.maximum(lam[order], 0.0)), dtype=np.float64)
+    Y = V[:, order] * np.sqrt(np.maximum(lam[order], 0.0))
+    # eigenvectors have no sign: fix it (largest-magnitude coordinate positive) so results are reproducible
+    signs = np.sign(Y[np.argmax(np.abs(Y), axis=0), np.arange(Y.shape[1])])
+    return np.asarray(Y * np.where(signs == 0, 1.0, signs), dtype=np.float64)
 
 
 def grid_on_plane(Y: NDArray[np.float64], rows: int, cols: int) -> NDArray[np.float64]:
