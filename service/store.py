@@ -22,11 +22,12 @@ commit's fsync.
 from __future__ import annotations
 
 import json
+import os
 import sqlite3
 import threading
 import time
 from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -154,6 +155,16 @@ def _decode_bearings(blob: bytes) -> NDArray[np.float64]:
     return np.frombuffer(blob, dtype="<f8").astype(np.float64)
 
 
+class StoreOpenError(RuntimeError):
+    """The store file cannot be opened for writing; the message says which file and the likely cause."""
+
+    def __init__(self, path: Path, cause: sqlite3.Error) -> None:
+        where = path if path.exists() else path.parent
+        hint = "" if os.access(where, os.W_OK) else f" ({where} is not writable: read-only file or file system?)"
+        super().__init__(f"cannot open the store {path} for writing: {cause}{hint}")
+        self.path = path
+
+
 class Store:
     """SQLite store; safe to share between threads; :meth:`close` when done."""
 
@@ -169,10 +180,14 @@ class Store:
         self._readers: list[sqlite3.Connection] = []
         self._local = threading.local()
         self._closed = False
-        self._writer = self._connect()
-        with self._write_lock:
-            self._writer.executescript(_SCHEMA)
-            self._writer.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+        self._write_failure: str | None = None  # the last write's SQLite error until a write succeeds (readiness)
+        try:
+            self._writer = self._connect()
+            with self._write_lock:
+                self._writer.executescript(_SCHEMA)
+                self._writer.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+        except sqlite3.Error as exc:
+            raise StoreOpenError(self.path, exc) from exc
 
     # -- connections ----------------------------------------------------------------
 
@@ -201,13 +216,36 @@ class Store:
             if self._closed:
                 raise RuntimeError("store is closed")
             conn = self._writer
-            conn.execute("BEGIN IMMEDIATE")
             try:
-                yield conn
-            except BaseException:
-                conn.execute("ROLLBACK")
+                conn.execute("BEGIN IMMEDIATE")
+                try:
+                    yield conn
+                    conn.execute("COMMIT")
+                except BaseException:
+                    # SQLite may already have rolled back (disk full, I/O error): never mask the real error
+                    if conn.in_transaction:
+                        with suppress(sqlite3.Error):
+                            conn.execute("ROLLBACK")
+                    raise
+            except sqlite3.Error as exc:
+                self._write_failure = f"{type(exc).__name__}: {exc}"
                 raise
-            conn.execute("COMMIT")
+            self._write_failure = None
+
+    def check_writable(self) -> None:
+        """Raise the last write failure's kind again unless a tiny probe write now succeeds (for readiness).
+
+        Costs nothing while writes succeed; after a failed write (disk full, read-only file)
+        it retries one small write, so readiness comes back by itself once the cause is gone.
+        """
+        if self._write_failure is None:
+            return
+        with self._transaction() as conn:
+            conn.execute(
+                "INSERT INTO state (key, value) VALUES ('write_probe', ?)"
+                " ON CONFLICT(key) DO UPDATE SET value = excluded.value",
+                (str(time.time()),),
+            )
 
     def close(self) -> None:
         """Close every connection (the WAL is checkpointed by SQLite on the last close)."""

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import re
+import sqlite3
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -66,6 +67,16 @@ async def bearloc_error_handler(request: Request, exc: Exception) -> JSONRespons
     return JSONResponse(detail(field_loc(exc.field, request), exc.message, error_type(exc)), status_code=exc.status)
 
 
+async def store_error_handler(request: Request, exc: Exception) -> JSONResponse:
+    """The store cannot write (disk full, read-only file, I/O error) -> 503 saying so; the client may retry."""
+    return JSONResponse(
+        detail(["body"], f"store unavailable: {exc}", "store_unavailable"),
+        status_code=503,
+        headers={"Retry-After": "5"},
+    )
+
+
 def install(app: FastAPI) -> None:
     """Register the handlers on ``app``."""
     app.add_exception_handler(BearlocError, bearloc_error_handler)
+    app.add_exception_handler(sqlite3.Error, store_error_handler)

@@ -18,6 +18,7 @@ import uvicorn
 from service.api.app import create_app
 from service.bootstrap import build
 from service.settings import Settings
+from service.store import StoreOpenError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -72,6 +73,10 @@ def serve(settings: Settings) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """Entry point of ``bearloc serve``."""
-    serve(settings_from_args(args))
+    """Entry point of ``bearloc serve``; exit status 2 with one clear line when the store cannot be opened."""
+    try:
+        serve(settings_from_args(args))
+    except StoreOpenError as exc:
+        logging.getLogger("bearloc").error("%s", exc)
+        return 2
     return 0

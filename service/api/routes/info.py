@@ -40,8 +40,9 @@ def readyz(engine: EngineDep) -> Response:
     """200 when the store answers (ingest works), 503 otherwise; ``model_version`` is null until a model is active."""
     try:
         engine.store.max_observation_id()
+        engine.store.check_writable()
     except Exception as exc:  # any store failure means "not ready", with its kind
-        reply = wire.ErrorReply(error=f"store unavailable: {type(exc).__name__}", status=503)
+        reply = wire.ErrorReply(error=f"store unavailable: {type(exc).__name__}: {exc}", status=503)
         return json_response(reply, status_code=503)
     snap = engine.snapshot
     body = {"ready": True, "model_version": None if snap is None else snap.version}
