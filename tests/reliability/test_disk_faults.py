@@ -1,0 +1,170 @@
+"""A full disk and a read-only database file: a clear error, readiness false, nothing corrupt, then recovery.
+
+The service runs as its own process inside a private mount namespace
+(``unshare -m``) whose data folder is a small tmpfs, so the test can really fill
+the disk and really remount it read-only (root ignores file permission bits,
+so ``chmod`` would prove nothing).  The test enters that namespace with
+``nsenter`` to fill/free the disk, to remount, and to run
+``PRAGMA integrity_check`` on the file.  Skipped (with the reason) where the
+machine does not allow mount namespaces.
+"""
+
+from __future__ import annotations
+
+import os
+import shlex
+import shutil
+import subprocess
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import httpx
+import pytest
+
+from tests.api.servers import REPO, free_port, survey, wait_healthy
+
+TMPFS_SIZE = "8m"
+
+
+def _namespaces_work() -> str | None:
+    """``None`` when ``unshare -m`` + a tmpfs mount work here, else why not."""
+    if not (shutil.which("unshare") and shutil.which("nsenter")):
+        return "unshare/nsenter not installed"
+    probe = subprocess.run(
+        ["unshare", "-m", "sh", "-c", "mount -t tmpfs -o size=1m tmpfs /mnt && mount -o remount,ro /mnt"],
+        capture_output=True,
+        text=True,
+    )
+    return None if probe.returncode == 0 else f"no mount namespace here: {probe.stderr.strip()}"
+
+
+WHY_NOT = _namespaces_work()
+pytestmark = pytest.mark.skipif(WHY_NOT is not None, reason=str(WHY_NOT))
+
+
+class MountedService:
+    """``python -m service`` with its SQLite file on a private tmpfs of ``TMPFS_SIZE``."""
+
+    def __init__(self, folder: Path) -> None:
+        self.folder = folder
+        folder.mkdir(parents=True, exist_ok=True)
+        self.db = folder / "bearloc.db"
+        self.port = free_port()
+        self.base_url = f"http://127.0.0.1:{self.port}"
+        service = f"{sys.executable} -m service --host 127.0.0.1 --port {self.port} --db {self.db}"
+        script = f"mount -t tmpfs -o size={TMPFS_SIZE} tmpfs {folder} && exec {service}"
+        env = {**os.environ, "BEARLOC_ZENOH__ENABLED": "false", "BEARLOC_LOG_LEVEL": "warning", "PYTHONPATH": str(REPO)}
+        self.proc = subprocess.Popen(["unshare", "-m", "sh", "-c", script], env=env, cwd=REPO, stderr=subprocess.PIPE)
+        wait_healthy(self.base_url, proc=self.proc)  # type: ignore[arg-type]
+
+    def inside(self, command: str) -> subprocess.CompletedProcess[str]:
+        """Run a shell command in the service's mount namespace (where the tmpfs is)."""
+        return subprocess.run(
+            ["nsenter", "-t", str(self.proc.pid), "-m", "sh", "-c", command], capture_output=True, text=True
+        )
+
+    def integrity(self) -> str:
+        """``PRAGMA integrity_check`` of the service's file, run from a separate process."""
+        return self.inside(f"sqlite3 {self.db} 'PRAGMA integrity_check'").stdout.strip()
+
+    def stop(self) -> str:
+        """SIGTERM, wait; what the service wrote to stderr."""
+        self.proc.terminate()
+        try:
+            _, err = self.proc.communicate(timeout=30)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            _, err = self.proc.communicate()
+        return err.decode(errors="replace")
+
+
+@pytest.fixture
+def mounted(tmp_path: Path) -> Iterator[MountedService]:
+    svc = MountedService(tmp_path / "data")
+    yield svc
+    svc.stop()
+
+
+def _post(c: httpx.Client, batch: list[dict[str, object]]) -> httpx.Response:
+    return c.post("/observations", json={"observations": batch})
+
+
+def _assert_clear_store_error(r: httpx.Response) -> None:
+    assert r.status_code == 503, r.text
+    item = r.json()["detail"][0]
+    assert item["type"] == "store_unavailable"
+    assert "store" in item["msg"]
+
+
+def test_full_disk_gives_a_clear_error_readiness_false_and_nothing_corrupt(mounted: MountedService) -> None:
+    acked: list[dict[str, object]] = []
+    with httpx.Client(base_url=mounted.base_url, timeout=30) as c:
+        first = survey(5, seed=1, robot="before")
+        assert _post(c, first).status_code == 202
+        acked += first
+        mounted.inside(f"dd if=/dev/zero of={mounted.folder}/filler bs=64k 2>/dev/null; true")
+        refused = None
+        for k in range(60):  # until the store cannot take more (the WAL may still have room for a few)
+            batch = survey(20, seed=100 + k, robot="during")
+            r = _post(c, batch)
+            if r.status_code == 202:
+                acked += batch
+                continue
+            refused = r
+            break
+        assert refused is not None, "the disk never filled"
+        _assert_clear_store_error(refused)
+        ready = c.get("/readyz")
+        assert ready.status_code == 503 and "store" in ready.json()["error"]
+        assert c.get("/healthz").status_code == 200  # alive, just not ready
+        assert mounted.integrity() == "ok"
+
+        mounted.inside(f"rm -f {mounted.folder}/filler")
+        assert c.get("/readyz").status_code == 200
+        after = survey(2, seed=7, robot="after")
+        assert _post(c, after).status_code == 202
+        acked += after
+        stored = {
+            (o["robot_id"], o["t"]) for o in c.get("/observations", params={"limit": 10_000}).json()["observations"]
+        }
+    assert {(o["robot_id"], o["t"]) for o in acked} <= stored
+    assert mounted.integrity() == "ok"
+
+
+SEED = """
+from service.store import NewObservation, Store
+import numpy as np
+store = Store("{db}")
+store.add_observations([NewObservation("seed", float(i), np.full(4, 0.1 * i), None, None, "rest") for i in range(50)])
+store.close()
+"""
+
+
+def test_read_only_database_file_refuses_to_start_with_a_clear_error_and_stays_intact(tmp_path: Path) -> None:
+    folder = tmp_path / "ro"
+    folder.mkdir()
+    db = folder / "bearloc.db"
+    service = f"{sys.executable} -m service --host 127.0.0.1 --port {free_port()} --db {db}"
+    script = "; ".join(
+        [
+            f"mount -t tmpfs -o size={TMPFS_SIZE} tmpfs {folder}",
+            f"{sys.executable} -c {shlex.quote(SEED.format(db=db))}",
+            f"sha256sum {db} > {tmp_path}/before.sha",
+            f"mount -o remount,ro {folder}",
+            f"timeout 60 {service}; echo exit=$?",
+            f"sha256sum {db} > {tmp_path}/after.sha",
+            f"echo integrity=$(sqlite3 file:{db}?immutable=1 'PRAGMA integrity_check')",
+            f"echo rows=$(sqlite3 file:{db}?immutable=1 'SELECT COUNT(*) FROM observations')",
+        ]
+    )
+    env = {**os.environ, "BEARLOC_ZENOH__ENABLED": "false", "PYTHONPATH": str(REPO)}
+    done = subprocess.run(["unshare", "-m", "sh", "-c", script], env=env, cwd=REPO, capture_output=True, text=True)
+    out = done.stdout.splitlines()
+    assert "exit=2" in out, done.stdout + done.stderr  # refused to start, no traceback, no half-started server
+    errors = [line for line in done.stderr.splitlines() if "ERROR" in line]
+    assert len(errors) == 1 and str(db) in errors[0] and "not writable" in errors[0], done.stderr
+    assert "Traceback" not in done.stderr
+    assert "integrity=ok" in out and "rows=50" in out
+    before, after = ((tmp_path / n).read_text().split()[0] for n in ("before.sha", "after.sha"))
+    assert before == after  # not one byte changed
