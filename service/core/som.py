@@ -7,7 +7,9 @@ generalised median).  Each training vertex is weighted by the area it stands
 for on the manifold (``r_k^2``, its squared geodesic distance to its ``k``-th
 nearest vertex), so a walk that lingers in one corner does not pull the
 neurons there: the map spreads over the ground the walk covered, not over its
-visit counts.  It is initialised from a classical-MDS embedding of the
+visit counts.  ``k`` (``density_k``, default 50) must exceed the handful of
+consecutive samples a single pass leaves in a neighbourhood, or the estimate
+measures the walk's step rather than its coverage.  It is initialised from a classical-MDS embedding of the
 same distances (a grid laid at the embedding's quantiles, the longest axis
 along the longer grid side), so the map starts untwisted.  Because geodesic
 distances track ground distance, its neurons spread evenly on the ground and
@@ -157,7 +159,7 @@ class GeodesicSOM:
         sigma_end: float = 0.3,
         neighborhood: str = "gaussian",
         init: str = "mds",
-        density_k: int = 15,
+        density_k: int = 50,
         random_seed: int | None = None,
     ) -> None:
         _check_grid(rows, cols, epochs)
