@@ -13,7 +13,7 @@ reaches only this orchestrator, which then stops them in order):
    model version, each robot's recent accuracy (share of its newest 100
    estimates in its true cell, judged by the robot itself, which knows where it is);
 5. on Ctrl-C, SIGTERM, or after ``--seconds`` (env ``DEMO_SECONDS``) stops the
-   robots (SIGINT: each prints its final score), then the service, and prints
+   robots (SIGTERM: each prints its final score), then the service, and prints
    a summary table.
 
 ``--attach URL`` runs only the training / status loop against a service that
@@ -202,12 +202,17 @@ class Demo:
         return child
 
     def stop_all(self) -> list[tuple[str, int]]:
-        """Robots first (SIGINT, they print a final score), then the service (SIGTERM); returns exit statuses."""
+        """Robots first, then the service, all with SIGTERM; returns exit statuses.
+
+        A robot that is running handles SIGTERM and prints its final score; one
+        still starting up (no handler yet) just ends, quietly (a SIGINT there
+        would raise KeyboardInterrupt in the middle of an import).
+        """
         codes = []
         robots = [c for c in self.children if c.role != "service"]
         for child in robots:
             if child.proc.poll() is None:
-                child.proc.send_signal(signal.SIGINT)
+                child.proc.send_signal(signal.SIGTERM)
         for child in robots:
             codes.append((child.name, child.stop(sig=None)))
         if self.service is not None:
@@ -261,9 +266,14 @@ class Demo:
                     self.maybe_train(http, robots)
                     if self.last_model is not None and not self.localizers_started and not self.args.attach:
                         self.localizers_started = True
-                        for i, rid in enumerate(LOCALIZE_IDS):
-                            self.start_robot(rid, survey=False, seed=100 + i)
-                        _log(self.started, f"started localizing robots {', '.join(LOCALIZE_IDS)} (bearings only)")
+                        started = [
+                            self.start_robot(rid, survey=False, seed=100 + i) for i, rid in enumerate(LOCALIZE_IDS)
+                        ]
+                        pids = " ".join(f"{c.name}={c.proc.pid}" for c in started)
+                        _log(
+                            self.started,
+                            f"started localizing robots {', '.join(LOCALIZE_IDS)} (bearings only); pids: {pids}",
+                        )
                     if time.monotonic() >= next_status:
                         next_status += self.args.every
                         _log(self.started, self.status_line(robots, http.models()))
