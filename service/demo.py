@@ -334,11 +334,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--db", default="data/demo.db", help="the demo's SQLite file, emptied at start (default data/demo.db)"
     )
     parser.add_argument("--rate", type=float, default=10.0, help="observations per second per robot (default 10)")
-    parser.add_argument("--speed", type=float, default=0.6, help="robot speed, m/s (default 0.6)")
+    parser.add_argument("--speed", type=float, default=1.0, help="robot speed, m/s (default 1.0)")
     parser.add_argument("--noise-deg", type=float, default=2.0, help="bearing noise std, degrees (default 2)")
     parser.add_argument("--p-unseen", type=float, default=0.05, help="probability a landmark is unseen (default 0.05)")
     parser.add_argument("--train-at", type=int, default=150, help="labelled observations before the first training")
-    parser.add_argument("--retrain-every", type=float, default=20.0, help="seconds between retrainings (0: never)")
+    parser.add_argument("--retrain-every", type=float, default=10.0, help="seconds between retrainings (0: never)")
     parser.add_argument("--every", type=float, default=3.0, help="seconds between status lines (default 3)")
     parser.add_argument("--attach", metavar="URL", default=None, help="no processes: train/report against this service")
 
