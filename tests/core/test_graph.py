@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -171,7 +172,7 @@ def test_unknown_positions_come_back_nan(walk: tuple[np.ndarray, np.ndarray]) ->
 @pytest.mark.parametrize("method", METHOD_NAMES)
 def test_arrays_round_trip_through_npz(graphs: dict[str, GeodesicGraph], method: str, tmp_path: Path) -> None:
     g = graphs[method]
-    arrays = g.to_arrays()
+    arrays: dict[str, Any] = g.to_arrays()
     assert all(np.asarray(v).dtype.kind in "if" for v in arrays.values())
     np.savez(tmp_path / "g.npz", **arrays)
     with np.load(tmp_path / "g.npz", allow_pickle=False) as f:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -73,7 +74,7 @@ def test_options_are_checked_with_the_choices_listed() -> None:
 
 def test_round_trip_through_npz(som: GeodesicSOM, walk: tuple[np.ndarray, np.ndarray], tmp_path: Path) -> None:
     X, _ = walk
-    arrays = som.to_arrays()
+    arrays: dict[str, Any] = som.to_arrays()
     assert all(np.asarray(v).dtype.kind in "if" for v in arrays.values())
     np.savez(tmp_path / "som.npz", **arrays)
     with np.load(tmp_path / "som.npz", allow_pickle=False) as f:
@@ -81,7 +82,8 @@ def test_round_trip_through_npz(som: GeodesicSOM, walk: tuple[np.ndarray, np.nda
     assert np.array_equal(back.neuron_of(X[:50]), som.neuron_of(X[:50]))
 
     euc = EuclideanSOM(5, 3, random_seed=0).fit(X)
-    np.savez(tmp_path / "euc.npz", **euc.to_arrays())
+    euc_arrays: dict[str, Any] = euc.to_arrays()
+    np.savez(tmp_path / "euc.npz", **euc_arrays)
     with np.load(tmp_path / "euc.npz", allow_pickle=False) as f:
         euc_back = EuclideanSOM.from_arrays(dict(f))
     assert np.array_equal(euc_back.neuron_of(X), euc.labels_)
