@@ -56,7 +56,7 @@ class MountedService:
         script = f"mount -t tmpfs -o size={TMPFS_SIZE} tmpfs {folder} && exec {service}"
         env = {**os.environ, "BEARLOC_ZENOH__ENABLED": "false", "BEARLOC_LOG_LEVEL": "warning", "PYTHONPATH": str(REPO)}
         self.proc = subprocess.Popen(["unshare", "-m", "sh", "-c", script], env=env, cwd=REPO, stderr=subprocess.PIPE)
-        wait_healthy(self.base_url, proc=self.proc)  # type: ignore[arg-type]
+        wait_healthy(self.base_url, proc=self.proc)
 
     def inside(self, command: str) -> subprocess.CompletedProcess[str]:
         """Run a shell command in the service's mount namespace (where the tmpfs is)."""

@@ -26,6 +26,7 @@ from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis.errors import Unsatisfiable
 from schemathesis import GenerationMode
 from schemathesis.checks import not_a_server_error
+from schemathesis.core.result import Ok
 from schemathesis.specs.openapi.checks import (
     content_type_conformance,
     response_headers_conformance,
@@ -38,8 +39,8 @@ from tests.api.servers import ThreadServer
 
 __all__ = ["trained"]  # the module-scoped trained server of tests/api, reused here
 
-#: examples per operation and generation mode; 19 operations x 2 modes stay well under a minute on 2 cores
-EXAMPLES_PER_MODE = 25
+#: examples per operation and generation mode; 16 operations x 2 modes stay under a minute on 2 cores
+EXAMPLES_PER_MODE = 50
 #: the checks every answer must pass: no 5xx, and conformance to the document
 CHECKS: list[Callable[..., Any]] = [
     not_a_server_error,
@@ -96,6 +97,7 @@ def test_every_operation_answers_without_5xx_and_as_documented(
     counts: dict[str, int] = {}
     failures: list[str] = []
     for result in schema.get_all_operations():
+        assert isinstance(result, Ok), f"the service's own document has an invalid operation: {result}"
         op = result.ok()
         for mode in (GenerationMode.POSITIVE, GenerationMode.NEGATIVE):
             counts[f"{op.label} [{mode.value}]"] = _fuzz_operation(op, mode, trained.base_url, failures)
@@ -109,8 +111,8 @@ def test_every_operation_answers_without_5xx_and_as_documented(
     assert {"POST /localize", "POST /observations", "POST /models/train", "DELETE /models/{version}"} <= operations
     # body-taking routes really were fuzzed in both modes (not short-circuited to a handful of cases)
     for name in ("POST /localize", "POST /observations", "POST /distance"):
-        for mode in ("positive", "negative"):
-            assert counts[f"{name} [{mode}]"] >= EXAMPLES_PER_MODE // 2, (name, mode)
+        for label in ("positive", "negative"):
+            assert counts[f"{name} [{label}]"] >= EXAMPLES_PER_MODE // 2, (name, label)
 
 
 def _with_life_cycle_links(doc: dict[str, Any]) -> dict[str, Any]:

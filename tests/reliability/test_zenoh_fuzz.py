@@ -41,7 +41,7 @@ N = WORLD.n_landmarks
 PROBE = "fuzz-probe"
 BLOCK = zenoh.CongestionControl.BLOCK
 ROBOT_ID = re.compile(wire.ROBOT_ID_PATTERN)
-FUZZ = settings(max_examples=120, deadline=None, database=None, suppress_health_check=list(HealthCheck))
+FUZZ = settings(max_examples=200, deadline=None, database=None, suppress_health_check=list(HealthCheck))
 
 numbers = st.floats(allow_nan=True, allow_infinity=True) | st.integers(-(10**30), 10**30)
 json_scalars = st.none() | st.booleans() | numbers | st.text(max_size=20)
