@@ -65,7 +65,7 @@ RETRY_MS = 500
 #: labelled observations the running accuracy is measured over (per measure), and per robot
 WINDOW = 300
 ROBOT_WINDOW = 100
-#: newest labelled observations scored per refresh at most (bounds the work after a burst)
+#: newest labelled observations read and scored per refresh at most (bounds the work after a burst or a restart)
 MAX_SCORED = 200
 
 
@@ -129,7 +129,9 @@ class DashboardHub:
     def _score_new_observations(self) -> None:
         """Truths from the labelled observations stored since the last refresh; score them under every measure."""
         n_landmarks = len(self._engine.world_info().landmarks)
-        arrays = self._engine.store.observation_arrays(n_landmarks, after_id=self._after_id, labelled=True)
+        arrays = self._engine.store.observation_arrays(
+            n_landmarks, after_id=self._after_id, labelled=True, newest=MAX_SCORED
+        )  # only the newest rows: the first refresh after a restart must not read the whole history
         if len(arrays) == 0:
             return
         self._after_id = int(arrays.ids[-1])
@@ -140,9 +142,8 @@ class DashboardHub:
                     self._robots.setdefault(robot_id, _RobotView()).truth = (float(x), float(y), int(arrays.cells[i]))
         if not self._engine.ready:
             return
-        start = max(0, len(arrays) - MAX_SCORED)
         queries = []
-        rows = range(start, len(arrays))
+        rows = range(len(arrays))
         for i in rows:
             bearings = [None if math.isnan(v) else float(v) for v in arrays.X[i]]
             if all(b is None for b in bearings):
