@@ -5,7 +5,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test bench check fmt clean
+.PHONY: demo test bench soak check fmt clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -20,8 +20,15 @@ test: $(STAMP)
 	@bash .ci/system-deps
 	$(PY) -m pytest -q
 
+# Benchmarks run as modules from the repo root (python -m bench.X), so that
+# bench/service.py never shadows the `service` package.
 bench: $(STAMP)
-	$(PY) bench/core.py
+	$(PY) -m bench.core
+	$(PY) -m bench.graph
+	$(PY) -m bench.service
+
+soak: $(STAMP)
+	$(PY) -m bench.soak
 
 check: $(STAMP)
 	$(VENV)/bin/ruff check .
