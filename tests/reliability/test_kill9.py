@@ -112,7 +112,7 @@ def test_kill9_during_training_keeps_the_last_fully_written_model(tmp_path: Path
 
     trainer = threading.Thread(target=train)
     trainer.start()
-    time.sleep(took / 2)  # training the same data takes about as long again: this lands in its middle
+    time.sleep(took * 0.4)  # training the same data takes about as long again: this lands inside it
     first.kill9()
     trainer.join(timeout=60)
     assert "error" in outcome, f"training finished before the kill ({took:.2f} s): {outcome}"
