@@ -62,8 +62,6 @@ def test_demo_seconds_ends_by_itself_with_a_summary_table(tmp_path: Path) -> Non
     rows = summary_rows(text)
     assert set(rows) == {"s1", "s2", "l1", "l2"}
     assert [rows[r][1] for r in ("s1", "s2", "l1", "l2")] == ["survey", "survey", "localize", "localize"]
-    for robot in ("l1", "l2"):
-        assert int(rows[robot][3]) > 0  # the localizing robots got estimates back
     assert re.search(r"exit statuses: s1 0, s2 0, l1 0, l2 0, service (0|-15)", text)
     pids = started_pids(text)
     assert set(pids) == {"service", "s1", "s2", "l1", "l2"}
@@ -89,7 +87,7 @@ def test_ctrl_c_stops_every_process_it_started(tmp_path: Path) -> None:
     reader = threading.Thread(target=read, daemon=True)
     reader.start()
     try:
-        wait_for(lambda: any("started localizing robots" in line for line in lines), "the localizing robots start", 90)
+        wait_for(lambda: re.search(r"  l1 +\d+\.\d%  l2 +\d+\.\d%", "".join(lines)), "both localizers scored", 120)
         proc.send_signal(signal.SIGINT)  # what Ctrl-C sends to the demo (its children run in their own sessions)
         assert proc.wait(timeout=90) == 0
     finally:
@@ -99,7 +97,10 @@ def test_ctrl_c_stops_every_process_it_started(tmp_path: Path) -> None:
     reader.join(timeout=10)
     text = "".join(lines)
     assert "stopping (signal)" in text
-    assert set(summary_rows(text)) == {"s1", "s2", "l1", "l2"}
+    rows = summary_rows(text)
+    assert set(rows) == {"s1", "s2", "l1", "l2"}
+    for robot in ("l1", "l2"):
+        assert int(rows[robot][3]) > 0  # the localizing robots got estimates back through zenoh
     pids = started_pids(text)
     assert set(pids) == {"service", "s1", "s2", "l1", "l2"}
     assert all(gone(pid) for pid in pids.values())

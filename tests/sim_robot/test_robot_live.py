@@ -37,21 +37,25 @@ def test_survey_robot_feeds_labelled_observations_and_announces_itself(service: 
         robot = SimRobot(
             RobotConfig("surv", speed=1.0, rate=50, survey=True, seed=1), paper_world(), BearingSensor(), link
         )
-        walker = threading.Thread(target=robot.run, args=(150, stop), kwargs={"linger_s": 0})
+        walker = threading.Thread(target=robot.run, args=(None, stop), kwargs={"linger_s": 0})
         walker.start()
         try:
             wait_for(lambda: alive(service, "surv"), "the service sees surv's liveliness token")
+            wait_for(lambda: robot.steps >= 150, "the robot walks 150 steps")
         finally:
+            stop.set()
             walker.join()
+    sent = robot.tracker.sent
     wait_for(lambda: alive(service, "surv") is False, "the token is withdrawn when the robot closes")
     with HttpClient(service.url) as http:
         stored = wait_for(
-            lambda: [r for r in http.robots().robots if r.robot_id == "surv" and r.n_observations == 150],
-            "all 150 observations stored",
+            lambda: [r for r in http.robots().robots if r.robot_id == "surv" and r.n_observations == sent],
+            f"all {sent} observations stored",
         )
         assert stored
-        rows = http.get_json("/observations?robot=surv&limit=200")["observations"]
+        rows = http.get_json("/observations?robot=surv&limit=1000")["observations"]
     world = paper_world()
+    assert len(rows) == sent
     for row in rows:
         assert row["position"] is not None
         assert row["cell"] == int(world.cell_of((row["position"]["x"], row["position"]["y"]))[0])
