@@ -38,7 +38,7 @@ Rules, decided here and documented once:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Literal, Self
 
 import numpy as np
@@ -46,7 +46,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.special import chdtrc
 
 from .errors import InvalidInputError, NotReadyError
-from .metrics import GaussianCells
+from .metrics import FusedScorer, GaussianCells
 from .stats import CellStats, validate_bearings
 
 MEASURES: tuple[str, ...] = ("euclidean", "naive_bayes", "mahalanobis")
@@ -103,6 +103,8 @@ class FittedCells:
         usable: ``(K,)`` cells with enough samples.
         log_prior: ``(K,)`` log prior probability of each cell (``-inf`` where unusable).
         scorers: measure name -> its :class:`GaussianCells`.
+        fused: measure name -> a :class:`FusedScorer` of it with the Mahalanobis measure
+            (the posterior and the unknown-place test in one pass).
     """
 
     means: NDArray[np.float64]
@@ -112,6 +114,11 @@ class FittedCells:
     usable: NDArray[np.bool_]
     log_prior: NDArray[np.float64]
     scorers: dict[str, GaussianCells]
+    fused: dict[str, FusedScorer] = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        maha = self.scorers["mahalanobis"]
+        object.__setattr__(self, "fused", {name: FusedScorer(sc, maha) for name, sc in self.scorers.items()})
 
     @property
     def any_usable(self) -> bool:
@@ -326,3 +333,32 @@ class CellClassifier:
         dof = np.sum(~np.isnan(Xv), axis=1)
         # chdtrc is chi2.sf as a plain ufunc, without scipy.stats' per-call framework overhead.
         return np.asarray(chdtrc(dof, d2_best) < level, dtype=np.bool_)
+
+    def predict_proba_distance(
+        self, X: ArrayLike, metric: str
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int64]]:
+        """Posteriors under ``metric`` and the unknown test's inputs, in one scoring pass.
+
+        Returns ``(proba (m, n_cells), d2 (m,), dof (m,))``: :meth:`predict_proba`,
+        the squared Mahalanobis distance of each vector to its Mahalanobis best cell
+        (what :meth:`unknown` tests) and the number of landmarks each vector sees.
+        Equal to the separate calls up to rounding.
+        """
+        fitted, Xv, has_nan = self._ready(X, metric)
+        fused = fitted.fused[metric].score(Xv, "proba", has_nan)
+        n = Xv.shape[1]
+        dof = np.sum(~np.isnan(Xv), axis=1) if has_nan else np.full(Xv.shape[0], n, dtype=np.int64)
+        return fused.scores, fused.d2_best, dof
+
+    def predict_proba_unknown(
+        self, X: ArrayLike, metric: str, level: float = 1e-3
+    ) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+        """:meth:`predict_proba` under ``metric`` and :meth:`unknown` at ``level``, in one scoring pass.
+
+        Returns ``(proba (m, n_cells), unknown (m,) bool)``, equal to the two separate
+        calls up to rounding (see :class:`~service.core.metrics.FusedScorer`).
+        """
+        if not (0.0 < level < 1.0):
+            raise InvalidInputError(f"level must lie in (0, 1), got {level!r}", field="level")
+        proba, d2, dof = self.predict_proba_distance(X, metric)
+        return proba, np.asarray(chdtrc(dof, d2) < level, dtype=np.bool_)

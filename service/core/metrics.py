@@ -85,6 +85,42 @@ def factor_covariances(cov: NDArray[np.float64], reg: float) -> tuple[NDArray[np
 Output = Literal["joint", "log_proba", "proba"]
 
 
+def _chart_features(sub: NDArray[np.float64], marg: _Marginal) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """Chart coordinates ``y = wrap(x - centre)`` ``(s, B)`` and the features ``[y_j y_l (j <= l), y_j, 1]``
+    ``(n_features, B)`` of a block of fully seen sub-vectors ``sub`` ``(B, s)``."""
+    y = np.subtract(sub.T, marg.centre[:, None], order="C")
+    y -= TWO_PI * np.rint(y * (1.0 / TWO_PI))
+    n_pairs = marg.pairs[0].size
+    B = y.shape[1]
+    feats = np.empty((marg.joint_weights_t.shape[1], B))
+    if B <= 64:
+        np.multiply(y[marg.pairs[0]], y[marg.pairs[1]], out=feats[:n_pairs])
+    else:  # row by row beats fancy indexing on long rows
+        for f, (j, l) in enumerate(zip(marg.pairs[0], marg.pairs[1], strict=True)):
+            np.multiply(y[j], y[l], out=feats[f])
+    feats[n_pairs:-1] = y
+    feats[-1] = 1.0
+    return y, feats
+
+
+def _normalise(z: NDArray[np.float64], output: Output) -> None:
+    """Turn joint log-likelihoods ``z`` (``(U, B)`` or ``(U,)``, cells along axis 0) into ``output``, in place."""
+    if output != "joint":
+        z -= z.max(axis=0)
+        # The clip (see EXP_FLOOR) changes a probability below 1e-304 by less than 1e-304.
+        np.maximum(z, EXP_FLOOR, out=z)
+        if output == "proba":
+            np.exp(z, out=z)
+            z *= 1.0 / z.sum(axis=0)
+        else:
+            z -= np.log(np.exp(z).sum(axis=0))
+
+
+def _unsafe_rows(y: NDArray[np.float64], marg: _Marginal) -> NDArray[np.intp]:
+    """Columns of chart coordinates ``y`` ``(s, B)`` where some residual may wrap (the direct path scores them)."""
+    return np.flatnonzero((np.abs(y) >= marg.bound[:, None]).any(axis=0))
+
+
 @dataclass(frozen=True)
 class _Marginal:
     """One missing-pattern's marginal Gaussians: everything the scorer needs for rows seeing ``idx``.
@@ -236,15 +272,7 @@ class GaussianCells:
                 else:
                     sub = X[np.ix_(rows[start:stop], marg.idx)]
                 z = self._joint_block(sub, marg)  # (U, B): cells along rows keeps the reductions fast
-                if output != "joint":
-                    z -= z.max(axis=0)
-                    # The clip (see EXP_FLOOR) changes a probability below 1e-304 by less than 1e-304.
-                    np.maximum(z, EXP_FLOOR, out=z)
-                    if output == "proba":
-                        np.exp(z, out=z)
-                        z *= 1.0 / z.sum(axis=0)
-                    else:
-                        z -= np.log(np.exp(z).sum(axis=0))
+                _normalise(z, output)
                 if rows is None:
                     if full:
                         out[start:stop] = z.T
@@ -260,27 +288,19 @@ class GaussianCells:
         """``log p(x | cell) + log prior``, ``(U, B)``, of one block of fully seen sub-vectors ``sub`` ``(B, s)``."""
         if sub.shape[0] == 1:
             return self._joint_one(sub[0], marg)
-        # Chart coordinates y = wrap(x - centre), landmarks along rows: (s, B).
-        y = np.subtract(sub.T, marg.centre[:, None], order="C")
-        y -= TWO_PI * np.rint(y * (1.0 / TWO_PI))
-        n_pairs = marg.pairs[0].size
-        B = y.shape[1]
-        feats = np.empty((marg.joint_weights_t.shape[1], B))
-        if B <= 64:
-            np.multiply(y[marg.pairs[0]], y[marg.pairs[1]], out=feats[:n_pairs])
-        else:  # row by row beats fancy indexing on long rows
-            for f, (j, l) in enumerate(zip(marg.pairs[0], marg.pairs[1], strict=True)):
-                np.multiply(y[j], y[l], out=feats[f])
-        feats[n_pairs:-1] = y
-        feats[-1] = 1.0
+        y, feats = _chart_features(sub, marg)
         z = marg.joint_weights_t @ feats
-        unsafe = np.flatnonzero((np.abs(y) >= marg.bound[:, None]).any(axis=0))
+        unsafe = _unsafe_rows(y, marg)
         if unsafe.size:
-            cols = self.cols
-            r = wrap(sub[unsafe, None, :] - marg.mean[None, cols, :])  # (u, U, s)
-            d2 = np.einsum("uki,kij,ukj->ku", r, marg.precision[cols], r)
-            z[:, unsafe] = marg.joint_const[:, None] - 0.5 * d2
+            z[:, unsafe] = self._joint_direct(sub[unsafe], marg)
         return z
+
+    def _joint_direct(self, sub: NDArray[np.float64], marg: _Marginal) -> NDArray[np.float64]:
+        """``log p(x | cell) + log prior``, ``(U, u)``, by wrapping every residual (rows that may wrap)."""
+        cols = self.cols
+        r = wrap(sub[:, None, :] - marg.mean[None, cols, :])  # (u, U, s)
+        d2 = np.einsum("uki,kij,ukj->ku", r, marg.precision[cols], r)
+        return marg.joint_const[:, None] - 0.5 * d2
 
     def _joint_one(self, x: NDArray[np.float64], marg: _Marginal) -> NDArray[np.float64]:
         """:meth:`_joint_block` for a single vector ``x`` ``(s,)``, with fewer, smaller numpy calls."""
@@ -313,3 +333,173 @@ class GaussianCells:
             d2[target] = np.einsum("mki,kij,mkj->mk", r, marg.precision, r)
             log_norm[target] = marg.log_norm
         return d2, log_norm
+
+
+@dataclass(frozen=True)
+class _FusedMarginal:
+    """One missing pattern's weights for scoring a measure and the Mahalanobis measure with one product.
+
+    ``weights_t @ features`` gives ``(R, B)`` joint log-likelihoods of the usable cells: the
+    measure's ``U`` rows first, then (unless the measure is the Mahalanobis one) the
+    Mahalanobis measure's ``U`` rows.
+    """
+
+    measure: _Marginal
+    mahalanobis: _Marginal
+    weights_t: NDArray[np.float64]  # (U, n_features) or (2U, n_features)
+    maha_rows: slice  # rows of weights_t that belong to the Mahalanobis measure
+
+    @property
+    def shared(self) -> bool:
+        """Whether the measure is the Mahalanobis one (one block of rows serves both)."""
+        return self.maha_rows.start == 0
+
+
+@dataclass(frozen=True)
+class FusedScores:
+    """Scores of ``m`` vectors under one measure plus their Mahalanobis best cell and distance.
+
+    Attributes:
+        scores: ``(m, K)`` the measure's output (joint, log posterior or posterior).
+        best: ``(m,)`` 0-based index of the most probable cell under the Mahalanobis measure.
+        d2_best: ``(m,)`` squared Mahalanobis distance to that cell (over the seen landmarks).
+    """
+
+    scores: NDArray[np.float64]
+    best: NDArray[np.intp]
+    d2_best: NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class FusedScorer:
+    """Score with ``measure`` and find the Mahalanobis best cell and distance in one pass.
+
+    Localising needs both the chosen measure's posterior and, for the unknown-place
+    test, the squared Mahalanobis distance to the Mahalanobis measure's best cell.
+    Both measures share the cells, the chart and hence the features of every vector
+    (same means, same usable cells), so one matrix product of the stacked weights
+    gives both joint log-likelihoods; the distance to the best cell is read back
+    from its joint log-likelihood (``d² = 2 (log_norm + log prior - joint)``), so the
+    unknown test costs no further pass.  Equal to :meth:`GaussianCells.score` plus
+    :meth:`GaussianCells.squared_distances` up to rounding.
+
+    Attributes:
+        measure: the scorer of the chosen measure.
+        mahalanobis: the Mahalanobis measure's scorer (may be ``measure`` itself).
+    """
+
+    measure: GaussianCells
+    mahalanobis: GaussianCells
+    _cache: dict[bytes, _FusedMarginal] = field(init=False, repr=False, default_factory=dict)
+
+    def __post_init__(self) -> None:
+        a, b = self.measure, self.mahalanobis
+        if not (np.array_equal(a.cols, b.cols) and np.array_equal(a.centre, b.centre) and a.mean.shape == b.mean.shape):
+            raise ValueError("fused scorers must share their cells and chart centre")
+
+    def _fused(self, seen: NDArray[np.bool_]) -> _FusedMarginal:
+        """The stacked weights of the pattern ``seen`` ``(L,)``, cached per pattern."""
+        key = seen.tobytes()
+        found = self._cache.get(key)
+        if found is not None:
+            return found
+        m = self.measure.marginal(seen)
+        h = self.mahalanobis.marginal(seen)
+        U = m.joint_weights_t.shape[0]
+        if self.measure is self.mahalanobis:
+            weights_t, rows = m.joint_weights_t, slice(0, U)
+        else:
+            weights_t, rows = np.ascontiguousarray(np.vstack((m.joint_weights_t, h.joint_weights_t))), slice(U, 2 * U)
+        found = _FusedMarginal(m, h, weights_t, rows)
+        self._cache[key] = found
+        return found
+
+    def score(self, X: NDArray[np.float64], output: Output = "proba", has_nan: bool | None = None) -> FusedScores:
+        """Score ``X`` ``(m, L)`` (radians, NaN = unseen; each row sees a landmark); see the class docs.
+
+        ``output`` is as for :meth:`GaussianCells.score`; ``has_nan=False`` when the
+        caller knows no bearing is NaN (skips a scan).
+        """
+        if X.shape[0] == 1:
+            return self._score_one(X[0], output, has_nan)
+        m, K = X.shape[0], self.measure.n_cells
+        cols = self.measure.cols
+        full = cols.size == K
+        out = np.empty((m, K)) if full else np.full((m, K), 0.0 if output == "proba" else -np.inf)
+        best = np.empty(m, dtype=np.intp)
+        d2_best = np.empty(m)
+        L = X.shape[1]
+        for marg, rows in self.measure._groups(X, has_nan):
+            seen = np.zeros(L, dtype=bool)
+            seen[marg.idx] = True
+            fm = self._fused(seen)
+            n = m if rows is None else rows.size
+            for start in range(0, n, BLOCK_ROWS):
+                stop = min(start + BLOCK_ROWS, n)
+                if rows is None:
+                    sub = X[start:stop] if marg.all_seen else X[start:stop, marg.idx]
+                    target: slice | NDArray[np.intp] = slice(start, stop)
+                else:
+                    target = rows[start:stop]
+                    sub = X[np.ix_(rows[start:stop], marg.idx)]
+                z, zh = self._joint_block(sub, fm)
+                b = np.argmax(zh, axis=0)  # read zh before normalising z, which may be a view of the same rows
+                best[target] = cols[b]
+                d2_best[target] = 2.0 * (fm.mahalanobis.joint_const[b] - zh[b, np.arange(b.size)])
+                _normalise(z, output)
+                if full:
+                    out[target] = z.T
+                elif rows is None:
+                    out[target, cols] = z.T
+                else:
+                    out[np.ix_(rows[start:stop], cols)] = z.T
+        return FusedScores(out, best, d2_best)
+
+    def _joint_block(
+        self, sub: NDArray[np.float64], fm: _FusedMarginal
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Joint log-likelihoods ``(U, B)`` of the measure and of the Mahalanobis measure, for ``sub`` ``(B, s)``.
+
+        The two are views of the same rows when the measure is the Mahalanobis one.
+        """
+        y, feats = _chart_features(sub, fm.measure)
+        z_all = fm.weights_t @ feats
+        unsafe = _unsafe_rows(y, fm.measure)
+        U = fm.measure.joint_weights_t.shape[0]
+        z, zh = z_all[:U], z_all[fm.maha_rows]
+        if unsafe.size:
+            z[:, unsafe] = self.measure._joint_direct(sub[unsafe], fm.measure)
+            if not fm.shared:
+                zh[:, unsafe] = self.mahalanobis._joint_direct(sub[unsafe], fm.mahalanobis)
+        return z, zh
+
+    def _score_one(self, x: NDArray[np.float64], output: Output, has_nan: bool | None) -> FusedScores:
+        """:meth:`score` of one vector ``x`` ``(L,)``, with as few and as small numpy calls as possible."""
+        if has_nan is False or (has_nan is None and not np.isnan(x).any()):
+            found = self._cache.get(self.measure._all_seen_key)
+            fm = found if found is not None else self._fused(np.ones(x.shape[0], dtype=bool))
+            sub = x
+        else:
+            fm = self._fused(~np.isnan(x))
+            sub = x[fm.measure.idx]
+        marg = fm.measure
+        y = sub - marg.centre
+        y -= TWO_PI * np.rint(y * (1.0 / TWO_PI))
+        if (np.abs(y) >= marg.bound).any():
+            z = self.measure._joint_direct(sub[None, :], marg)[:, 0]
+            zh = z if fm.shared else self.mahalanobis._joint_direct(sub[None, :], fm.mahalanobis)[:, 0]
+        else:
+            z_all = fm.weights_t @ np.concatenate((y[marg.pairs[0]] * y[marg.pairs[1]], y, _ONE))
+            zh = z_all[fm.maha_rows]
+            z = z_all[: marg.joint_weights_t.shape[0]]
+        b = int(zh.argmax())
+        d2 = 2.0 * (float(fm.mahalanobis.joint_const[b]) - float(zh[b]))
+        _normalise(z, output)  # after reading zh, which may be a view of the same rows
+        cols = self.measure.cols
+        K = self.measure.n_cells
+        if cols.size == K:
+            scores = z[None, :]
+        else:
+            scores = np.full((1, K), 0.0 if output == "proba" else -np.inf)
+            scores[0, cols] = z
+        return FusedScores(scores, np.array([cols[b]], dtype=np.intp), np.array([d2]))

@@ -1,0 +1,93 @@
+"""The fused localize scoring (one pass for the posterior and the unknown test) equals the separate calls."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from numpy.typing import NDArray
+
+from service.core.angles import wrap
+from service.core.classifier import MEASURES, CellClassifier
+from service.core.errors import InvalidInputError
+from service.core.metrics import FusedScorer
+from service.core.world import World
+
+
+def _model(paper: World, *, cells_seen: int | None = None) -> CellClassifier:
+    """A classifier on noisy bearings of the paper room; ``cells_seen`` leaves the later cells unusable."""
+    rng = np.random.default_rng(11)
+    positions, cells = paper.random_positions(40, rng)
+    X = wrap(paper.bearings(positions) + rng.normal(0.0, 0.05, size=(positions.shape[0], 4)))
+    if cells_seen is not None:
+        keep = cells <= cells_seen
+        X, cells = X[keep], cells[keep]
+    return CellClassifier(15).fit(X, cells)
+
+
+def _probes(paper: World) -> NDArray[np.float64]:
+    """In-room, far-away, wrapping (uniform on the circle) and partly unseen bearing vectors, ``(m, 4)``."""
+    rng = np.random.default_rng(12)
+    inside = wrap(paper.bearings(paper.random_positions(6, rng)[0]) + rng.normal(0.0, 0.05, size=(90, 4)))
+    far = paper.bearings(rng.uniform((-8.0, -8.0), (12.0, 14.0), size=(40, 2)))
+    anywhere = rng.uniform(-np.pi, np.pi, size=(40, 4))  # many of these lie outside the no-wrap band
+    P = np.vstack([inside, far, anywhere])
+    P[rng.random(P.shape) < 0.2] = np.nan
+    P[np.isnan(P).all(axis=1), 2] = 0.5
+    return P
+
+
+@pytest.mark.parametrize("metric", MEASURES)
+@pytest.mark.parametrize("cells_seen", [None, 9])
+def test_fused_equals_predict_proba_and_unknown(paper: World, metric: str, cells_seen: int | None) -> None:
+    clf = _model(paper, cells_seen=cells_seen)
+    P = _probes(paper)
+    proba, d2, dof = clf.predict_proba_distance(P, metric)
+    np.testing.assert_allclose(proba, clf.predict_proba(P, metric), rtol=1e-9, atol=1e-12)
+    best = clf.predict(P, "mahalanobis") - 1
+    rows = np.arange(P.shape[0])
+    np.testing.assert_allclose(d2, clf.mahalanobis_sq(P)[rows, best], rtol=1e-9)
+    np.testing.assert_array_equal(dof, np.sum(~np.isnan(P), axis=1))
+    for level in (1e-3, 0.2):
+        fused_proba, unknown = clf.predict_proba_unknown(P, metric, level)
+        np.testing.assert_array_equal(unknown, clf.unknown(P, level))
+        np.testing.assert_array_equal(fused_proba, proba)
+    assert 0 < clf.unknown(P, 1e-3).sum() < P.shape[0], "the probes must exercise both answers"
+
+
+@pytest.mark.parametrize("metric", MEASURES)
+def test_single_vector_path_equals_the_batch_path(paper: World, metric: str) -> None:
+    clf = _model(paper, cells_seen=12)
+    P = _probes(paper)
+    proba, d2, _ = clf.predict_proba_distance(P, metric)
+    fused = clf.fitted_.fused[metric]
+    for i in range(P.shape[0]):
+        one_proba, one_d2, one_dof = clf.predict_proba_distance(P[i], metric)
+        assert one_proba.shape == (1, 15) and one_d2.shape == (1,) and one_dof.shape == (1,)
+        np.testing.assert_allclose(one_proba[0], proba[i], rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(one_d2[0], d2[i], rtol=1e-9)
+        scores = fused.score(P[i : i + 1], "joint")
+        np.testing.assert_allclose(scores.scores[0], clf.joint_log_likelihood(P[i], metric)[0], rtol=1e-12)
+        assert scores.best[0] == np.argmax(clf.joint_log_likelihood(P[i], "mahalanobis")[0])
+
+
+def test_fused_log_proba_output(paper: World) -> None:
+    clf = _model(paper)
+    P = _probes(paper)
+    fused = clf.fitted_.fused["naive_bayes"]
+    expected = clf.predict_log_proba(P, "naive_bayes")
+    np.testing.assert_allclose(fused.score(P, "log_proba").scores, expected, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(fused.score(P[:1], "log_proba").scores, expected[:1], rtol=1e-9, atol=1e-9)
+
+
+def test_fused_scorer_refuses_scorers_of_other_cells(paper: World) -> None:
+    a = _model(paper).fitted_.scorers
+    b = _model(paper, cells_seen=9).fitted_.scorers
+    with pytest.raises(ValueError, match="share"):
+        FusedScorer(a["euclidean"], b["mahalanobis"])
+
+
+def test_fused_refuses_a_bad_level(paper: World) -> None:
+    clf = _model(paper)
+    with pytest.raises(InvalidInputError) as err:
+        clf.predict_proba_unknown(np.zeros(4), "euclidean", level=1.0)
+    assert err.value.field == "level"
