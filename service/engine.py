@@ -182,10 +182,9 @@ class Engine:
         tags: Sequence[tuple[str | None, float | None]],
     ) -> list[wire.Estimate]:
         """Estimates for the rows of ``X`` (``(m, n_landmarks)`` radians) under one measure."""
-        clf = snap.classifier
-        P = clf.predict_proba(X, metric)
+        # one scoring pass for the posterior and the unknown-place test (the Mahalanobis best cell and d²)
+        P, unknown = snap.classifier.predict_proba_unknown(X, metric, self.settings.model.unknown_level)
         best = np.argmax(P, axis=1) + 1
-        unknown = clf.unknown(X, self.settings.model.unknown_level)
         pos = P @ snap.centres
         # model_construct: every value below is computed here from a validated model, so re-validating the
         # 1 + n_cells floats of each estimate would only cost time on the hot path
