@@ -67,6 +67,7 @@ class Telemetry:
         )
         self._model_version = Gauge("bearloc_model_version", "active model version (0 = none)", registry=r)
         self._request_children: dict[tuple[str, str, int], tuple[Any, Any]] = {}
+        self._query_children: dict[tuple[str, bool], tuple[Any, Any]] = {}
         self._snapshots = Counter(
             "bearloc_snapshots_published", "model snapshots published (training, activation, online)", registry=r
         )
@@ -95,8 +96,15 @@ class Telemetry:
 
     def observe_query(self, key: str, ok: bool, seconds: float) -> None:
         """One zenoh query on ``key`` answered (``ok`` = not ``reply_err``) after ``seconds``."""
-        self._queries.labels(key=key, ok="true" if ok else "false").inc()
-        self._query_latency.labels(key=key).observe(seconds)
+        children = self._query_children.get((key, ok))
+        if children is None:  # as in observe_request: one labels() lookup per label set, not per query
+            children = (
+                self._queries.labels(key=key, ok="true" if ok else "false"),
+                self._query_latency.labels(key=key),
+            )
+            self._query_children[(key, ok)] = children
+        children[0].inc()
+        children[1].observe(seconds)
 
     def set_model_version(self, version: int) -> None:
         """The active model version is now ``version`` (0 when none)."""
