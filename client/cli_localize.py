@@ -22,13 +22,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def format_estimate(est: wire.Estimate) -> str:
-    """A short human-readable answer: cell, position, confidence."""
-    p = est.probabilities[est.cell - 1]
+    """A short human-readable answer: cell, position, confidence (or the SOM neuron of a neuron-only model)."""
     flag = "  (UNKNOWN place: fits no cell well)" if est.unknown else ""
-    return (
-        f"cell {est.cell}  p={p:.3f}  position ({est.position.x:.2f}, {est.position.y:.2f}) m  "
-        f"metric {est.metric}  model v{est.model_version}{flag}"
-    )
+    tail = f"metric {est.metric}  model v{est.model_version}{flag}"
+    if est.cell is None or est.position is None:
+        neuron = getattr(est, "neuron", None)  # present once the wire schema carries SOM answers
+        return f"neuron {neuron} (this model cannot place it on the map)  {tail}"
+    p = est.probabilities[est.cell - 1] if est.probabilities else float("nan")
+    return f"cell {est.cell}  p={p:.3f}  position ({est.position.x:.2f}, {est.position.y:.2f}) m  {tail}"
 
 
 def run(args: argparse.Namespace) -> int:

@@ -37,7 +37,8 @@ class AccuracyReport:
         accuracy: ``hits / estimates`` (NaN before the first estimate).
         recent_accuracy: share of hits among the newest ``window`` estimates
             (NaN before the first): shows the model getting better while it learns.
-        mean_error_m: mean distance between estimated and true position, metres (NaN before any).
+        mean_error_m: mean distance between estimated and true position, metres, over the
+            estimates that carry a position (NaN before any).
         unknown: estimates flagged ``unknown`` (fits no cell).
         model_version: model version of the latest estimate (``None`` before any).
     """
@@ -70,6 +71,7 @@ class AccuracyTracker:
         self.hits = 0
         self.unknown = 0
         self._error_sum = 0.0
+        self._positioned = 0
         self.model_version: int | None = None
 
     def sent_observation(self, t: float, truth: Truth) -> None:
@@ -85,11 +87,13 @@ class AccuracyTracker:
         if truth is None:
             return False
         self.estimates += 1
-        hit = estimate.cell == truth.cell
+        hit = estimate.cell == truth.cell  # a neuron-only estimate (cell None) is a miss
         self.hits += int(hit)
         self._recent.append(hit)
         self.unknown += int(estimate.unknown)
-        self._error_sum += math.hypot(estimate.position.x - truth.x, estimate.position.y - truth.y)
+        if estimate.position is not None:
+            self._positioned += 1
+            self._error_sum += math.hypot(estimate.position.x - truth.x, estimate.position.y - truth.y)
         self.model_version = estimate.model_version
         return True
 
@@ -102,7 +106,7 @@ class AccuracyTracker:
             hits=self.hits,
             accuracy=self.hits / n if n else math.nan,
             recent_accuracy=sum(self._recent) / len(self._recent) if self._recent else math.nan,
-            mean_error_m=self._error_sum / n if n else math.nan,
+            mean_error_m=self._error_sum / self._positioned if self._positioned else math.nan,
             unknown=self.unknown,
             model_version=self.model_version,
         )

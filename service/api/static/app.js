@@ -39,7 +39,7 @@ function draw() {
   const cw = world.width / world.cols, ch = world.height / world.rows;
   const state = dashboard.state;
   const shaded = chosenRobot(state);
-  const probs = shaded && shaded.estimate ? shaded.estimate.probabilities : null;
+  const probs = shaded && shaded.estimate ? shaded.estimate.probabilities : null; // null: neuron-only model
   const pmax = probs ? Math.max(...probs) : 1;
   // cells, shaded by P(cell | bearings) of the chosen robot
   for (let cell = 1; cell <= world.rows * world.cols; cell++) {
@@ -73,7 +73,7 @@ function draw() {
   // robots: truth (filled dot) and estimate (ring), joined by a line
   for (const r of state.robots) {
     const c = colour(r.robot_id);
-    const t = r.truth, e = r.estimate;
+    const t = r.truth, e = r.estimate && r.estimate.position ? r.estimate : null;
     if (t && e) {
       ctx.strokeStyle = c;
       ctx.setLineDash([4, 3]);
@@ -109,7 +109,7 @@ function chosenRobot(state) {
   if (!state || !state.robots.length) return null;
   const wanted = robotSelect.value;
   if (wanted) return state.robots.find((r) => r.robot_id === wanted) || null;
-  return state.robots.find((r) => r.estimate) || null;
+  return state.robots.find((r) => r.estimate && r.estimate.probabilities) || null;
 }
 
 // -- side panel -------------------------------------------------------------------------------
@@ -137,7 +137,7 @@ function renderPanel(state) {
         r.robot_id,
         r.alive ? "yes" : "no",
         String(r.n_observations),
-        e ? String(e.cell) : "–",
+        e ? (e.cell !== null ? String(e.cell) : "n" + e.neuron) : "–",
         e ? "v" + e.model_version : "–",
         r.running.n ? pct(r.running.accuracy) : "–",
       ]);
