@@ -36,12 +36,14 @@ from pydantic import BaseModel
 from service import wire
 from service.core import evaluate
 from service.core.classifier import CellClassifier
-from service.core.errors import BearlocError, InvalidInputError, NotReadyError
+from service.core.errors import BearlocError, InvalidInputError, NotFoundError, NotReadyError
 from service.core.graph import GeodesicGraph, build_graph
+from service.core.som_model import SomModel
 from service.core.stats import CellStats
 from service.core.world import World, preset
 from service.settings import Settings
 from service.snapshot import ClassifierOptions, Snapshot
+from service.som_answers import neuron_fields, som_estimates, som_summary
 from service.store import NewObservation, Store
 from service.telemetry import Telemetry
 
@@ -59,6 +61,16 @@ class _Robot:
     last_seen: float | None = None
     n_observations: int = 0
     alive: bool = False
+
+
+@dataclass(frozen=True)
+class _GraphRows:
+    """The stored rows a graph was built from, in vertex order: raw bearings ``(n, L)``, cells ``(n,)`` (0 = none),
+    positions ``(n, 2)`` (NaN = none)."""
+
+    X: NDArray[np.float64]
+    cells: NDArray[np.int64]
+    positions: NDArray[np.float64]
 
 
 @dataclass
@@ -101,6 +113,7 @@ class Engine:
         self._publisher: threading.Thread | None = None
         self._retrainer: threading.Thread | None = None
         self._retrain_lock = threading.Lock()
+        self._retrain_tried_at = 0  # newest observation id when the last background run started
 
     # -- life cycle -------------------------------------------------------------------------
 
@@ -181,7 +194,15 @@ class Engine:
         metric: str,
         tags: Sequence[tuple[str | None, float | None]],
     ) -> list[wire.Estimate]:
-        """Estimates for the rows of ``X`` (``(m, n_landmarks)`` radians) under one measure."""
+        """Estimates for the rows of ``X`` (``(m, n_landmarks)`` radians) under one measure.
+
+        With a SOM part each estimate also names its neuron; a snapshot without
+        usable cells (trained from unlabelled data) answers from the SOM alone.
+        """
+        level = self.settings.model.unknown_level
+        if not snap.has_cells and snap.som is not None:
+            return som_estimates(snap, X, metric, tags, level)
+        neurons = neuron_fields(snap.som, X, metric, level)
         # one scoring pass for the posterior and the unknown-place test (the Mahalanobis best cell and d²)
         P, unknown = snap.classifier.predict_proba_unknown(X, metric, self.settings.model.unknown_level)
         best = np.argmax(P, axis=1) + 1
@@ -199,6 +220,7 @@ class Engine:
                 model_version=snap.version,
                 robot_id=tags[i][0],
                 t=tags[i][1],
+                **neurons[i],
             )
             for i in range(X.shape[0])
         ]
@@ -341,20 +363,31 @@ class Engine:
     def _maybe_retrain(self, newest_id: int) -> None:
         """Start a background training run when ``graph.rebuild_every`` observations arrived after the active version.
 
-        Only once some version is active (the first training is always asked for),
-        and never two runs at once.  The run stores and activates a new version
-        like ``POST /models/train``; a failure is logged and tried again at the
-        next threshold crossing.
+        With no active version yet, the count starts at the first observation,
+        so a robot that only walks (no labels) gets a SOM model without anyone
+        asking.  Never two runs at once; the run stores and activates a new
+        version like ``POST /models/train`` (cells, graph and SOM, whatever the
+        data allows) while queries keep reading the old snapshot until the swap.
+        A failed run (e.g. not enough data) is logged and tried again only
+        after ``rebuild_every`` more observations.
         """
         every = self.settings.graph.rebuild_every
         snap = self._snapshot
-        if every is None or snap is None or self._stop.is_set() or newest_id - snap.watermark < every:
+        since = max(0 if snap is None else snap.watermark, self._retrain_tried_at)
+        if every is None or self._stop.is_set() or newest_id - since < every:
             return
         with self._retrain_lock:
             if self._retrainer is not None and self._retrainer.is_alive():
                 return
+            self._retrain_tried_at = newest_id
             self._retrainer = threading.Thread(target=self._retrain, name="bearloc-retrain", daemon=True)
             self._retrainer.start()
+
+    @property
+    def retraining(self) -> bool:
+        """Whether a background training run is in progress right now."""
+        retrainer = self._retrainer
+        return retrainer is not None and retrainer.is_alive()
 
     def _retrain(self) -> None:
         try:
@@ -508,8 +541,8 @@ class Engine:
             report["note"] = f"no held-out accuracy: {exc.message}"
         return report
 
-    def _maybe_graph(self, upto: int) -> tuple[GeodesicGraph | None, str | None]:
-        """Build the geodesic graph part from stored observations when allowed; ``(graph, why not)``.
+    def _maybe_graph(self, upto: int) -> tuple[GeodesicGraph | None, str | None, _GraphRows | None]:
+        """Build the geodesic graph part from stored observations when allowed; ``(graph, why not, its rows)``.
 
         Vertices are the newest ``graph.max_observations`` observations that see
         every landmark (labelled or not), grouped into one time-ordered stream
@@ -517,11 +550,11 @@ class Engine:
         """
         gs = self.settings.graph
         if not gs.enabled:
-            return None, "graph disabled in settings"
+            return None, "graph disabled in settings", None
         data = self.store.observation_arrays(self.world.n_landmarks, upto_id=upto)
         complete = np.flatnonzero(np.isfinite(data.X).all(axis=1))[-gs.max_observations :]
         if complete.size < gs.min_observations:
-            return None, f"{complete.size} complete observations < graph.min_observations={gs.min_observations}"
+            return None, f"{complete.size} complete observations < graph.min_observations={gs.min_observations}", None
         robots = sorted({data.robot_ids[i] for i in complete})
         index = {r: k for k, r in enumerate(robots)}
         segments = np.array([index[data.robot_ids[i]] for i in complete], dtype=np.int64)
@@ -531,29 +564,85 @@ class Engine:
             data.X[rows], segments=segments[order], positions=data.positions[rows], method=gs.method, step=gs.step
         )
         _warm_graph(graph)
-        return graph, None
+        return graph, None, _GraphRows(data.X[rows], data.cells[rows], data.positions[rows])
+
+    def _maybe_som(self, graph: GeodesicGraph | None, rows: _GraphRows | None) -> tuple[SomModel | None, str | None]:
+        """Fit the SOM part on ``graph`` when allowed; ``(som, why not)``.
+
+        The grid is ``graph.som_rows x graph.som_cols`` (the world's cell grid
+        by default); labelled rows among the graph's calibrate neurons to cells.
+        """
+        gs = self.settings.graph
+        if graph is None or rows is None:
+            return None, "no graph to fit a SOM on"
+        if not gs.som:
+            return None, "SOM disabled in settings (graph.som=false)"
+        n_rows, n_cols = gs.som_rows or self.world.rows, gs.som_cols or self.world.cols
+        if graph.n_vertices < n_rows * n_cols:
+            return None, f"{graph.n_vertices} graph vertices < {n_rows * n_cols} SOM neurons"
+        try:
+            som = SomModel.fit(
+                graph,
+                rows.X,
+                rows=n_rows,
+                cols=n_cols,
+                n_cells=self.world.n_cells,
+                cells=rows.cells,
+                positions=rows.positions,
+                epochs=gs.som_epochs,
+                random_seed=gs.som_seed,
+                reg=self.options.reg,
+                min_samples=self.options.min_samples,
+                priors=self.options.priors,
+            )
+        except BearlocError as exc:
+            return None, f"no SOM: {exc.message}"
+        if not som.classifier.fitted_.any_usable:
+            return None, f"no SOM neuron has model.min_samples={self.options.min_samples} training rows"
+        return som, None
 
     def train(self, req: wire.TrainRequest) -> wire.TrainAnswer:
-        """Train every part the stored data allows, store it as a new version, activate it when asked."""
+        """Train every part the stored data allows, store it as a new version, activate it when asked.
+
+        Parts: ``cells`` (labelled observations), ``graph`` and ``som`` (any
+        observations that see every landmark).  Unlabelled data alone gives a
+        SOM-only model; NotReadyError (409) when neither cells nor a SOM can be built.
+        """
         upto = self.store.max_observation_id()
         data = self.store.observation_arrays(self.world.n_landmarks, upto_id=upto, labelled=True)
-        if len(data) == 0:
-            raise NotReadyError("no labelled observations stored yet (send observations with a position or cell)")
-        stats = CellStats.from_data(data.X, data.cells, self.world.n_cells)
-        if not self.options.build(stats).usable_.any():
+        if len(data):
+            stats = CellStats.from_data(data.X, data.cells, self.world.n_cells)
+        else:
+            stats = CellStats.empty(self.world.n_cells, self.world.n_landmarks)
+        cells_ok = bool(len(data)) and bool(self.options.build(stats).usable_.any())
+        graph, graph_note, rows = self._maybe_graph(upto)
+        som, som_note = self._maybe_som(graph, rows)
+        if not cells_ok and som is None:
+            no_som = f"; no SOM either ({graph_note or som_note})"
+            if len(data) == 0:
+                raise NotReadyError(
+                    "no labelled observations stored yet (send observations with a position or cell)" + no_som
+                )
             raise NotReadyError(
                 f"not enough labelled observations: no cell has model.min_samples={self.options.min_samples} "
-                f"(per landmark pair) yet; {len(data)} labelled rows stored"
+                f"(per landmark pair) yet; {len(data)} labelled rows stored" + no_som
             )
-        report = self._held_out_report(data.X, data.cells)
+        if cells_ok:
+            report = self._held_out_report(data.X, data.cells)
+        else:
+            report = {"n_train": 0, "n_held_out": 0, "note": "no cell model (too few labelled rows): SOM only"}
         accuracy: dict[str, float] = report.get("accuracy", {})
-        best: str = self.settings.model.default_metric
+        # auto: the cell model's best measure; a SOM-only model uses Mahalanobis on its neurons
+        best: str = self.settings.model.default_metric if cells_ok else "mahalanobis"
         if accuracy:
             best = max(_MEASURE_ORDER, key=lambda m: (accuracy.get(m, -1.0), -_MEASURE_ORDER.index(m)))
-        graph, graph_note = self._maybe_graph(upto)
         report["counts"] = stats.counts.astype(int).tolist()
         if graph_note:
             report["graph"] = graph_note
+        if som is not None:
+            report["som"] = {k: v for k, v in som_summary(som).items() if k != "neurons"}
+        elif som_note and graph is not None:
+            report["som"] = {"note": som_note}
         meta: dict[str, Any] = {
             "created": time.time(),
             "n_observations": len(data),
@@ -563,7 +652,9 @@ class Engine:
             "world": self.world.name,
             "report": report,
         }
-        snap = Snapshot.build(self.world, stats, self.options, graph=graph, meta=meta)
+        if som is not None:
+            meta["som"] = som_summary(som)
+        snap = Snapshot.build(self.world, stats, self.options, graph=graph, som=som, meta=meta)
         blob = snap.to_npz_bytes()
         with self._write_lock:
             version = self.store.add_model(blob, snap.meta, activate=req.activate)
@@ -614,6 +705,13 @@ class Engine:
             out["online_observations"] = snap.online
             out["live_counts"] = snap.stats.counts.astype(int).tolist()
         return out
+
+    def som_info(self, version: int) -> wire.SomInfo:
+        """The SOM part of ``version``: grid, per-neuron counts, centroids and cells (NotFoundError 404 without one)."""
+        summary = self.store.model(version).meta.get("som")
+        if summary is None:
+            raise NotFoundError(f"model version {version} has no SOM part", field="version")
+        return wire.SomInfo.model_validate({"version": version, **summary})
 
     # -- world ------------------------------------------------------------------------------
 

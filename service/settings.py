@@ -121,6 +121,14 @@ class GraphSettings(_Group):
     )
     method: str = Field(default="walk", description="graph method of `service.core.graph.build_graph`: walk|knn|paper")
     step: float | None = Field(default=None, gt=0, description="robot step between observations, metres (if known)")
+    som: bool = Field(
+        default=True,
+        description="also fit a geodesic SOM on the graph (unsupervised cells: localize works with no labels at all)",
+    )
+    som_rows: int | None = Field(default=None, ge=1, description="SOM neuron rows; null = the world's cell rows")
+    som_cols: int | None = Field(default=None, ge=1, description="SOM neuron columns; null = the world's cell columns")
+    som_epochs: int = Field(default=30, ge=1, description="batch epochs of the SOM")
+    som_seed: int = Field(default=0, ge=0, description="seed of the SOM's random generator (training is reproducible)")
 
 
 class ZenohSettings(_Group):

@@ -9,7 +9,13 @@ Serialisation is one ``.npz`` archive of plain numeric/unicode arrays, read
 back with ``np.load(..., allow_pickle=False)`` (no pickle anywhere a file is
 read).  Array names are namespaced: ``world.*``, ``cells.*`` (the
 :class:`~service.core.stats.CellStats` arrays), ``graph.*`` (the geodesic
-graph's own ``to_arrays``) and ``meta.json`` (the metadata as a unicode scalar).
+graph's own ``to_arrays``), ``som.*`` (the optional SOM part's
+:meth:`~service.core.som_model.SomModel.to_arrays`, which needs the graph) and
+``meta.json`` (the metadata as a unicode scalar).
+
+A snapshot always holds cell statistics, but they may define no usable cell
+(a model trained from unlabelled data only): then ``has_cells`` is false and
+the SOM part answers alone.
 """
 
 from __future__ import annotations
@@ -26,12 +32,14 @@ from numpy.typing import NDArray
 from service.core.classifier import CellClassifier
 from service.core.errors import InvalidInputError
 from service.core.graph import GeodesicGraph
+from service.core.som_model import SomModel
 from service.core.stats import CellStats
 from service.core.world import World
 
 #: model parts a snapshot may hold, as listed in ``ModelInfo.parts``
 PART_CELLS = "cells"
 PART_GRAPH = "graph"
+PART_SOM = "som"
 
 
 def _priors(value: object) -> Literal["uniform", "counts"]:
@@ -73,6 +81,7 @@ class Snapshot:
             newest observation the trained version saw), ``report``...
         online: labelled observations folded in online since training.
         applied_through: id of the newest observation folded in (training or online).
+        som: the SOM part (on ``graph``), or ``None``.
     """
 
     version: int
@@ -84,12 +93,16 @@ class Snapshot:
     meta: dict[str, Any] = field(default_factory=dict)
     online: int = 0
     applied_through: int = 0
+    som: SomModel | None = None
     centres: NDArray[np.float64] = field(init=False, repr=False)
+    has_cells: bool = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         centres = self.world.cell_centres()
         centres.setflags(write=False)
         object.__setattr__(self, "centres", centres)
+        # whether the cell statistics define at least one usable cell (else the SOM part answers alone)
+        object.__setattr__(self, "has_cells", self.classifier.fitted_.any_usable)
 
     @classmethod
     def build(
@@ -99,23 +112,30 @@ class Snapshot:
         options: ClassifierOptions,
         *,
         graph: GeodesicGraph | None = None,
+        som: SomModel | None = None,
         meta: dict[str, Any] | None = None,
         version: int = 0,
     ) -> Snapshot:
-        """A snapshot of ``stats`` (and ``graph``) with a freshly built classifier."""
+        """A snapshot of ``stats`` (and ``graph``, ``som``) with a freshly built classifier."""
+        if som is not None and graph is None:
+            raise InvalidInputError("a SOM part needs the graph it was fit on", field="som")
         m = dict(meta or {})
         m.setdefault("created", time.time())
         m["reg"], m["min_samples"], m["priors"] = options.reg, options.min_samples, options.priors
-        m["parts"] = [PART_CELLS] + ([PART_GRAPH] if graph is not None else [])
-        applied = int(m.get("watermark", 0))
-        return cls(version, world, stats, options.build(stats), options, graph, m, 0, applied)
+        snap = cls(version, world, stats, options.build(stats), options, graph, m, 0, int(m.get("watermark", 0)), som)
+        m["parts"] = snap.parts
+        return snap
 
     # -- derived snapshots ---------------------------------------------------------------
 
     @property
     def parts(self) -> list[str]:
-        """Which model parts this snapshot holds, e.g. ``["cells", "graph"]``."""
-        return [PART_CELLS] + ([PART_GRAPH] if self.graph is not None else [])
+        """Which model parts this snapshot holds, e.g. ``["cells", "graph", "som"]``."""
+        return (
+            ([PART_CELLS] if self.has_cells else [])
+            + ([PART_GRAPH] if self.graph is not None else [])
+            + ([PART_SOM] if self.som is not None else [])
+        )
 
     @property
     def watermark(self) -> int:
@@ -150,6 +170,8 @@ class Snapshot:
         arrays.update({f"cells.{k}": v for k, v in self.stats.to_arrays().items()})
         if self.graph is not None:
             arrays.update({f"graph.{k}": np.asarray(v) for k, v in self.graph.to_arrays().items()})
+        if self.som is not None:
+            arrays.update({f"som.{k}": np.asarray(v) for k, v in self.som.to_arrays().items()})
         buf = io.BytesIO()
         np.savez(buf, **arrays)  # type: ignore[arg-type]
         return buf.getvalue()
@@ -175,4 +197,12 @@ class Snapshot:
         options = ClassifierOptions(
             reg=float(meta["reg"]), min_samples=int(meta["min_samples"]), priors=_priors(meta.get("priors", "uniform"))
         )
-        return cls.build(world, stats, options, graph=graph, meta=meta, version=version)
+        som_arrays = {k[len("som.") :]: v for k, v in arrays.items() if k.startswith("som.")}
+        som = None
+        if som_arrays:
+            if graph is None:
+                raise InvalidInputError("model blob has a SOM part but no graph", field="version")
+            som = SomModel.from_arrays(
+                som_arrays, graph, reg=options.reg, min_samples=options.min_samples, priors=options.priors
+            )
+        return cls.build(world, stats, options, graph=graph, som=som, meta=meta, version=version)

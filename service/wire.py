@@ -146,16 +146,35 @@ class LocalizeBatch(_Model):
 
 
 class Estimate(_Model):
-    """Where the service thinks a bearing vector was seen."""
+    """Where the service thinks a bearing vector was seen.
 
-    cell: int = Field(description="most probable cell, 1-based")
-    probabilities: list[float] = Field(description="P(cell | bearings); index 0 is cell 1; sums to 1")
-    position: Position = Field(description="probability-weighted mean of cell centres, metres")
+    ``cell``, ``probabilities`` and ``position`` are null only for a model with
+    no labelled data at all (a SOM-only model without calibration): then the
+    answer is the SOM neuron alone, a place the service recognises but cannot
+    put on the map.
+    """
+
+    cell: int | None = Field(description="most probable cell, 1-based (null: neuron-only model)")
+    probabilities: list[float] | None = Field(
+        description="P(cell | bearings); index 0 is cell 1; sums to 1 (null: neuron-only model)"
+    )
+    position: Position | None = Field(
+        description=(
+            "probability-weighted mean of cell centres (SOM-only model: of the neurons' surveyed centroids), "
+            "metres (null: neuron-only model)"
+        )
+    )
     unknown: bool = Field(description="true when the vector fits no cell (chi-square test on the best cell)")
     metric: str = Field(description="the measure actually used")
     model_version: int
     robot_id: str | None = None
     t: float | None = None
+    neuron: int | None = Field(
+        default=None, description="most probable SOM neuron, 1-based, numbered row by row (null: model has no SOM)"
+    )
+    neuron_probabilities: list[float] | None = Field(
+        default=None, description="P(neuron | bearings) under `metric`; index 0 is neuron 1 (null: model has no SOM)"
+    )
 
 
 class EstimateBatch(_Model):
@@ -205,6 +224,29 @@ class ModelInfo(_Model):
     parts: list[str] = Field(description="what it holds, e.g. ['cells', 'graph', 'som']")
     n_observations: int
     accuracy: dict[str, float] = Field(default_factory=dict, description="held-out accuracy per measure")
+
+
+class SomNeuron(_Model):
+    """One neuron of a model's geodesic SOM."""
+
+    neuron: int = Field(description="1-based, numbered row by row")
+    row: int = Field(description="0-based grid row")
+    col: int = Field(description="0-based grid column")
+    n_observations: int = Field(description="training observations whose best-matching neuron this is")
+    centroid: Position | None = Field(description="mean true position of its surveyed training rows, metres")
+    cell: int | None = Field(description="most common true cell of its labelled training rows (its calibration)")
+
+
+class SomInfo(_Model):
+    """The geodesic SOM part of one model version."""
+
+    version: int
+    n_neurons: int
+    rows: int
+    cols: int
+    calibrated: bool = Field(description="some neuron maps to a world cell (training data carried positions/cells)")
+    purity: float | None = Field(description="share of labelled training rows in their neuron's majority cell")
+    neurons: list[SomNeuron]
 
 
 class ModelList(_Model):

@@ -23,7 +23,7 @@ def test_version_life_cycle(client: httpx.Client) -> None:
     assert client.post("/observations", json={"observations": survey(20, seed=3)}).status_code == 202
     first = client.post("/models/train", json={}).json()
     assert first["version"] == 1 and first["active"] is True
-    assert first["parts"] == ["cells", "graph"]  # 300 complete rows >= graph.min_observations (100)
+    assert first["parts"] == ["cells", "graph", "som"]  # 300 complete rows >= graph.min_observations (100)
     assert set(first["accuracy"]) == {"euclidean", "naive_bayes", "mahalanobis"}
     second = client.post("/models/train", json={"activate": False}).json()
     assert second["version"] == 2 and second["active"] is False
@@ -112,4 +112,4 @@ def test_background_retrain_after_rebuild_every_new_observations(tmp_path: Path)
         listing = c.get("/models").json()
         assert listing["active"] == 2
         report = c.get("/models/2/report").json()
-        assert report["parts"] == ["cells", "graph"] and report["watermark"] == 12 * 15 + 300
+        assert report["parts"] == ["cells", "graph", "som"] and report["watermark"] == 12 * 15 + 300

@@ -91,3 +91,14 @@ def delete(version: Version, engine: EngineDep) -> Response:
 def report(version: Version, engine: EngineDep) -> dict[str, Any]:
     """The training report of ``version``: ``accuracy`` and ``confusion`` (rows = true cell) per measure, ``counts``."""
     return engine.report(version)
+
+
+@router.get(
+    "/{version}/som",
+    response_model=wire.SomInfo,
+    responses={404: {"description": "no such version, or the version has no SOM part"}},
+    summary="The version's geodesic SOM: grid, per-neuron observation counts, centroids and cells",
+)
+def som(version: Version, engine: EngineDep) -> Response:
+    """Neuron count, grid shape, training observations per neuron, and each neuron's surveyed centroid and cell."""
+    return json_response(engine.som_info(version))
