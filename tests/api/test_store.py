@@ -96,6 +96,15 @@ def test_snapshot_npz_round_trip_without_pickle(tmp_path: Path) -> None:
         a, b = X[0], X[-1]
         assert back.graph is not None
         assert back.graph.distance(a, b).distance == snap.graph.distance(a, b).distance
+        assert snap.som is not None and back.som is not None and back.parts == snap.parts == ["cells", "graph", "som"]
+        for metric in wire.MEASURES:
+            P, unknown = snap.som.neuron_proba(X, metric, 1e-3)
+            P_back, unknown_back = back.som.neuron_proba(X, metric, 1e-3)
+            assert np.array_equal(P_back, P) and np.array_equal(unknown_back, unknown)
+        assert np.array_equal(back.som.som.prototypes_, snap.som.som.prototypes_)
+        assert np.array_equal(back.som.cell_counts, snap.som.cell_counts)
+        assert np.array_equal(back.som.centroids, snap.som.centroids, equal_nan=True)
+        assert np.array_equal(back.som.som.neuron_of(X), snap.som.som.neuron_of(X))
         assert back.meta == snap.meta
         with pytest.raises(InvalidInputError):
             Snapshot.from_npz_bytes(b"not an archive", version=1)

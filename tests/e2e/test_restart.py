@@ -32,6 +32,17 @@ def _probabilities(c: httpx.Client) -> dict[str, np.ndarray]:
     return out
 
 
+def _neuron_probabilities(c: httpx.Client) -> dict[str, list[list[float]]]:
+    """The SOM part's answers to QUERIES per measure (not updated online, so a restart must give them bit for bit)."""
+    out = {}
+    for metric in wire.MEASURES:
+        r = c.post("/localize", json={"queries": [{"bearings": q, "metric": metric} for q in QUERIES]})
+        assert r.status_code == 200, r.text
+        out[metric] = [e["neuron_probabilities"] for e in r.json()["estimates"]]
+        assert all(p is not None for p in out[metric]), "the trained model has a SOM part"
+    return out
+
+
 def _expected_from_store(c: httpx.Client) -> dict[str, np.ndarray]:
     """The model the stored labelled observations define: statistics of all of them, default classifier options."""
     rows = c.get("/observations", params={"limit": 10_000}).json()["observations"]
@@ -53,6 +64,7 @@ def test_kill9_during_ingest_loses_nothing_acknowledged(tmp_path: Path) -> None:
         trained = c.post("/models/train").json()
         version = trained["version"]
         assert c.get("/models").json()["active"] == version
+        neurons = _neuron_probabilities(c)
 
     acked: set[tuple[str, float]] = set()
     enough = threading.Event()
@@ -92,6 +104,7 @@ def test_kill9_during_ingest_loses_nothing_acknowledged(tmp_path: Path) -> None:
             expected = _expected_from_store(c)
             for metric in wire.MEASURES:
                 assert np.allclose(restored[metric], expected[metric], rtol=1e-6, atol=1e-9), metric
+            assert _neuron_probabilities(c) == neurons
     finally:
         # uvicorn re-raises the captured SIGTERM after its graceful shutdown, hence -15 rather than 0;
         # the lifespan shutdown closed every SQLite connection, which checkpoints and removes the WAL file
@@ -105,5 +118,6 @@ def test_kill9_during_ingest_loses_nothing_acknowledged(tmp_path: Path) -> None:
             again = _probabilities(c)
             for metric in wire.MEASURES:
                 assert np.array_equal(again[metric], restored[metric]), metric
+            assert _neuron_probabilities(c) == neurons
     finally:
         third.stop()
