@@ -115,8 +115,9 @@ class GraphSettings(_Group):
         default=2000,
         ge=1,
         description=(
-            "retrain (cells + graph) in the background and activate the result once this many observations have "
-            "been stored after the active version's training data; null = train only on POST /models/train"
+            "retrain (cells + graph + SOM) in the background and activate the result once this many observations "
+            "have been stored after the active version's training data (with no model yet: after the first this "
+            "many); null = train only on POST /models/train"
         ),
     )
     method: str = Field(default="walk", description="graph method of `service.core.graph.build_graph`: walk|knn|paper")
