@@ -177,7 +177,8 @@ class Store:
         self._busy_timeout_ms = busy_timeout_ms
         self._write_lock = threading.Lock()
         self._readers_lock = threading.Lock()
-        self._readers: list[sqlite3.Connection] = []
+        # one read connection per thread that reads, with the thread it belongs to (see _reader)
+        self._readers: list[tuple[threading.Thread, sqlite3.Connection]] = []
         self._local = threading.local()
         self._closed = False
         self._write_failure: str | None = None  # the last write's SQLite error until a write succeeds (readiness)
@@ -206,7 +207,16 @@ class Store:
             conn = self._connect()
             self._local.conn = conn
             with self._readers_lock:
-                self._readers.append(conn)
+                # connections of threads that have ended are closed here: short-lived threads (a
+                # background retrain each time) must not pile up connections, page caches and fds
+                alive = []
+                for thread, old in self._readers:
+                    if thread.is_alive():
+                        alive.append((thread, old))
+                    else:
+                        old.close()
+                alive.append((threading.current_thread(), conn))
+                self._readers = alive
         return conn
 
     @contextmanager
@@ -254,7 +264,7 @@ class Store:
                 return
             self._closed = True
             with self._readers_lock:
-                for conn in self._readers:
+                for _, conn in self._readers:
                     conn.close()
                 self._readers.clear()
             self._writer.close()
