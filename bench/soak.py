@@ -156,9 +156,14 @@ class RobotStats:
     errors: int = 0
 
 
-def run_robot(port: int, stats: RobotStats, rate: float, until: float, seed: int) -> None:
-    """Publish labelled observations at ``rate``/s until ``until`` (monotonic); count estimates back."""
-    pool = [o.model_dump_json(exclude_none=True) for o in labelled(stats.robot_id, 500, seed)]
+def run_robot(port: int, stats: RobotStats, rate: float, until: float, seed: int, survey: bool) -> None:
+    """Publish observations at ``rate``/s until ``until`` (monotonic); count estimates back.
+
+    A ``survey`` robot sends its true position too (labelled: online training data),
+    the others only bearings (they want to be localized).
+    """
+    exclude = None if survey else {"position"}
+    pool = [o.model_dump_json(exclude_none=True, exclude=exclude) for o in labelled(stats.robot_id, 500, seed)]
     with zenoh_client(port) as session:
 
         def on_estimate(_sample: zenoh.Sample) -> None:
@@ -230,6 +235,13 @@ def stored_per_robot(db: Path) -> tuple[dict[str, int], str]:
     return {str(k): int(v) for k, v in rows.items()}, check
 
 
+def _rss_at(samples: list[tuple[float, int]], fraction: float) -> int:
+    """The RSS sample (KiB) at ``fraction`` of the run (0 when there is none)."""
+    if not samples:
+        return 0
+    return samples[min(len(samples) - 1, max(0, round(fraction * len(samples)) - 1))][1]
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the soak and print its table; exit 1 when an error or a lost observation was seen."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -238,6 +250,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rate", type=float, default=250.0, help="observations per second per robot (default 250)")
     p.add_argument("--http-clients", type=int, default=2, help="threads sending POST /localize (default 2)")
     p.add_argument("--max-requests", type=int, default=2_000_000, help="bound on requests per HTTP client")
+    p.add_argument(
+        "--surveyors",
+        type=int,
+        default=1,
+        help="how many of the robots send labelled (survey) observations; the rest send bearings only (default 1)",
+    )
     args = p.parse_args(argv)
 
     with tempfile.TemporaryDirectory(prefix="bearloc-soak-") as tmp:
@@ -253,7 +271,9 @@ def main(argv: list[str] | None = None) -> int:
             robots = [RobotStats(f"soak-{i}") for i in range(args.robots)]
             clients = [HttpStats() for _ in range(args.http_clients)]
             threads = [
-                threading.Thread(target=run_robot, args=(svc.zenoh_port, r, args.rate, until, i), daemon=True)
+                threading.Thread(
+                    target=run_robot, args=(svc.zenoh_port, r, args.rate, until, i, i < args.surveyors), daemon=True
+                )
                 for i, r in enumerate(robots)
             ] + [
                 threading.Thread(
@@ -294,7 +314,7 @@ def main(argv: list[str] | None = None) -> int:
     growth = (after_warmup[-1] - after_warmup[0]) / 1024 if after_warmup else float("nan")
     rows = [
         ("load duration (s)", f"{args.seconds:.0f}"),
-        ("robots x rate (obs/s)", f"{args.robots} x {args.rate:g}"),
+        ("robots x rate (obs/s)", f"{args.robots} x {args.rate:g} ({min(args.surveyors, args.robots)} labelled)"),
         ("observations published", f"{published}"),
         ("observations stored", f"{sum(stored.get(r.robot_id, 0) for r in robots)}"),
         ("ingest throughput (obs/s)", f"{published / args.seconds:.0f}"),
@@ -306,6 +326,10 @@ def main(argv: list[str] | None = None) -> int:
         ("localize p99 (ms)", f"{np.percentile(lat, 99):.2f}" if lat.size else "n/a"),
         ("errors (HTTP + zenoh put)", f"{http_errors + robot_errors}"),
         ("service RSS after warm-up -> end (MiB)", f"{after_warmup[0] / 1024:.1f} -> {after_warmup[-1] / 1024:.1f}"),
+        (
+            "service RSS at 25/50/75/100% (MiB)",
+            " / ".join(f"{_rss_at(rss, f) / 1024:.0f}" for f in (0.25, 0.5, 0.75, 1)),
+        ),
         ("memory growth (MiB)", f"{growth:+.1f}"),
         ("PRAGMA integrity_check", integrity),
         ("service exit status (SIGTERM)", f"{status}"),
