@@ -38,6 +38,7 @@ Rules, decided here and documented once:
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any, Literal, Self
 
@@ -89,6 +90,29 @@ def check_query(X: ArrayLike, n_landmarks: int) -> tuple[NDArray[np.float64], bo
             raise InvalidInputError("every bearing vector must see at least one landmark", field="bearings")
         return a, True
     return a, False
+
+
+def single_vector(X: ArrayLike, n_landmarks: int) -> tuple[list[float], int] | None:
+    """A single float64 query vector (``(L,)`` or ``(1, L)`` array) as validated plain floats, else ``None``.
+
+    Returns ``(bearings, seen landmarks)`` and raises what :func:`check_query` raises,
+    with its messages, for the same faults; ``None`` for anything else (which then
+    takes :func:`check_query` and the vectorised path).
+    """
+    if not (isinstance(X, np.ndarray) and X.dtype == np.float64 and X.ndim in (1, 2) and X.size == X.shape[-1]):
+        return None
+    x: list[float] = X.ravel().tolist()
+    if len(x) != n_landmarks:
+        return None  # check_query words the error
+    seen = 0
+    for v in x:
+        if v == v:
+            if v in (math.inf, -math.inf):
+                raise InvalidInputError("bearings must be finite (use NaN for an unseen landmark)", field="bearings")
+            seen += 1
+    if not seen:
+        raise InvalidInputError("every bearing vector must see at least one landmark", field="bearings")
+    return x, seen
 
 
 @dataclass(frozen=True)
@@ -277,13 +301,18 @@ class CellClassifier:
 
     def _ready(self, X: ArrayLike, metric: str = "mahalanobis") -> tuple[FittedCells, NDArray[np.float64], bool]:
         """The snapshot, validated bearings ``(m, n_landmarks)`` and whether any is NaN; or a typed error."""
+        fitted = self._ready_model(metric)
+        Xv, has_nan = check_query(X, self.n_landmarks_)
+        return fitted, Xv, has_nan
+
+    def _ready_model(self, metric: str) -> FittedCells:
+        """The snapshot, or a typed error for an unknown metric or no usable cell."""
         if metric not in MEASURES:
             check_metric(metric)
         fitted = self._fitted if self._fitted is not None else self.fitted_
         if not fitted.any_usable:
             raise NotReadyError(f"no cell has the {self.min_samples} samples it needs yet", field="model")
-        Xv, has_nan = check_query(X, self.n_landmarks_)
-        return fitted, Xv, has_nan
+        return fitted
 
     def joint_log_likelihood(self, X: ArrayLike, metric: str) -> NDArray[np.float64]:
         """``log p(x | cell) + log prior`` under ``metric``: ``(m, n_cells)``; ``-inf`` for unusable cells."""
@@ -344,7 +373,12 @@ class CellClassifier:
         (what :meth:`unknown` tests) and the number of landmarks each vector sees.
         Equal to the separate calls up to rounding.
         """
-        fitted, Xv, has_nan = self._ready(X, metric)
+        fitted = self._ready_model(metric)
+        one = single_vector(X, self.n_landmarks_)
+        if one is not None:
+            values, _, d2_one = fitted.fused[metric].score_one(one[0], "proba")
+            return np.array([values]), np.array([d2_one]), np.array([one[1]], dtype=np.int64)
+        Xv, has_nan = check_query(X, self.n_landmarks_)
         fused = fitted.fused[metric].score(Xv, "proba", has_nan)
         n = Xv.shape[1]
         dof = np.sum(~np.isnan(Xv), axis=1) if has_nan else np.full(Xv.shape[0], n, dtype=np.int64)
@@ -360,5 +394,10 @@ class CellClassifier:
         """
         if not (0.0 < level < 1.0):
             raise InvalidInputError(f"level must lie in (0, 1), got {level!r}", field="level")
+        fitted = self._ready_model(metric)
+        one = single_vector(X, self.n_landmarks_)
+        if one is not None:  # plain floats throughout: see FusedScorer.score_one
+            values, _, d2_one = fitted.fused[metric].score_one(one[0], "proba")
+            return np.array([values]), np.array([bool(chdtrc(one[1], d2_one) < level)])
         proba, d2, dof = self.predict_proba_distance(X, metric)
         return proba, np.asarray(chdtrc(dof, d2) < level, dtype=np.bool_)

@@ -348,11 +348,38 @@ class _FusedMarginal:
     mahalanobis: _Marginal
     weights_t: NDArray[np.float64]  # (U, n_features) or (2U, n_features)
     maha_rows: slice  # rows of weights_t that belong to the Mahalanobis measure
+    # The same numbers as Python lists, for the single-vector path (plain floats beat numpy calls on 4-vectors)
+    centre_list: list[float] = field(init=False, repr=False)
+    bound_list: list[float] = field(init=False, repr=False)
+    pairs_list: list[tuple[int, int]] = field(init=False, repr=False)
+    maha_const_list: list[float] = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        m = self.measure
+        object.__setattr__(self, "centre_list", m.centre.tolist())
+        object.__setattr__(self, "bound_list", m.bound.tolist())
+        object.__setattr__(self, "pairs_list", list(zip(m.pairs[0].tolist(), m.pairs[1].tolist(), strict=True)))
+        object.__setattr__(self, "maha_const_list", self.mahalanobis.joint_const.tolist())
 
     @property
     def shared(self) -> bool:
         """Whether the measure is the Mahalanobis one (one block of rows serves both)."""
         return self.maha_rows.start == 0
+
+    def chart(self, sub: list[float]) -> list[float] | None:
+        """Chart coordinates ``wrap(x - centre)`` of one fully seen sub-vector, or ``None`` if a residual may wrap.
+
+        The same operations as :func:`_chart_features`, on Python floats (``round``
+        rounds half to even, as ``np.rint``).
+        """
+        y: list[float] = []
+        for v, c, bound in zip(sub, self.centre_list, self.bound_list, strict=True):
+            d = v - c
+            d -= TWO_PI * round(d * (1.0 / TWO_PI))
+            if abs(d) >= bound:
+                return None
+            y.append(d)
+        return y
 
 
 @dataclass(frozen=True)
@@ -391,11 +418,13 @@ class FusedScorer:
     measure: GaussianCells
     mahalanobis: GaussianCells
     _cache: dict[bytes, _FusedMarginal] = field(init=False, repr=False, default_factory=dict)
+    _cols_list: list[int] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         a, b = self.measure, self.mahalanobis
         if not (np.array_equal(a.cols, b.cols) and np.array_equal(a.centre, b.centre) and a.mean.shape == b.mean.shape):
             raise ValueError("fused scorers must share their cells and chart centre")
+        object.__setattr__(self, "_cols_list", a.cols.tolist())
 
     def _fused(self, seen: NDArray[np.bool_]) -> _FusedMarginal:
         """The stacked weights of the pattern ``seen`` ``(L,)``, cached per pattern."""
@@ -421,7 +450,7 @@ class FusedScorer:
         caller knows no bearing is NaN (skips a scan).
         """
         if X.shape[0] == 1:
-            return self._score_one(X[0], output, has_nan)
+            return self._score_one(X[0], output)
         m, K = X.shape[0], self.measure.n_cells
         cols = self.measure.cols
         full = cols.size == K
@@ -473,33 +502,61 @@ class FusedScorer:
                 zh[:, unsafe] = self.mahalanobis._joint_direct(sub[unsafe], fm.mahalanobis)
         return z, zh
 
-    def _score_one(self, x: NDArray[np.float64], output: Output, has_nan: bool | None) -> FusedScores:
-        """:meth:`score` of one vector ``x`` ``(L,)``, with as few and as small numpy calls as possible."""
-        if has_nan is False or (has_nan is None and not np.isnan(x).any()):
-            found = self._cache.get(self.measure._all_seen_key)
-            fm = found if found is not None else self._fused(np.ones(x.shape[0], dtype=bool))
-            sub = x
-        else:
-            fm = self._fused(~np.isnan(x))
-            sub = x[fm.measure.idx]
+    def _score_one(self, x: NDArray[np.float64], output: Output) -> FusedScores:
+        """:meth:`score` of one vector ``x`` ``(L,)`` through :meth:`score_one`."""
+        values, best, d2 = self.score_one(x.tolist(), output)
+        return FusedScores(np.array([values]), np.array([best], dtype=np.intp), np.array([d2]))
+
+    def score_one(self, x: list[float], output: Output = "proba") -> tuple[list[float], int, float]:
+        """One vector, as plain floats: ``(K scores, Mahalanobis best cell (0-based), its d²)``.
+
+        ``x`` holds ``L`` bearings (radians, NaN = unseen, at least one seen).  Numpy
+        calls cost microseconds each on 4-element arrays (far more with cold caches,
+        as between network requests), so everything but the one matrix product is
+        done on Python floats with the same operations as :meth:`score`.
+        """
+        seen = bytes([v == v for v in x])  # the cache key of the missing pattern, as bool_ array bytes
+        fm = self._cache.get(seen)
+        if fm is None:
+            fm = self._fused(np.frombuffer(seen, dtype=np.bool_).copy())
         marg = fm.measure
-        y = sub - marg.centre
-        y -= TWO_PI * np.rint(y * (1.0 / TWO_PI))
-        if (np.abs(y) >= marg.bound).any():
-            z = self.measure._joint_direct(sub[None, :], marg)[:, 0]
-            zh = z if fm.shared else self.mahalanobis._joint_direct(sub[None, :], fm.mahalanobis)[:, 0]
+        sub = x if marg.all_seen else [v for v in x if v == v]
+        y = fm.chart(sub)
+        z: list[float]
+        zh: list[float]
+        if y is None:  # some residual may wrap: the direct path
+            row = np.array([sub])
+            z = self.measure._joint_direct(row, marg)[:, 0].tolist()
+            zh = z if fm.shared else self.mahalanobis._joint_direct(row, fm.mahalanobis)[:, 0].tolist()
         else:
-            z_all = fm.weights_t @ np.concatenate((y[marg.pairs[0]] * y[marg.pairs[1]], y, _ONE))
-            zh = z_all[fm.maha_rows]
-            z = z_all[: marg.joint_weights_t.shape[0]]
-        b = int(zh.argmax())
-        d2 = 2.0 * (float(fm.mahalanobis.joint_const[b]) - float(zh[b]))
-        _normalise(z, output)  # after reading zh, which may be a view of the same rows
-        cols = self.measure.cols
-        K = self.measure.n_cells
-        if cols.size == K:
-            scores = z[None, :]
-        else:
-            scores = np.full((1, K), 0.0 if output == "proba" else -np.inf)
-            scores[0, cols] = z
-        return FusedScores(scores, np.array([cols[b]], dtype=np.intp), np.array([d2]))
+            feats = [y[j] * y[k] for j, k in fm.pairs_list]
+            feats += y
+            feats.append(1.0)
+            z_all: list[float] = (fm.weights_t @ np.array(feats)).tolist()
+            U = marg.joint_weights_t.shape[0]
+            z = z_all[:U]
+            zh = z if fm.shared else z_all[U:]
+        b = max(range(len(zh)), key=zh.__getitem__)  # the first maximum, as np.argmax
+        d2 = 2.0 * (fm.maha_const_list[b] - zh[b])
+        values = _normalise_list(z, output)
+        cols = self._cols_list
+        if len(cols) != self.measure.n_cells:
+            full = [0.0 if output == "proba" else -math.inf] * self.measure.n_cells
+            for c, v in zip(cols, values, strict=True):
+                full[c] = v
+            values = full
+        return values, cols[b], d2
+
+
+def _normalise_list(z: list[float], output: Output) -> list[float]:
+    """:func:`_normalise` of one vector's joint log-likelihoods as Python floats (a new list)."""
+    if output == "joint":
+        return z
+    top = max(z)
+    shifted = [v - top if v - top > EXP_FLOOR else EXP_FLOOR for v in z]
+    if output == "proba":
+        e = [math.exp(v) for v in shifted]
+        inv = 1.0 / sum(e)
+        return [v * inv for v in e]
+    log_total = math.log(sum([math.exp(v) for v in shifted]))
+    return [v - log_total for v in shifted]
