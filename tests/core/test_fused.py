@@ -91,3 +91,33 @@ def test_fused_refuses_a_bad_level(paper: World) -> None:
     with pytest.raises(InvalidInputError) as err:
         clf.predict_proba_unknown(np.zeros(4), "euclidean", level=1.0)
     assert err.value.field == "level"
+
+
+def test_single_vector_unknown_and_shapes_match_the_batch(paper: World) -> None:
+    clf = _model(paper)
+    P = _probes(paper)
+    proba, unknown = clf.predict_proba_unknown(P, "mahalanobis", 0.01)
+    for i in range(P.shape[0]):
+        for one in (P[i], P[i : i + 1], list(P[i])):  # (L,), (1, L) and a plain list (the general path)
+            p1, u1 = clf.predict_proba_unknown(one, "mahalanobis", 0.01)
+            assert p1.shape == (1, 15) and u1.shape == (1,) and u1.dtype == np.bool_
+            np.testing.assert_allclose(p1[0], proba[i], rtol=1e-9, atol=1e-12)
+            assert u1[0] == unknown[i]
+
+
+@pytest.mark.parametrize(
+    ("bearings", "message"),
+    [
+        ([np.inf, 0.0, 0.0, 0.0], "finite"),
+        ([np.nan, np.nan, -np.inf, np.nan], "finite"),
+        ([np.nan] * 4, "at least one landmark"),
+        ([0.0, 0.0, 0.0], "expected 4 bearings"),
+    ],
+)
+def test_single_vector_faults_are_worded_as_for_a_batch(paper: World, bearings: list[float], message: str) -> None:
+    clf = _model(paper)
+    for X in (np.array(bearings), np.array([bearings])):
+        for call in (clf.predict_proba_unknown, clf.predict_proba_distance, clf.predict_proba):
+            with pytest.raises(InvalidInputError, match=message) as err:
+                call(X, "euclidean")
+            assert err.value.field == "bearings"
