@@ -207,11 +207,11 @@ class Engine:
         P, unknown = snap.classifier.predict_proba_unknown(X, metric, self.settings.model.unknown_level)
         best = np.argmax(P, axis=1) + 1
         pos = P @ snap.centres
-        # model_construct: every value below is computed here from a validated model, so re-validating the
-        # 1 + n_cells floats of each estimate would only cost time on the hot path
-        position = wire.Position.model_construct
+        # Plain construction (validated by pydantic-core) is about twice as fast as model_construct, whose
+        # per-field default handling runs in Python: 2.9 vs 5.2 us per estimate with its position.
+        position = wire.Position
         return [
-            wire.Estimate.model_construct(
+            wire.Estimate(
                 cell=int(best[i]),
                 probabilities=P[i].tolist(),
                 position=position(x=float(pos[i, 0]), y=float(pos[i, 1])),
