@@ -28,6 +28,8 @@ from tests.api.servers import ProcessServer, free_port, survey, walk
 from tests.zenoh.conftest import connect
 
 ROBOT = "k9-robot"
+#: no background retrain (the engine's own, every graph.rebuild_every observations): the test decides what trains
+NO_RETRAIN = {"BEARLOC_GRAPH__REBUILD_EVERY": str(10**9)}
 
 
 def integrity(db: Path) -> str:
@@ -44,7 +46,11 @@ def stored_ts(base_url: str, robot: str) -> set[float]:
 
 def test_kill9_during_zenoh_ingest_loses_no_acknowledged_observation(tmp_path: Path) -> None:
     db, zport = tmp_path / "bearloc.db", free_port()
-    env = {"BEARLOC_ZENOH__ENABLED": "true", "BEARLOC_ZENOH__LISTEN": json.dumps([f"tcp/127.0.0.1:{zport}"])}
+    env = {
+        **NO_RETRAIN,
+        "BEARLOC_ZENOH__ENABLED": "true",
+        "BEARLOC_ZENOH__LISTEN": json.dumps([f"tcp/127.0.0.1:{zport}"]),
+    }
     first = ProcessServer(db, env=env).start()
     with httpx.Client(base_url=first.base_url, timeout=60) as c:
         assert c.post("/observations", json={"observations": survey(15)}).status_code == 202
@@ -83,7 +89,7 @@ def test_kill9_during_zenoh_ingest_loses_no_acknowledged_observation(tmp_path: P
     assert 400 <= len(snapshot) < len(sent), "the kill must land during ingest"
     assert integrity(db) == "ok"
 
-    second = ProcessServer(db).start()
+    second = ProcessServer(db, env=NO_RETRAIN).start()
     try:
         assert snapshot <= stored_ts(second.base_url, ROBOT)
         assert httpx.get(second.base_url + "/models", timeout=30).json()["active"] == version
@@ -93,7 +99,7 @@ def test_kill9_during_zenoh_ingest_loses_no_acknowledged_observation(tmp_path: P
 
 def test_kill9_during_training_keeps_the_last_fully_written_model(tmp_path: Path) -> None:
     db = tmp_path / "bearloc.db"
-    env = {"BEARLOC_GRAPH__MIN_OBSERVATIONS": "100", "BEARLOC_GRAPH__MAX_OBSERVATIONS": "2000"}
+    env = {**NO_RETRAIN, "BEARLOC_GRAPH__MIN_OBSERVATIONS": "100", "BEARLOC_GRAPH__MAX_OBSERVATIONS": "2000"}
     first = ProcessServer(db, env=env).start()
     with httpx.Client(base_url=first.base_url, timeout=120) as c:
         assert c.post("/observations", json={"observations": survey(30)}).status_code == 202
@@ -101,6 +107,7 @@ def test_kill9_during_training_keeps_the_last_fully_written_model(tmp_path: Path
         started = time.monotonic()
         v1 = c.post("/models/train", json={}).json()["version"]
         took = time.monotonic() - started
+        written = [m["version"] for m in c.get("/models").json()["models"]]
 
     outcome: dict[str, object] = {}
 
@@ -123,7 +130,7 @@ def test_kill9_during_training_keeps_the_last_fully_written_model(tmp_path: Path
         with httpx.Client(base_url=second.base_url, timeout=60) as c:
             models = c.get("/models").json()
             assert models["active"] == v1
-            assert [m["version"] for m in models["models"]] == [v1]  # nothing half-written was left behind
+            assert [m["version"] for m in models["models"]] == written  # nothing half-written was left behind
             r = c.post("/localize", json={"bearings": survey(1, seed=9)[0]["bearings"]})
             assert r.status_code == 200 and r.json()["model_version"] == v1
             assert c.get(f"/models/{v1}/report").status_code == 200
