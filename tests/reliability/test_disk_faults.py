@@ -43,6 +43,12 @@ WHY_NOT = _namespaces_work()
 pytestmark = pytest.mark.skipif(WHY_NOT is not None, reason=str(WHY_NOT))
 
 
+def _sql(database: str, statement: str) -> str:
+    """A shell command printing the one value ``statement`` returns on ``database`` (a path or a file: URI)."""
+    code = f"import sqlite3; print(sqlite3.connect({database!r}, uri=True).execute({statement!r}).fetchone()[0])"
+    return f"{sys.executable} -c {shlex.quote(code)}"
+
+
 class MountedService:
     """``python -m service`` with its SQLite file on a private tmpfs of ``TMPFS_SIZE``."""
 
@@ -66,7 +72,7 @@ class MountedService:
 
     def integrity(self) -> str:
         """``PRAGMA integrity_check`` of the service's file, run from a separate process."""
-        return self.inside(f"sqlite3 {self.db} 'PRAGMA integrity_check'").stdout.strip()
+        return self.inside(_sql(str(self.db), "PRAGMA integrity_check")).stdout.strip()
 
     def stop(self) -> str:
         """SIGTERM, wait; what the service wrote to stderr."""
@@ -154,8 +160,8 @@ def test_read_only_database_file_refuses_to_start_with_a_clear_error_and_stays_i
             f"mount -o remount,ro {folder}",
             f"timeout 60 {service}; echo exit=$?",
             f"sha256sum {db} > {tmp_path}/after.sha",
-            f"echo integrity=$(sqlite3 file:{db}?immutable=1 'PRAGMA integrity_check')",
-            f"echo rows=$(sqlite3 file:{db}?immutable=1 'SELECT COUNT(*) FROM observations')",
+            f"echo integrity=$({_sql(f'file:{db}?immutable=1', 'PRAGMA integrity_check')})",
+            f"echo rows=$({_sql(f'file:{db}?immutable=1', 'SELECT COUNT(*) FROM observations')})",
         ]
     )
     env = {**os.environ, "BEARLOC_ZENOH__ENABLED": "false", "PYTHONPATH": str(REPO)}
