@@ -18,6 +18,7 @@ from pydantic import BaseModel, ValidationError
 from service import wire
 
 from .errors import TransportError, from_body
+from .queries import localize_query
 
 if TYPE_CHECKING:
     from types import TracebackType
@@ -79,11 +80,7 @@ class HttpClient:
         robot_id: str | None = None,
     ) -> wire.Estimate:
         """Which cell ``bearings`` (one per landmark, ``None`` = unseen) were seen in: ``POST /localize``."""
-        query = (
-            bearings
-            if isinstance(bearings, wire.LocalizeQuery)
-            else wire.LocalizeQuery(bearings=list(bearings), unit=unit, metric=metric, robot_id=robot_id)
-        )
+        query = localize_query(bearings, unit, metric, robot_id)
         return self._call(wire.Estimate, "POST", "/localize", query)
 
     def localize_batch(self, queries: Sequence[wire.LocalizeQuery]) -> list[wire.Estimate]:

@@ -21,6 +21,7 @@ from pydantic import BaseModel, ValidationError
 from service import wire
 
 from .errors import ServiceError, TransportError, from_body
+from .queries import localize_query
 from .zenoh_config import Mode, session_config
 
 if TYPE_CHECKING:
@@ -128,11 +129,7 @@ class ZenohClient:
         robot_id: str | None = None,
     ) -> wire.Estimate:
         """Which cell ``bearings`` were seen in: one ``get`` on ``{prefix}/localize``."""
-        query = (
-            bearings
-            if isinstance(bearings, wire.LocalizeQuery)
-            else wire.LocalizeQuery(bearings=list(bearings), unit=unit, metric=metric, robot_id=robot_id)
-        )
+        query = localize_query(bearings, unit, metric, robot_id)
         return self._query(wire.Estimate, wire.localize_key(self.prefix), query)
 
     def localize_batch(self, queries: Sequence[wire.LocalizeQuery]) -> list[wire.Estimate]:
