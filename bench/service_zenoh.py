@@ -1,69 +1,104 @@
-"""Benchmark: the zenoh front door against a bare zenoh echo queryable, same session config, same run.
+"""Benchmark: the zenoh front door of the deployed service against a bare zenoh echo queryable, same run.
 
-1. Queries/s: ``get`` on ``bearloc/localize`` (real Engine, trained model)
-   versus ``get`` on a bare echo queryable (a second session built from the
-   same :class:`ZenohSettings`, one worker thread that replies with the query's
-   payload), same body, same client session; once with one query in flight and
-   once with a window of ``--window`` outstanding queries.  Target: the service
-   reaches at least 70% of the echo rate.
-2. Ingest: a client publishes ``--observations`` observations on
+Three processes, as in ``bench/service_rest.py``:
+
+* the service, exactly as deployed: ``python -m service`` (``bearloc serve``)
+  with a SQLite file in a temporary folder, its zenoh peer listening on a free
+  ``tcp/127.0.0.1`` port, multicast scouting off, REST on another free port;
+  before timing, a survey of the paper world is ingested over REST
+  (``POST /observations``) and a model trained (``POST /models/train``; cells
+  only: ``BEARLOC_GRAPH__ENABLED=false``, like the REST benchmark);
+* the baseline, ``python -m bench.zenoh_echo``: a session built from the same
+  ``ZenohSettings`` (peer, one loopback listen endpoint, multicast off, same
+  channel size and worker-thread model) whose queryable answers every query
+  with its payload;
+* this process, the load generator: one client session per server, each
+  connected to that server's endpoint only.
+
+1. Queries/s: ``get`` on ``bearloc/localize`` versus ``get`` on the echo key,
+   same single-query body, once with one query in flight and once with a window
+   of ``--window`` outstanding queries.  Rounds are interleaved (echo, service,
+   echo, service, ...) so a change in the machine's load lands on both; the
+   median and the best round of each are printed with their ratios.  Target:
+   the service reaches at least 70 % of the echo rate.
+2. Ingest: ``--observations`` unlabelled observations published on
    ``bearloc/robot/bench/observation`` through a reliable publisher with
    ``CongestionControl.BLOCK``; the rate counts from the first put until the
-   SQLite store holds every one of them, and ``lost`` compares the store's row
-   count with what was sent.  Target: at least 5,000 observations/s, none lost.
+   service's SQLite file (opened read-only here) holds every one of them, and
+   ``lost`` compares its row count with what was sent.  Target: at least
+   5,000 observations/s, none lost.
 
-Run with ``python bench/service_zenoh.py`` (or through ``bench/service.py``).
-The machine's load matters (2 shared cores here): compare only numbers printed
-by the same run.
+Run from the repository root: ``.venv/bin/python -m bench.service_zenoh [--json]``
+(or ``python -m bench.service --only zenoh``).  The machine's load matters
+(2 shared cores here): compare only numbers printed by the same run.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import signal
 import socket
+import sqlite3
+import statistics
+import subprocess
 import sys
 import tempfile
-import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
-from functools import partial
 from pathlib import Path
-from typing import Any, cast
+from typing import Any
 
+import httpx
 import numpy as np
 import zenoh
 
-if __package__ in (None, ""):  # run as a script: bench/ is on sys.path and bench/service.py would shadow `service`
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:  # run as a script: bench/ is on sys.path and bench/service.py would shadow `service`
+    sys.path.insert(0, str(REPO))
 
-from service import wire
-from service.core.world import noisy_bearings, preset
-from service.engine import Engine
-from service.settings import GraphSettings, Settings, StoreSettings, ZenohSettings
-from service.store import Store
-from service.zenoh_config import build_config
-from service.zenoh_node import ZenohNode
+from service import wire  # noqa: E402
+from service.core.world import noisy_bearings, preset  # noqa: E402
+from service.settings import ZenohSettings  # noqa: E402
+from service.zenoh_config import build_config  # noqa: E402
 
 QUERY_TARGET = 0.70
 INGEST_TARGET = 5_000.0
 ECHO_KEY = "bench/echo"
-PLUMBING_PREFIX = "plumbing"
+START_TIMEOUT_S = 60.0
+
+
+@dataclass
+class Rates:
+    """Queries/s of every round of one case (server, window)."""
+
+    rounds: list[float]
+
+    @property
+    def median(self) -> float:
+        """Median round."""
+        return statistics.median(self.rounds)
+
+    @property
+    def best(self) -> float:
+        """Fastest round."""
+        return max(self.rounds)
 
 
 @dataclass
 class ZenohBenchResult:
-    """Every figure the benchmark prints (rates per second, ratios service / echo)."""
+    """Every figure the benchmark prints (rates per second; ratios service / echo)."""
 
-    echo_qps_serial: float
-    localize_qps_serial: float
-    echo_qps_window: float
-    localize_qps_window: float
-    plumbing_qps_serial: float
-    plumbing_qps_window: float
+    echo_serial: Rates
+    localize_serial: Rates
+    echo_window: Rates
+    localize_window: Rates
     window: int
+    queries: int
     publish_rate: float
     ingest_rate: float
     sent: int
@@ -74,13 +109,13 @@ class ZenohBenchResult:
 
     @property
     def ratio_serial(self) -> float:
-        """Localize queries/s over echo queries/s, one query in flight."""
-        return self.localize_qps_serial / self.echo_qps_serial
+        """Median localize rate over median echo rate, one query in flight."""
+        return self.localize_serial.median / self.echo_serial.median
 
     @property
     def ratio_window(self) -> float:
-        """Localize queries/s over echo queries/s, ``window`` queries in flight."""
-        return self.localize_qps_window / self.echo_qps_window
+        """Median localize rate over median echo rate, ``window`` queries in flight."""
+        return self.localize_window.median / self.echo_window.median
 
     def ok(self) -> bool:
         """Whether every target is met."""
@@ -95,21 +130,19 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def _client_config(*ports: int) -> zenoh.Config:
-    """A peer that connects to every port on loopback and never scouts by multicast."""
-    return build_config(
-        ZenohSettings(listen=[], connect=[f"tcp/127.0.0.1:{p}" for p in ports], multicast_scouting=False)
-    )
+def _client_config(port: int) -> zenoh.Config:
+    """A peer that connects to one loopback port, listens nowhere and never scouts by multicast."""
+    return build_config(ZenohSettings(listen=[], connect=[f"tcp/127.0.0.1:{port}"], multicast_scouting=False))
 
 
-def _survey(n_per_cell: int, seed: int) -> list[wire.Observation]:
-    """Labelled observations in every cell of the paper world (0.05 rad bearing noise)."""
+def _survey(n_per_cell: int, seed: int) -> list[dict[str, Any]]:
+    """Labelled observation documents in every cell of the paper world (0.05 rad bearing noise)."""
     world = preset("paper")
     rng = np.random.default_rng(seed)
     xy, _ = world.random_positions(n_per_cell, rng)
     X = noisy_bearings(world, xy, 0.05, rng)
     return [
-        wire.Observation(robot_id="survey", bearings=b.tolist(), position=wire.Position(x=float(p[0]), y=float(p[1])))
+        {"robot_id": "survey", "bearings": b.tolist(), "position": {"x": float(p[0]), "y": float(p[1])}}
         for b, p in zip(X, xy, strict=True)
     ]
 
@@ -123,51 +156,60 @@ def _unlabelled_bodies(n: int, seed: int) -> list[bytes]:
     return [json.dumps({"bearings": b.tolist(), "t": float(i)}).encode() for i, b in enumerate(X)]
 
 
-class _Echo:
-    """A bare zenoh queryable on its own session: one worker replies with each query's payload."""
+def _stop(proc: subprocess.Popen[bytes]) -> None:
+    """SIGTERM, then wait (kill after 30 s)."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
 
-    def __init__(self, settings: ZenohSettings) -> None:
-        self.session = zenoh.open(build_config(settings))
-        self.queryable = self.session.declare_queryable(ECHO_KEY, zenoh.handlers.FifoChannel(settings.queue_size))
-        self._thread = threading.Thread(target=self._serve, args=(self.queryable.handler,), daemon=True)
-        self._thread.start()
 
-    @staticmethod
-    def _serve(channel: zenoh.handlers.Handler[zenoh.Query]) -> None:
-        while True:
-            try:
-                query = channel.recv()
-            except zenoh.ZError:
+@contextmanager
+def _process(cmd: list[str], env: dict[str, str]) -> Iterator[subprocess.Popen[bytes]]:
+    proc = subprocess.Popen(cmd, cwd=REPO, env=env)
+    try:
+        yield proc
+    finally:
+        _stop(proc)
+
+
+def _wait_healthy(url: str, proc: subprocess.Popen[bytes]) -> None:
+    end = time.monotonic() + START_TIMEOUT_S
+    while time.monotonic() < end:
+        if proc.poll() is not None:
+            raise RuntimeError(f"service exited with {proc.returncode}")
+        try:
+            if httpx.get(url + "/healthz", timeout=1.0).status_code == 200:
                 return
-            with query:
-                payload = query.payload
-                query.reply(query.key_expr, payload.to_bytes() if payload is not None else b"")
-
-    def close(self) -> None:
-        self.queryable.undeclare()
-        self._thread.join(5)
-        self.session.close()
+        except httpx.TransportError:
+            pass
+        time.sleep(0.05)
+    raise TimeoutError(url)
 
 
-class _PrecomputedLocalize:
-    """The real engine, except that localize answers one estimate computed up front.
+def _train_over_rest(url: str) -> None:
+    """Ingest a survey (20 labelled observations per cell) over REST and train + activate a model."""
+    with httpx.Client(base_url=url, timeout=120.0) as http:
+        r = http.post("/observations", json={"observations": _survey(20, seed=0)})
+        r.raise_for_status()
+        r = http.post("/models/train", json={})
+        r.raise_for_status()
 
-    Served by a second ZenohNode, it shows what the node itself costs per query
-    (channel, worker thread, JSON in and out, reply) without the model's arithmetic.
-    """
 
-    def __init__(self, engine: Engine, estimate: wire.Estimate) -> None:
-        self._engine = engine
-        self._estimate = estimate
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self._engine, name)
-
-    def localize(self, q: wire.LocalizeQuery) -> wire.Estimate:
-        return self._estimate
-
-    def localize_batch(self, b: wire.LocalizeBatch) -> wire.EstimateBatch:
-        return wire.EstimateBatch(estimates=[self._estimate] * len(b.queries))
+def _wait_answering(session: zenoh.Session, key: str, body: bytes, proc: subprocess.Popen[bytes]) -> None:
+    """Until a ``get`` on ``key`` gets an ok reply (the declarations have reached the client)."""
+    end = time.monotonic() + START_TIMEOUT_S
+    while time.monotonic() < end:
+        if proc.poll() is not None:
+            raise RuntimeError(f"server of {key} exited with {proc.returncode}")
+        replies = list(session.get(key, payload=body, timeout=2))
+        if replies and replies[0].ok is not None:
+            return
+        time.sleep(0.05)
+    raise TimeoutError(key)
 
 
 def _queries_per_second(session: zenoh.Session, key: str, body: bytes, n: int, window: int) -> float:
@@ -191,22 +233,18 @@ def _queries_per_second(session: zenoh.Session, key: str, body: bytes, n: int, w
     return n / (time.perf_counter() - start)
 
 
-def _interleaved_best(cases: dict[tuple[str, int], Callable[[], float]], repeat: int) -> dict[tuple[str, int], float]:
-    """Best rate of each case over ``repeat`` rounds, each round running every case once in turn.
-
-    Interleaving keeps a change in the machine's load (2 shared cores) from
-    landing on one case only, so the ratios compare like with like.
-    """
-    best = dict.fromkeys(cases, 0.0)
-    for _ in range(repeat):
-        for case, fn in cases.items():
-            best[case] = max(best[case], fn())
-    return best
+def _stored_rows(db: Path) -> int:
+    """Rows in the service's observations table, read through a read-only connection."""
+    conn = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=5.0)
+    try:
+        return int(conn.execute("SELECT COUNT(*) FROM observations").fetchone()[0])
+    finally:
+        conn.close()
 
 
-def _ingest(session: zenoh.Session, store: Store, bodies: list[bytes]) -> tuple[float, float, int]:
-    """Publish ``bodies`` reliably (BLOCK); ``(publish rate, stored rate, stored)`` once the store has them all."""
-    before = store.count_observations()
+def _ingest(session: zenoh.Session, db: Path, bodies: list[bytes]) -> tuple[float, float, int]:
+    """Publish ``bodies`` reliably (BLOCK); ``(publish rate, stored rate, stored)`` once the file holds them all."""
+    before = _stored_rows(db)
     publisher = session.declare_publisher(
         wire.observation_key("bench"),
         congestion_control=zenoh.CongestionControl.BLOCK,
@@ -219,10 +257,10 @@ def _ingest(session: zenoh.Session, store: Store, bodies: list[bytes]) -> tuple[
     published = time.perf_counter()
     stored, last_change, seen = 0, time.perf_counter(), -1
     while stored < len(bodies) and time.perf_counter() - last_change < 10.0:  # give up after 10 s without progress
-        stored = store.count_observations() - before
+        stored = _stored_rows(db) - before
         if stored != seen:
             seen, last_change = stored, time.perf_counter()
-        time.sleep(0.002)
+        time.sleep(0.01)
     done = time.perf_counter()
     publisher.undeclare()
     return len(bodies) / (published - start), stored / (done - start), stored
@@ -231,80 +269,63 @@ def _ingest(session: zenoh.Session, store: Store, bodies: list[bytes]) -> tuple[
 def measure(
     workdir: Path,
     *,
-    queries: int = 1500,
+    queries: int = 2000,
     window: int = 16,
     observations: int = 30_000,
-    repeat: int = 5,
+    rounds: int = 5,
     synchronous: str = "FULL",
 ) -> ZenohBenchResult:
-    """Run both measurements with a fresh store under ``workdir``; see the module docstring."""
-    service_port, echo_port, plumbing_port = _free_port(), _free_port(), _free_port()
-    settings = Settings(
-        store=StoreSettings(path=workdir / "bench.db", synchronous=synchronous),  # type: ignore[arg-type]
-        graph=GraphSettings(enabled=False),
-        zenoh=ZenohSettings(listen=[f"tcp/127.0.0.1:{service_port}"]),
-    )
-    echo_settings = settings.zenoh.model_copy(update={"listen": [f"tcp/127.0.0.1:{echo_port}"]})
-    plumbing_settings = settings.zenoh.model_copy(
-        update={"listen": [f"tcp/127.0.0.1:{plumbing_port}"], "prefix": PLUMBING_PREFIX}
-    )
-    store = Store(settings.store.path, synchronous=settings.store.synchronous)
-    engine = Engine(store, settings)
-    engine.start()
-    engine.observe_many(_survey(20, seed=0))
-    engine.train(wire.TrainRequest())
-    node = ZenohNode(settings.zenoh, engine).start()
-    echo = _Echo(echo_settings)
-    one = engine.localize(wire.LocalizeQuery(bearings=_survey(1, seed=1)[0].bearings))
-    plumbing = ZenohNode(plumbing_settings, cast(Engine, _PrecomputedLocalize(engine, one))).start()
-    n_estimates = 0
-    try:
-        with zenoh.open(_client_config(service_port, echo_port, plumbing_port)) as client:
-            tokens = client.liveliness().declare_subscriber(
-                wire.service_liveliness_key(), zenoh.handlers.FifoChannel(4), history=True
-            )
-            tokens.handler.recv()  # the service's declarations have reached the client
-            plumbing_tokens = client.liveliness().declare_subscriber(
-                wire.service_liveliness_key(PLUMBING_PREFIX), zenoh.handlers.FifoChannel(4), history=True
-            )
-            plumbing_tokens.handler.recv()
-            body = json.dumps({"bearings": _survey(1, seed=1)[0].bearings}).encode()
-            while not list(client.get(ECHO_KEY, payload=body, timeout=10)):
-                time.sleep(0.05)  # the echo queryable's declaration has reached the client
-
-            plumbing_key = wire.localize_key(PLUMBING_PREFIX)
-            cases = [(k, w) for w in (1, window) for k in (ECHO_KEY, wire.localize_key(), plumbing_key)]
-            best = _interleaved_best(
-                {case: partial(_queries_per_second, client, case[0], body, queries, case[1]) for case in cases}, repeat
-            )
-            echo_serial, localize_serial, plumbing_serial = (
-                best[(k, 1)] for k in (ECHO_KEY, wire.localize_key(), plumbing_key)
-            )
-            echo_window, localize_window, plumbing_window = (
-                best[(k, window)] for k in (ECHO_KEY, wire.localize_key(), plumbing_key)
-            )
+    """Start both servers, time the interleaved query rounds, then the ingest; see the module docstring."""
+    db = workdir / "bench.db"
+    http_port, service_port, echo_port = _free_port(), _free_port(), _free_port()
+    env = {
+        **os.environ,
+        "PYTHONPATH": str(REPO),
+        "BEARLOC_LOG_LEVEL": "warning",
+        "BEARLOC_GRAPH__ENABLED": "false",
+        "BEARLOC_STORE__SYNCHRONOUS": synchronous,
+        "BEARLOC_ZENOH__MULTICAST_SCOUTING": "false",
+    }
+    service_cmd = [sys.executable, "-m", "service", "--port", str(http_port), "--db", str(db)]
+    service_cmd += ["--zenoh-listen", f"tcp/127.0.0.1:{service_port}"]
+    echo_cmd = [sys.executable, "-m", "bench.zenoh_echo", "--listen", f"tcp/127.0.0.1:{echo_port}", "--key", ECHO_KEY]
+    body = json.dumps({"bearings": _survey(1, seed=1)[0]["bearings"]}).encode()
+    localize_key = wire.localize_key()
+    with _process(service_cmd, env) as service, _process(echo_cmd, env) as echo:
+        _wait_healthy(f"http://127.0.0.1:{http_port}", service)
+        _train_over_rest(f"http://127.0.0.1:{http_port}")
+        with zenoh.open(_client_config(service_port)) as to_service, zenoh.open(_client_config(echo_port)) as to_echo:
+            _wait_answering(to_service, localize_key, body, service)
+            _wait_answering(to_echo, ECHO_KEY, body, echo)
+            print(f"(service pid {service.pid}, echo pid {echo.pid})", flush=True)
+            cases = {
+                ("echo", 1): (to_echo, ECHO_KEY, 1),
+                ("localize", 1): (to_service, localize_key, 1),
+                ("echo", window): (to_echo, ECHO_KEY, window),
+                ("localize", window): (to_service, localize_key, window),
+            }
+            rates: dict[tuple[str, int], list[float]] = {case: [] for case in cases}
+            for _ in range(rounds):  # interleaved: echo, service, echo, service, ...
+                for case, (session, key, w) in cases.items():
+                    rates[case].append(_queries_per_second(session, key, body, queries, w))
 
             # room for every estimate, so this channel never pushes back on the client's receive path
-            received = client.declare_subscriber(wire.estimate_key("bench"), zenoh.handlers.FifoChannel(observations))
-            publish_rate, ingest_rate, stored = _ingest(client, store, _unlabelled_bodies(observations, 2))
+            received = to_service.declare_subscriber(
+                wire.estimate_key("bench"), zenoh.handlers.FifoChannel(observations)
+            )
+            publish_rate, ingest_rate, stored = _ingest(to_service, db, _unlabelled_bodies(observations, 2))
             time.sleep(0.5)  # let the last estimates arrive (informational count only)
+            n_estimates = 0
             while received.handler.try_recv() is not None:
                 n_estimates += 1
             received.undeclare()
-    finally:
-        echo.close()
-        plumbing.close()
-        node.close()
-        engine.close()
-        store.close()
     return ZenohBenchResult(
-        echo_qps_serial=echo_serial,
-        localize_qps_serial=localize_serial,
-        echo_qps_window=echo_window,
-        localize_qps_window=localize_window,
-        plumbing_qps_serial=plumbing_serial,
-        plumbing_qps_window=plumbing_window,
+        echo_serial=Rates(rates[("echo", 1)]),
+        localize_serial=Rates(rates[("localize", 1)]),
+        echo_window=Rates(rates[("echo", window)]),
+        localize_window=Rates(rates[("localize", window)]),
         window=window,
+        queries=queries,
         publish_rate=publish_rate,
         ingest_rate=ingest_rate,
         sent=observations,
@@ -318,18 +339,22 @@ def measure(
 def report(r: ZenohBenchResult) -> str:
     """The printed summary: rates, ratios against the echo baseline, targets."""
     mark = {True: "ok", False: "BELOW TARGET"}
+
+    def line(label: str, svc: Rates, echo: Rates) -> str:
+        ratio = svc.median / echo.median
+        return (
+            f"  {label:13s} localize {svc.median:7.0f}/s (best {svc.best:7.0f})  "
+            f"echo {echo.median:7.0f}/s (best {echo.best:7.0f})  ratio {ratio:.2f} (best/best "
+            f"{svc.best / echo.best:.2f})  [{mark[ratio >= QUERY_TARGET]}, target >= {QUERY_TARGET:.2f}]"
+        )
+
+    rounds = len(r.echo_serial.rounds)
     return "\n".join(
         [
-            "zenoh queries (bearloc/localize vs bare echo queryable, same config, same run):",
-            f"  1 in flight:  localize {r.localize_qps_serial:8.0f}/s  echo {r.echo_qps_serial:8.0f}/s  "
-            f"ratio {r.ratio_serial:.2f}  [{mark[r.ratio_serial >= QUERY_TARGET]}, target >= {QUERY_TARGET:.2f}]",
-            f"  {r.window} in flight: localize {r.localize_qps_window:8.0f}/s  echo {r.echo_qps_window:8.0f}/s  "
-            f"ratio {r.ratio_window:.2f}  [{mark[r.ratio_window >= QUERY_TARGET]}, target >= {QUERY_TARGET:.2f}]",
-            "  the node's own cost (same node code, localize answers a precomputed estimate):",
-            f"    1 in flight:  {r.plumbing_qps_serial:8.0f}/s  ratio to echo "
-            f"{r.plumbing_qps_serial / r.echo_qps_serial:.2f}",
-            f"    {r.window} in flight: {r.plumbing_qps_window:8.0f}/s  ratio to echo "
-            f"{r.plumbing_qps_window / r.echo_qps_window:.2f}",
+            "zenoh queries: bearloc/localize of `python -m service` vs a bare echo queryable process, same config;",
+            f"  median of {rounds} interleaved rounds of {r.queries} gets each:",
+            line("1 in flight:", r.localize_serial, r.echo_serial),
+            line(f"{r.window} in flight:", r.localize_window, r.echo_window),
             f"zenoh ingest (reliable, CongestionControl.BLOCK, SQLite synchronous={r.synchronous}):",
             f"  sent {r.sent}, stored {r.stored}, lost {r.lost}; published {r.publish_rate:.0f}/s, "
             f"stored {r.ingest_rate:.0f}/s  [{mark[r.ingest_rate >= INGEST_TARGET and r.lost == 0]}, "
@@ -341,10 +366,10 @@ def report(r: ZenohBenchResult) -> str:
 
 def run(
     *,
-    queries: int = 1500,
+    queries: int = 2000,
     window: int = 16,
     observations: int = 30_000,
-    repeat: int = 5,
+    rounds: int = 5,
     synchronous: str = "FULL",
 ) -> dict[str, object]:
     """Measure in a temporary folder, print the report, return every figure (ratios and ``ok`` included)."""
@@ -354,7 +379,7 @@ def run(
             queries=queries,
             window=window,
             observations=observations,
-            repeat=repeat,
+            rounds=rounds,
             synchronous=synchronous,
         )
     print(report(result))
@@ -367,11 +392,11 @@ def run(
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--queries", type=int, default=1500, help="gets per case and round (default 1500)")
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0] if __doc__ else None)
+    parser.add_argument("--queries", type=int, default=2000, help="gets per case and round (default 2000)")
     parser.add_argument("--window", type=int, default=16, help="outstanding gets in the windowed test (default 16)")
     parser.add_argument("--observations", type=int, default=30_000, help="observations published (default 30000)")
-    parser.add_argument("--repeat", type=int, default=5, help="interleaved timing rounds, best kept (default 5)")
+    parser.add_argument("--rounds", type=int, default=5, help="interleaved timing rounds (default 5)")
     parser.add_argument("--synchronous", choices=["FULL", "NORMAL"], default="FULL", help="SQLite synchronous")
     parser.add_argument("--json", action="store_true", help="also print the figures as one JSON line")
     args = parser.parse_args(argv)
@@ -379,7 +404,7 @@ def main(argv: list[str] | None = None) -> int:
         queries=args.queries,
         window=args.window,
         observations=args.observations,
-        repeat=args.repeat,
+        rounds=args.rounds,
         synchronous=args.synchronous,
     )
     if args.json:
