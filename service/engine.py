@@ -25,7 +25,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -34,7 +34,6 @@ from numpy.typing import NDArray
 from pydantic import BaseModel
 
 from service import wire
-from service.core import evaluate
 from service.core.classifier import CellClassifier
 from service.core.errors import BearlocError, InvalidInputError, NotFoundError, NotReadyError
 from service.core.graph import GeodesicGraph, build_graph
@@ -44,7 +43,8 @@ from service.core.world import World, preset
 from service.settings import Settings
 from service.snapshot import ClassifierOptions, Snapshot
 from service.som_answers import neuron_fields, som_estimates, som_summary
-from service.store import NewObservation, Store
+from service.store import NewObservation, ObservationArrays, Store
+from service.streamed_training import LabelledPass, accumulate, held_out_confusion
 from service.telemetry import Telemetry
 
 log = logging.getLogger(__name__)
@@ -236,16 +236,24 @@ class Engine:
     def localize_batch(self, b: wire.LocalizeBatch) -> wire.EstimateBatch:
         """Answers to every query of ``b`` in order, all from the same snapshot (vectorised per measure)."""
         snap = self._require_snapshot()
-        rows: list[NDArray[np.float64]] = []
+        queries = b.queries
+        n = snap.world.n_landmarks
         metrics: list[str] = []
-        for i, q in enumerate(b.queries):
-            x = q.radians()
-            self._check_length(snap, x, f"queries.{i}.bearings")
-            rows.append(x)
+        for i, q in enumerate(queries):
+            if len(q.bearings) != n:
+                raise InvalidInputError(
+                    f"expected {n} bearings (one per landmark), got {len(q.bearings)}", field=f"queries.{i}.bearings"
+                )
             metrics.append(self._resolve_metric(snap, q.metric))
-        X = np.vstack(rows)
-        out: list[wire.Estimate | None] = [None] * len(rows)
-        for metric in sorted(set(metrics)):
+        # every row converted in one numpy pass (per-row conversion costs a few numpy calls per query)
+        X = wire.rows_to_radians([q.bearings for q in queries], [q.unit for q in queries])
+        distinct = set(metrics)
+        if len(distinct) == 1:  # the usual case: one measure for the whole batch, no regrouping
+            return wire.EstimateBatch(
+                estimates=self._estimates(snap, X, metrics[0], [(q.robot_id, None) for q in queries])
+            )
+        out: list[wire.Estimate | None] = [None] * len(queries)
+        for metric in sorted(distinct):
             idx = [i for i, m in enumerate(metrics) if m == metric]
             tags = [(b.queries[i].robot_id, None) for i in idx]
             for i, est in zip(idx, self._estimates(snap, X[idx], metric, tags), strict=True):
@@ -485,11 +493,14 @@ class Engine:
 
     def _install(self, snap: Snapshot) -> None:
         """Make ``snap`` the active model after replaying observations newer than its watermark (write lock held)."""
-        new = self.store.observation_arrays(self.world.n_landmarks, after_id=snap.watermark, labelled=True)
         stats = snap.stats
-        if self.settings.model.online_updates and len(new):
-            stats = stats.update(new.X, new.cells)
-            snap = snap.with_online(stats, len(new), int(new.ids[-1]))
+        if self.settings.model.online_updates:
+            n_new, last = 0, 0
+            for chunk in self._labelled_chunks(after_id=snap.watermark):  # bounded memory, same sums
+                stats = stats.update(chunk.X, chunk.cells)
+                n_new, last = n_new + len(chunk), int(chunk.ids[-1])
+            if n_new:
+                snap = snap.with_online(stats, n_new, last)
         self._online = _Online(stats=stats, through=max(snap.applied_through, snap.watermark))
         self._snapshot = snap
         self.telemetry.set_model_version(snap.version)
@@ -512,33 +523,59 @@ class Engine:
         models = [self._info(r.version, r.meta, active=r.version == active) for r in self.store.list_models()]
         return wire.ModelList(models=models, active=active)
 
-    def _split(self, m: int) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
-        """Indices ``(train, held_out)`` of ``m`` rows (seeded, so reports are reproducible)."""
-        frac = self.settings.model.holdout_fraction
-        n_hold = round(m * frac)
-        if n_hold < 1 or m - n_hold < 1:
-            return np.arange(m), np.arange(0)
-        perm = np.random.default_rng(self.settings.model.holdout_seed).permutation(m)
-        return np.sort(perm[n_hold:]), np.sort(perm[:n_hold])
+    def _labelled_chunks(self, *, after_id: int = 0, upto_id: int | None = None) -> Iterator[ObservationArrays]:
+        """Labelled rows of this world with ``after_id < id <= upto_id``, oldest first, ``model.read_chunk_rows`` at a time."""
+        return self.store.iter_observation_arrays(
+            self.world.n_landmarks,
+            chunk_rows=self.settings.model.read_chunk_rows,
+            after_id=after_id,
+            upto_id=upto_id,
+            labelled=True,
+        )
 
-    def _held_out_report(self, X: NDArray[np.float64], cells: NDArray[np.int64]) -> dict[str, Any]:
-        """Accuracy per measure and confusion matrices on a held-out split (empty when too little data)."""
-        train, hold = self._split(X.shape[0])
-        report: dict[str, Any] = {"n_train": int(train.size), "n_held_out": int(hold.size)}
-        if hold.size == 0:
-            return report
-        clf = CellClassifier(
-            self.world.n_cells, reg=self.options.reg, min_samples=self.options.min_samples, priors=self.options.priors
-        ).fit(X[train], cells[train])
+    def _labelled_pass(self, upto: int) -> LabelledPass:
+        """Statistics of every labelled row up to ``upto`` and of the training side of the held-out split.
+
+        A row is held out when a seeded hash of its row id falls below
+        ``model.holdout_fraction`` (:func:`service.streamed_training.held_out_mask`,
+        seed ``model.holdout_seed``): reproducible, and decidable chunk by chunk.
+        """
+        m = self.settings.model
+        return accumulate(
+            self._labelled_chunks(upto_id=upto),
+            self.world.n_cells,
+            self.world.n_landmarks,
+            fraction=m.holdout_fraction,
+            seed=m.holdout_seed,
+        )
+
+    def _held_out_report(self, labelled: LabelledPass, upto: int) -> dict[str, Any]:
+        """Accuracy per measure and confusion matrices on the held-out split (empty when too little data).
+
+        The classifier trained on the training side scores the held-out rows
+        in a second streamed pass; accuracy is the confusion matrix's trace over its total.
+        """
+        if not labelled.has_split:
+            return {"n_train": labelled.n_rows, "n_held_out": 0}
+        n_hold = labelled.n_held_out
+        report: dict[str, Any] = {"n_train": labelled.n_rows - n_hold, "n_held_out": n_hold}
+        clf = CellClassifier.from_stats(
+            labelled.train_stats, reg=self.options.reg, min_samples=self.options.min_samples, priors=self.options.priors
+        )
+        m = self.settings.model
         try:
-            accuracy = evaluate.accuracy_report(clf, X[hold], cells[hold])
-            report["accuracy"] = {k: float(v) for k, v in accuracy.items()}
-            report["confusion"] = {
-                metric: np.asarray(evaluate.confusion(clf, X[hold], cells[hold], metric)).astype(int).tolist()
-                for metric in wire.MEASURES
-            }
+            matrices = held_out_confusion(
+                clf,
+                self._labelled_chunks(upto_id=upto),
+                wire.MEASURES,
+                fraction=m.holdout_fraction,
+                seed=m.holdout_seed,
+            )
         except NotReadyError as exc:  # no cell has enough training rows in the split
             report["note"] = f"no held-out accuracy: {exc.message}"
+            return report
+        report["accuracy"] = {metric: float(np.trace(c)) / n_hold for metric, c in matrices.items()}
+        report["confusion"] = {metric: c.astype(int).tolist() for metric, c in matrices.items()}
         return report
 
     def _maybe_graph(self, upto: int) -> tuple[GeodesicGraph | None, str | None, _GraphRows | None]:
@@ -551,8 +588,11 @@ class Engine:
         gs = self.settings.graph
         if not gs.enabled:
             return None, "graph disabled in settings", None
-        data = self.store.observation_arrays(self.world.n_landmarks, upto_id=upto)
-        complete = np.flatnonzero(np.isfinite(data.X).all(axis=1))[-gs.max_observations :]
+        # only the rows used: SQLite filters complete rows and stops after the newest max_observations
+        data = self.store.observation_arrays(
+            self.world.n_landmarks, upto_id=upto, complete=True, newest=gs.max_observations
+        )
+        complete = np.arange(len(data))
         if complete.size < gs.min_observations:
             return None, f"{complete.size} complete observations < graph.min_observations={gs.min_observations}", None
         robots = sorted({data.robot_ids[i] for i in complete})
@@ -609,26 +649,23 @@ class Engine:
         SOM-only model; NotReadyError (409) when neither cells nor a SOM can be built.
         """
         upto = self.store.max_observation_id()
-        data = self.store.observation_arrays(self.world.n_landmarks, upto_id=upto, labelled=True)
-        if len(data):
-            stats = CellStats.from_data(data.X, data.cells, self.world.n_cells)
-        else:
-            stats = CellStats.empty(self.world.n_cells, self.world.n_landmarks)
-        cells_ok = bool(len(data)) and bool(self.options.build(stats).usable_.any())
+        labelled = self._labelled_pass(upto)  # streamed: memory bounded by one chunk, whatever is stored
+        stats, n_labelled = labelled.stats, labelled.n_rows
+        cells_ok = n_labelled > 0 and bool(self.options.build(stats).usable_.any())
         graph, graph_note, rows = self._maybe_graph(upto)
         som, som_note = self._maybe_som(graph, rows)
         if not cells_ok and som is None:
             no_som = f"; no SOM either ({graph_note or som_note})"
-            if len(data) == 0:
+            if n_labelled == 0:
                 raise NotReadyError(
                     "no labelled observations stored yet (send observations with a position or cell)" + no_som
                 )
             raise NotReadyError(
                 f"not enough labelled observations: no cell has model.min_samples={self.options.min_samples} "
-                f"(per landmark pair) yet; {len(data)} labelled rows stored" + no_som
+                f"(per landmark pair) yet; {n_labelled} labelled rows stored" + no_som
             )
         if cells_ok:
-            report = self._held_out_report(data.X, data.cells)
+            report = self._held_out_report(labelled, upto)
         else:
             report = {"n_train": 0, "n_held_out": 0, "note": "no cell model (too few labelled rows): SOM only"}
         accuracy: dict[str, float] = report.get("accuracy", {})
@@ -645,7 +682,7 @@ class Engine:
             report["som"] = {"note": som_note}
         meta: dict[str, Any] = {
             "created": time.time(),
-            "n_observations": len(data),
+            "n_observations": n_labelled,
             "accuracy": accuracy,
             "best_metric": best,
             "watermark": upto,
@@ -661,7 +698,7 @@ class Engine:
             if req.activate:
                 self._install(snap.with_version(version))
         return wire.TrainAnswer(
-            version=version, parts=snap.parts, n_observations=len(data), accuracy=accuracy, active=req.activate
+            version=version, parts=snap.parts, n_observations=n_labelled, accuracy=accuracy, active=req.activate
         )
 
     def activate(self, version: int) -> wire.ModelInfo:

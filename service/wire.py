@@ -22,6 +22,7 @@ Input rules, decided once here and documented in the README:
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from typing import Annotated, Literal
 
 import numpy as np
@@ -57,6 +58,9 @@ class _Model(BaseModel):
 def _range_error(bearings: list[float | None], unit: str) -> str | None:
     """Why ``bearings`` are out of range for ``unit``, or ``None`` when they are fine."""
     limit = 360.0 if unit == "deg" else 2.0 * math.pi
+    seen = [b for b in bearings if b is not None]
+    if not seen or (max(seen) <= limit and min(seen) >= -limit):  # the common case: one C-level pass each
+        return None
     for i, b in enumerate(bearings):
         if b is not None and abs(b) > limit:
             return f"[{i}] = {b} is outside [-{limit:g}, {limit:g}] {unit}"
@@ -79,9 +83,24 @@ def _raise_range_errors(model: BaseModel, unit: str, names: tuple[str, ...]) -> 
 
 def to_radians(bearings: list[float | None], unit: str) -> NDArray[np.float64]:
     """Bearings as a float array in radians, wrapped to ``[-pi, pi)``, ``None`` -> NaN. Shape ``(n,)``."""
-    a = np.array([np.nan if b is None else b for b in bearings], dtype=np.float64)
+    a = np.array(bearings, dtype=np.float64)  # numpy turns None into NaN for a float dtype
     if unit == "deg":
         a = np.deg2rad(a)
+    return np.mod(a + np.pi, 2 * np.pi) - np.pi
+
+
+def rows_to_radians(rows: Sequence[Sequence[float | None]], units: Sequence[str]) -> NDArray[np.float64]:
+    """Several bearing vectors of one length in one numpy pass: :func:`to_radians` of each row, stacked.
+
+    ``rows`` holds ``m`` vectors of ``n`` bearings (``None`` = unseen) in the
+    matching ``units``; returns ``(m, n)`` radians wrapped to ``[-pi, pi)``, NaN
+    where unseen, equal bit for bit to stacking ``to_radians(row, unit)``.
+    The caller checks that every row has the same length.
+    """
+    a = np.array(rows, dtype=np.float64).reshape(len(rows), -1)
+    deg = [i for i, unit in enumerate(units) if unit == "deg"]
+    if deg:
+        a[deg] = np.deg2rad(a[deg])
     return np.mod(a + np.pi, 2 * np.pi) - np.pi
 
 
@@ -99,7 +118,7 @@ class _Bearings(_Model):
     @field_validator("bearings")
     @classmethod
     def _not_all_unseen(cls, v: list[float | None]) -> list[float | None]:
-        if all(b is None for b in v):
+        if v.count(None) == len(v):
             raise ValueError("at least one landmark must be seen (all bearings are null)")
         return v
 
@@ -108,7 +127,7 @@ class _Bearings(_Model):
 
     def radians(self) -> NDArray[np.float64]:
         """Bearings in radians wrapped to ``[-pi, pi)``, NaN where unseen; shape ``(n_landmarks,)``."""
-        return to_radians(list(self.bearings), self.unit)
+        return to_radians(self.bearings, self.unit)
 
 
 class Observation(_Bearings):
