@@ -93,7 +93,21 @@ class ModelSettings(_Group):
     holdout_fraction: float = Field(
         default=0.2, ge=0, lt=1, description="share of labelled observations held out to measure accuracy"
     )
-    holdout_seed: int = Field(default=0, description="seed of the held-out split (reproducible reports)")
+    holdout_seed: int = Field(
+        default=0,
+        description=(
+            "seed of the held-out split: a row is held out when a seeded hash of its row id falls below "
+            "holdout_fraction (reproducible reports, whatever the chunking)"
+        ),
+    )
+    read_chunk_rows: int = Field(
+        default=20_000,
+        ge=1,
+        description=(
+            "labelled rows read from the store at a time when training, evaluating and replaying "
+            "(bounds memory whatever is stored)"
+        ),
+    )
     default_metric: Literal["euclidean", "naive_bayes", "mahalanobis"] = Field(
         default="naive_bayes", description="the measure `auto` uses when no held-out accuracy exists"
     )

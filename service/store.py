@@ -22,8 +22,10 @@ commit's fsync.
 from __future__ import annotations
 
 import json
+import math
 import os
 import sqlite3
+import struct
 import threading
 import time
 from collections.abc import Iterator, Sequence
@@ -155,6 +157,17 @@ def _decode_bearings(blob: bytes) -> NDArray[np.float64]:
     return np.frombuffer(blob, dtype="<f8").astype(np.float64)
 
 
+def _bearings_complete(blob: bytes | None) -> int:
+    """SQL function ``bearings_complete(bearings)``: 1 when every bearing of the blob is a number (no NaN = unseen).
+
+    Registered on every connection so "the newest complete observations" is one
+    ``WHERE .. ORDER BY id DESC LIMIT n`` query that stops after ``n`` matches.
+    """
+    if not isinstance(blob, bytes) or len(blob) % 8:
+        return 0
+    return int(not any(math.isnan(v) for (v,) in struct.iter_unpack("<d", blob)))
+
+
 class StoreOpenError(RuntimeError):
     """The store file cannot be opened for writing; the message says which file and the likely cause."""
 
@@ -197,6 +210,7 @@ class Store:
         conn.execute("PRAGMA journal_mode = WAL")
         conn.execute(f"PRAGMA synchronous = {self._synchronous}")
         conn.execute(f"PRAGMA busy_timeout = {int(self._busy_timeout_ms)}")
+        conn.create_function("bearings_complete", 1, _bearings_complete, deterministic=True)
         return conn
 
     def _reader(self) -> sqlite3.Connection:
@@ -348,15 +362,23 @@ class Store:
         after_id: int = 0,
         upto_id: int | None = None,
         labelled: bool | None = None,
+        complete: bool = False,
         newest: int | None = None,
+        oldest: int | None = None,
     ) -> ObservationArrays:
         """Observations with ``after_id < id <= upto_id`` as arrays, oldest first.
 
         Args:
             n_landmarks: keep only rows of this vector length (another world's rows are skipped).
             labelled: ``True`` only labelled rows, ``False`` only unlabelled, ``None`` all.
-            newest: keep only the newest this many matching rows.
+            complete: keep only rows that see every landmark (no NaN bearing).
+            newest: keep only the newest this many matching rows (``ORDER BY id DESC LIMIT``:
+                SQLite stops reading after them).
+            oldest: keep only the oldest this many matching rows (``ORDER BY id LIMIT``: one chunk
+                of :meth:`iter_observation_arrays`).
         """
+        if newest is not None and oldest is not None:
+            raise ValueError("give newest or oldest, not both")
         clauses = ["id > ?", "n_landmarks = ?"]
         params: list[Any] = [after_id, n_landmarks]
         if upto_id is not None:
@@ -364,9 +386,13 @@ class Store:
             params.append(upto_id)
         if labelled is not None:
             clauses.append("cell IS NOT NULL" if labelled else "cell IS NULL")
+        if complete:
+            clauses.append("bearings_complete(bearings)")
         sql = "SELECT id, bearings, cell, x, y, robot_id FROM observations WHERE " + " AND ".join(clauses)
         if newest is not None:
             sql = f"SELECT * FROM ({sql} ORDER BY id DESC LIMIT {int(newest)}) ORDER BY id"
+        elif oldest is not None:
+            sql += f" ORDER BY id LIMIT {int(oldest)}"
         else:
             sql += " ORDER BY id"
         rows = self._reader().execute(sql, params).fetchall()
@@ -379,6 +405,35 @@ class Store:
         ).reshape(m, 2)
         robot_ids = [r[5] for r in rows]
         return ObservationArrays(ids=ids, X=X, cells=cells, positions=positions, robot_ids=robot_ids)
+
+    def iter_observation_arrays(
+        self,
+        n_landmarks: int,
+        *,
+        chunk_rows: int,
+        after_id: int = 0,
+        upto_id: int | None = None,
+        labelled: bool | None = None,
+    ) -> Iterator[ObservationArrays]:
+        """The rows :meth:`observation_arrays` would return, oldest first, in chunks of at most ``chunk_rows``.
+
+        Memory stays bounded by one chunk whatever is stored: each chunk is its
+        own ``id > last ORDER BY id LIMIT chunk_rows`` query (keyset paging on the
+        primary key).  ``upto_id`` defaults to the newest id when iteration
+        starts, so rows stored meanwhile are not chased.  Empty chunks are never yielded.
+        """
+        if chunk_rows < 1:
+            raise ValueError(f"chunk_rows must be at least 1, got {chunk_rows}")
+        upto = self.max_observation_id() if upto_id is None else upto_id
+        last = after_id
+        while last < upto:
+            chunk = self.observation_arrays(
+                n_landmarks, after_id=last, upto_id=upto, labelled=labelled, oldest=chunk_rows
+            )
+            if not len(chunk):
+                return
+            yield chunk
+            last = int(chunk.ids[-1])
 
     def robot_summaries(self) -> list[RobotSummary]:
         """Every robot that has stored observations, with its last time seen and count."""
