@@ -236,16 +236,24 @@ class Engine:
     def localize_batch(self, b: wire.LocalizeBatch) -> wire.EstimateBatch:
         """Answers to every query of ``b`` in order, all from the same snapshot (vectorised per measure)."""
         snap = self._require_snapshot()
-        rows: list[NDArray[np.float64]] = []
+        queries = b.queries
+        n = snap.world.n_landmarks
         metrics: list[str] = []
-        for i, q in enumerate(b.queries):
-            x = q.radians()
-            self._check_length(snap, x, f"queries.{i}.bearings")
-            rows.append(x)
+        for i, q in enumerate(queries):
+            if len(q.bearings) != n:
+                raise InvalidInputError(
+                    f"expected {n} bearings (one per landmark), got {len(q.bearings)}", field=f"queries.{i}.bearings"
+                )
             metrics.append(self._resolve_metric(snap, q.metric))
-        X = np.vstack(rows)
-        out: list[wire.Estimate | None] = [None] * len(rows)
-        for metric in sorted(set(metrics)):
+        # every row converted in one numpy pass (per-row conversion costs a few numpy calls per query)
+        X = wire.rows_to_radians([q.bearings for q in queries], [q.unit for q in queries])
+        distinct = set(metrics)
+        if len(distinct) == 1:  # the usual case: one measure for the whole batch, no regrouping
+            return wire.EstimateBatch(
+                estimates=self._estimates(snap, X, metrics[0], [(q.robot_id, None) for q in queries])
+            )
+        out: list[wire.Estimate | None] = [None] * len(queries)
+        for metric in sorted(distinct):
             idx = [i for i, m in enumerate(metrics) if m == metric]
             tags = [(b.queries[i].robot_id, None) for i in idx]
             for i, est in zip(idx, self._estimates(snap, X[idx], metric, tags), strict=True):
