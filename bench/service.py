@@ -2,7 +2,8 @@
 (``bench/service_zenoh.py``, which exposes ``run() -> dict``).  Each prints its own ratio against a
 baseline measured in the same run.
 
-``.venv/bin/python bench/service.py [--only rest|zenoh]``
+``.venv/bin/python -m bench.service [--only rest|zenoh]`` from the repository root (as a module:
+run as a script, this file's folder would come first on ``sys.path`` and shadow the ``service`` package).
 """
 
 from __future__ import annotations
@@ -14,10 +15,10 @@ from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
+if __package__ in (None, ""):  # run as a script: drop bench/ from the path, where this file shadows `service`
+    sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != HERE]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
-if str(HERE) not in sys.path:
-    sys.path.insert(0, str(HERE))
 
 PARTS = ("rest", "zenoh")
 
@@ -30,9 +31,9 @@ def main(argv: list[str] | None = None) -> int:
     for part in PARTS:
         if args.only and part != args.only:
             continue
-        name = f"service_{part}"
+        name = f"bench.service_{part}"
         if importlib.util.find_spec(name) is None:
-            print(f"({name}.py not present: skipped)")
+            print(f"({name} not present: skipped)")
             continue
         module = importlib.import_module(name)
         module.run()

@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import signal
 import socket
@@ -70,13 +71,16 @@ QUERY_TARGET = 0.70
 INGEST_TARGET = 5_000.0
 ECHO_KEY = "bench/echo"
 START_TIMEOUT_S = 60.0
+#: gets sent before each timed round (not timed)
+WARMUP = 50
 
 
 @dataclass
 class Rates:
-    """Queries/s of every round of one case (server, window)."""
+    """Queries/s of every round of one case (server, window), and the server's CPU time per query."""
 
     rounds: list[float]
+    cpu_us: list[float]
 
     @property
     def median(self) -> float:
@@ -87,6 +91,11 @@ class Rates:
     def best(self) -> float:
         """Fastest round."""
         return max(self.rounds)
+
+    @property
+    def cpu_us_median(self) -> float:
+        """Median over rounds of the server process's CPU time per query, microseconds (all its threads)."""
+        return statistics.median(self.cpu_us) if self.cpu_us else math.nan
 
 
 @dataclass
@@ -220,7 +229,7 @@ def _queries_per_second(session: zenoh.Session, key: str, body: bytes, n: int, w
         if len(replies) != 1 or replies[0].ok is None:
             raise RuntimeError(f"{key}: expected one ok reply, got {replies!r}")
 
-    for _ in range(50):  # warm up
+    for _ in range(WARMUP):
         drain(session.get(key, payload=body, timeout=10))
     pending: deque[zenoh.handlers.Handler[zenoh.Reply]] = deque()
     start = time.perf_counter()
@@ -231,6 +240,24 @@ def _queries_per_second(session: zenoh.Session, key: str, body: bytes, n: int, w
     while pending:
         drain(pending.popleft())
     return n / (time.perf_counter() - start)
+
+
+def _cpu_seconds(pid: int) -> float | None:
+    """CPU time used so far by every thread of process ``pid``, seconds (Linux ``schedstat``; ``None`` elsewhere).
+
+    Unlike the rates, this barely depends on what else the machine runs, so it shows
+    what one query costs the server itself.
+    """
+    total = 0
+    try:
+        for task in Path(f"/proc/{pid}/task").iterdir():
+            try:
+                total += int((task / "schedstat").read_text().split()[0])
+            except (OSError, ValueError, IndexError):
+                continue  # a thread that ended meanwhile
+    except OSError:
+        return None
+    return total / 1e9
 
 
 def _stored_rows(db: Path) -> int:
@@ -299,15 +326,19 @@ def measure(
             _wait_answering(to_echo, ECHO_KEY, body, echo)
             print(f"(service pid {service.pid}, echo pid {echo.pid})", flush=True)
             cases = {
-                ("echo", 1): (to_echo, ECHO_KEY, 1),
-                ("localize", 1): (to_service, localize_key, 1),
-                ("echo", window): (to_echo, ECHO_KEY, window),
-                ("localize", window): (to_service, localize_key, window),
+                ("echo", 1): (to_echo, ECHO_KEY, 1, echo.pid),
+                ("localize", 1): (to_service, localize_key, 1, service.pid),
+                ("echo", window): (to_echo, ECHO_KEY, window, echo.pid),
+                ("localize", window): (to_service, localize_key, window, service.pid),
             }
-            rates: dict[tuple[str, int], list[float]] = {case: [] for case in cases}
+            rates = {case: Rates([], []) for case in cases}
             for _ in range(rounds):  # interleaved: echo, service, echo, service, ...
-                for case, (session, key, w) in cases.items():
-                    rates[case].append(_queries_per_second(session, key, body, queries, w))
+                for case, (session, key, w, pid) in cases.items():
+                    cpu_before = _cpu_seconds(pid)
+                    rates[case].rounds.append(_queries_per_second(session, key, body, queries, w))
+                    cpu_after = _cpu_seconds(pid)
+                    if cpu_before is not None and cpu_after is not None:  # warm-up gets included: (queries + 50)
+                        rates[case].cpu_us.append((cpu_after - cpu_before) / (queries + WARMUP) * 1e6)
 
             # room for every estimate, so this channel never pushes back on the client's receive path
             received = to_service.declare_subscriber(
@@ -320,10 +351,10 @@ def measure(
                 n_estimates += 1
             received.undeclare()
     return ZenohBenchResult(
-        echo_serial=Rates(rates[("echo", 1)]),
-        localize_serial=Rates(rates[("localize", 1)]),
-        echo_window=Rates(rates[("echo", window)]),
-        localize_window=Rates(rates[("localize", window)]),
+        echo_serial=rates[("echo", 1)],
+        localize_serial=rates[("localize", 1)],
+        echo_window=rates[("echo", window)],
+        localize_window=rates[("localize", window)],
         window=window,
         queries=queries,
         publish_rate=publish_rate,
@@ -345,7 +376,9 @@ def report(r: ZenohBenchResult) -> str:
         return (
             f"  {label:13s} localize {svc.median:7.0f}/s (best {svc.best:7.0f})  "
             f"echo {echo.median:7.0f}/s (best {echo.best:7.0f})  ratio {ratio:.2f} (best/best "
-            f"{svc.best / echo.best:.2f})  [{mark[ratio >= QUERY_TARGET]}, target >= {QUERY_TARGET:.2f}]"
+            f"{svc.best / echo.best:.2f})  [{mark[ratio >= QUERY_TARGET]}, target >= {QUERY_TARGET:.2f}]\n"
+            f"  {'':13s} server CPU per query (all threads, median): localize {svc.cpu_us_median:5.0f} us, "
+            f"echo {echo.cpu_us_median:5.0f} us"
         )
 
     rounds = len(r.echo_serial.rounds)
