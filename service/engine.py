@@ -43,7 +43,7 @@ from service.core.world import World, preset
 from service.settings import Settings
 from service.snapshot import ClassifierOptions, Snapshot
 from service.som_answers import neuron_fields, som_estimates, som_summary
-from service.store import NewObservation, ObservationArrays, Store
+from service.store import NewObservation, ObservationArrays, Store, StoreReadOnlyError
 from service.streamed_training import LabelledPass, accumulate, held_out_confusion
 from service.telemetry import Telemetry
 
@@ -51,6 +51,7 @@ log = logging.getLogger(__name__)
 
 Listener = Callable[[str, BaseModel], None]
 OnInvalid = Literal["raise", "skip"]
+OnReadOnly = Literal["raise", "answer"]
 
 #: when accuracies tie, the simpler measure wins
 _MEASURE_ORDER: tuple[str, ...] = wire.MEASURES
@@ -114,6 +115,8 @@ class Engine:
         self._retrainer: threading.Thread | None = None
         self._retrain_lock = threading.Lock()
         self._retrain_tried_at = 0  # newest observation id when the last background run started
+        self._unstored = 0  # observations answered but dropped by a read-only store since the last warning
+        self._unstored_logged_at = -1e9
 
     # -- life cycle -------------------------------------------------------------------------
 
@@ -304,6 +307,7 @@ class Engine:
         source: str = "rest",
         on_invalid: OnInvalid = "raise",
         single: bool = False,
+        on_read_only: OnReadOnly = "raise",
     ) -> list[wire.Estimate | None]:
         """Store a batch in ONE transaction, then update the statistics; estimates are made before the update.
 
@@ -314,6 +318,12 @@ class Engine:
                 ``"skip"`` stores the good ones, counts each bad one as a dropped
                 sample and answers ``None`` for it.
             single: name fields without the ``observations.i.`` prefix (one observation).
+            on_read_only: when the store is read-only, ``"raise"`` refuses the batch
+                (:class:`StoreReadOnlyError`, REST answers 503); ``"answer"`` (zenoh,
+                which has no acknowledgement to withhold) still returns the estimates
+                from the active model but stores nothing and folds nothing in: each
+                observation is counted as dropped with reason ``store_read_only``
+                and logged (rate-limited).
         """
         prepared: list[NewObservation | None] = []
         for i, obs in enumerate(observations):
@@ -339,9 +349,18 @@ class Engine:
             for (i, _), est in zip(good, estimates, strict=False):
                 answers[i] = est
         rows = [p for _, p in good]
-        with self._write_lock:
-            ids = self.store.add_observations(rows)
-            self._fold_in(rows, ids)
+        try:
+            with self._write_lock:
+                ids = self.store.add_observations(rows)
+                self._fold_in(rows, ids)
+        except StoreReadOnlyError as exc:
+            if on_read_only == "raise":
+                raise
+            self._drop_unstored(len(rows), source, exc)
+            for answer in answers:
+                if answer is not None:
+                    self._emit("estimate", answer)
+            return answers
         self.telemetry.count_observations(len(rows), source)
         self._note_robots(rows)
         self._maybe_retrain(ids[-1])
@@ -349,6 +368,18 @@ class Engine:
             if answer is not None:
                 self._emit("estimate", answer)
         return answers
+
+    def _drop_unstored(self, n: int, source: str, exc: StoreReadOnlyError) -> None:
+        """Count ``n`` observations the read-only store could not keep; warn at most every 10 s with the tally."""
+        for _ in range(n):
+            self.telemetry.count_bad_sample(source, "store_read_only")
+        now = time.monotonic()
+        with self._robots_lock:
+            self._unstored += n
+            if now - self._unstored_logged_at < 10.0:
+                return
+            count, self._unstored, self._unstored_logged_at = self._unstored, 0, now
+        log.warning("%d %s observations answered but not stored (lost): %s", count, source, exc)
 
     def _fold_in(self, rows: Sequence[NewObservation], ids: Sequence[int]) -> None:
         """Add the labelled ``rows`` to the online accumulator (caller holds the write lock)."""
@@ -648,6 +679,7 @@ class Engine:
         observations that see every landmark).  Unlabelled data alone gives a
         SOM-only model; NotReadyError (409) when neither cells nor a SOM can be built.
         """
+        self.store.require_writable()  # refuse before the work: the new version could not be stored
         upto = self.store.max_observation_id()
         labelled = self._labelled_pass(upto)  # streamed: memory bounded by one chunk, whatever is stored
         stats, n_labelled = labelled.stats, labelled.n_rows
@@ -703,6 +735,7 @@ class Engine:
 
     def activate(self, version: int) -> wire.ModelInfo:
         """Make ``version`` the active model (NotFoundError 404 when it does not exist)."""
+        self.store.require_writable()  # refuse before loading: the activation could not be recorded
         with self._write_lock:
             snap = self._load(version)
             self.store.set_active(version)

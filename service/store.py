@@ -22,6 +22,7 @@ commit's fsync.
 from __future__ import annotations
 
 import json
+import logging
 import math
 import os
 import sqlite3
@@ -38,6 +39,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from service.core.errors import NotFoundError
+
+log = logging.getLogger(__name__)
 
 SCHEMA_VERSION = 1
 
@@ -169,25 +172,105 @@ def _bearings_complete(blob: bytes | None) -> int:
 
 
 class StoreOpenError(RuntimeError):
-    """The store file cannot be opened for writing; the message says which file and the likely cause."""
+    """The store file cannot be opened at all (not for writing, nor read-only); the message says which file and why."""
 
-    def __init__(self, path: Path, cause: sqlite3.Error) -> None:
+    def __init__(self, path: Path, cause: sqlite3.Error | str) -> None:
         where = path if path.exists() else path.parent
         hint = "" if os.access(where, os.W_OK) else f" ({where} is not writable: read-only file or file system?)"
-        super().__init__(f"cannot open the store {path} for writing: {cause}{hint}")
+        super().__init__(f"cannot open the store {path}: {cause}{hint}")
         self.path = path
 
 
-class Store:
-    """SQLite store; safe to share between threads; :meth:`close` when done."""
+class StoreReadOnlyError(RuntimeError):
+    """A write was refused because the store is in read-only mode (its file or folder cannot be written).
 
-    def __init__(self, path: str | Path, *, synchronous: str = "FULL", busy_timeout_ms: int = 5000) -> None:
+    Raised before SQLite is asked to write, so nothing in the file changes; REST
+    answers it 503 ``store_read_only``, the zenoh node drops the sample (counted).
+    """
+
+    def __init__(self, path: Path, reason: str) -> None:
+        super().__init__(f"store {path} is read-only ({reason}): reads are served, writes are refused")
+        self.path = path
+        self.reason = reason
+
+
+def _describe_unwritable(target: Path) -> str:
+    """Why ``target`` cannot be written: a read-only file system, or the file itself (immutable / permissions)."""
+    folder = target if target.is_dir() else target.parent
+    with suppress(OSError):
+        if os.statvfs(folder).f_flag & os.ST_RDONLY:
+            return f"{folder} is on a read-only file system"
+    return f"{target} is not writable (immutable file or no write permission)"
+
+
+def unwritable_reason(path: Path) -> str | None:
+    """Why the SQLite file ``path`` cannot take writes now, or ``None`` when it can.
+
+    ``os.access(W_OK)`` is a real check even for root: it fails on a read-only
+    mount (EROFS) and on an immutable file (``chattr +i``, EPERM); root only
+    skips the permission bits.  The ``-wal`` / ``-shm`` files must be writable
+    when they exist; the folder must be writable when one of them is missing
+    (SQLite creates them on open).  A missing database file counts as writable
+    when its folder is.
+    """
+    if not path.exists():
+        return None if os.access(path.parent, os.W_OK) else _describe_unwritable(path.parent)
+    if not os.access(path, os.W_OK):
+        return _describe_unwritable(path)
+    missing = False
+    for suffix in ("-wal", "-shm"):
+        side = path.with_name(path.name + suffix)
+        if side.exists():
+            if not os.access(side, os.W_OK):
+                return _describe_unwritable(side)
+        else:
+            missing = True
+    if missing and not os.access(path.parent, os.W_OK):
+        return _describe_unwritable(path.parent)
+    return None
+
+
+class Store:
+    """SQLite store; safe to share between threads; :meth:`close` when done.
+
+    Read-only mode: when the file (or its folder) cannot be written, at open
+    time or later, the store keeps answering reads and refuses every write with
+    :class:`StoreReadOnlyError` before SQLite is asked to write, so the file
+    stays byte-identical.  At most every ``probe_every_s`` a write attempt or
+    :meth:`check_writable` (readiness) looks again (``os.access``, then one tiny
+    probe write) and leaves read-only mode once the file can be written.
+
+    Opened read-only (the file was not writable at start): connections use the
+    URI ``file:...?mode=ro``, which reads a WAL database when its ``-wal`` and
+    ``-shm`` files exist (or can be created, e.g. an immutable file in a
+    writable folder).  A cleanly closed WAL database on a read-only folder has
+    neither, and ``mode=ro`` cannot open it (``SQLITE_CANTOPEN``: the ``-shm``
+    cannot be created); then, and only when no ``-wal`` file with content
+    exists (every committed row is in the main file), connections use
+    ``immutable=1``, which skips locking and the WAL.  ``immutable=1`` with a
+    non-empty ``-wal`` would silently miss committed rows, so that case is an
+    open error instead.  An immutable connection trusts that nobody changes the
+    file while it is open: true while the file cannot be written here; when it
+    becomes writable every thread swaps its connection for a normal one on its
+    next read (a connection generation), before this process's first write
+    reaches a checkpoint (tiny probe writes stay in the WAL).
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        *,
+        synchronous: str = "FULL",
+        busy_timeout_ms: int = 5000,
+        probe_every_s: float = 1.0,
+    ) -> None:
         if synchronous not in ("FULL", "NORMAL"):
             raise ValueError(f"synchronous must be FULL or NORMAL, got {synchronous!r}")
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._synchronous = synchronous
         self._busy_timeout_ms = busy_timeout_ms
+        self._probe_every_s = probe_every_s
         self._write_lock = threading.Lock()
         self._readers_lock = threading.Lock()
         # one read connection per thread that reads, with the thread it belongs to (see _reader)
@@ -195,31 +278,100 @@ class Store:
         self._local = threading.local()
         self._closed = False
         self._write_failure: str | None = None  # the last write's SQLite error until a write succeeds (readiness)
-        try:
-            self._writer = self._connect()
-            with self._write_lock:
-                self._writer.executescript(_SCHEMA)
-                self._writer.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
-        except sqlite3.Error as exc:
-            raise StoreOpenError(self.path, exc) from exc
+        self._read_only: str | None = None  # why the store cannot be written now; None = writable
+        self._read_uri: str | None = None  # URI of read connections while opened read-only; None = normal
+        self._generation = 0  # bumped when read connections must be reopened (read-only <-> writable)
+        self._probed_at = time.monotonic()
+        self._writer: sqlite3.Connection | None = None
+        reason = unwritable_reason(self.path)
+        if reason is None:
+            try:
+                self._writer = self._open_writer()
+                return
+            except sqlite3.Error as exc:
+                reason = unwritable_reason(self.path)
+                if reason is None:  # not a read-only condition (corrupt file, locked...): refuse to start
+                    raise StoreOpenError(self.path, exc) from exc
+        if not self.path.exists():
+            raise StoreOpenError(self.path, f"no such file, and it cannot be created: {reason}")
+        self._open_read_only(reason)
 
     # -- connections ----------------------------------------------------------------
 
     def _connect(self) -> sqlite3.Connection:
-        conn = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False)
-        conn.execute("PRAGMA journal_mode = WAL")
-        conn.execute(f"PRAGMA synchronous = {self._synchronous}")
+        if self._read_uri is not None:
+            conn = sqlite3.connect(self._read_uri, uri=True, isolation_level=None, check_same_thread=False)
+            conn.execute("PRAGMA query_only = 1")
+        else:
+            conn = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False)
+            conn.execute("PRAGMA journal_mode = WAL")
+            conn.execute(f"PRAGMA synchronous = {self._synchronous}")
         conn.execute(f"PRAGMA busy_timeout = {int(self._busy_timeout_ms)}")
         conn.create_function("bearings_complete", 1, _bearings_complete, deterministic=True)
         return conn
+
+    def _open_writer(self) -> sqlite3.Connection:
+        """A normal (read-write) connection with the schema in place."""
+        conn = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False)
+        try:
+            conn.execute("PRAGMA journal_mode = WAL")
+            conn.execute(f"PRAGMA synchronous = {self._synchronous}")
+            conn.execute(f"PRAGMA busy_timeout = {int(self._busy_timeout_ms)}")
+            conn.create_function("bearings_complete", 1, _bearings_complete, deterministic=True)
+            conn.executescript(_SCHEMA)
+            conn.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+        except BaseException:
+            conn.close()
+            raise
+        return conn
+
+    def _open_read_only(self, reason: str) -> None:
+        """Start in read-only mode: ``mode=ro``, or ``immutable=1`` when that is the only way and safe (see class)."""
+        base = self.path.absolute().as_uri()
+        wal = self.path.with_name(self.path.name + "-wal")
+        tried: list[str] = []
+        for query in ("mode=ro", "immutable=1"):
+            if query == "immutable=1" and wal.exists() and wal.stat().st_size > 0:
+                tried.append("immutable=1: not used, the -wal file holds committed rows the main file lacks")
+                break
+            self._read_uri = f"{base}?{query}"
+            try:
+                probe = self._connect()
+                try:
+                    probe.execute("SELECT COUNT(*) FROM sqlite_master").fetchone()
+                    probe.execute("SELECT 1 FROM state LIMIT 1").fetchall()  # a bearloc store, schema in place
+                finally:
+                    probe.close()
+            except sqlite3.Error as exc:
+                tried.append(f"{query}: {exc}")
+                continue
+            self._read_only = reason
+            log.warning(
+                "store %s is read-only (%s): opened with %s; serving reads, refusing writes, "
+                "looking again every %.3g s",
+                self.path,
+                reason,
+                query,
+                self._probe_every_s,
+            )
+            return
+        self._read_uri = None
+        raise StoreOpenError(self.path, f"read-only ({reason}) and cannot be read either: {'; '.join(tried)}")
 
     def _reader(self) -> sqlite3.Connection:
         if self._closed:
             raise RuntimeError("store is closed")
         conn: sqlite3.Connection | None = getattr(self._local, "conn", None)
+        if conn is not None and getattr(self._local, "generation", 0) != self._generation:
+            # the store changed between read-only and writable: this thread's connection is of the old kind
+            with self._readers_lock:
+                self._readers = [(t, c) for t, c in self._readers if c is not conn]
+            conn.close()
+            conn = None
         if conn is None:
             conn = self._connect()
             self._local.conn = conn
+            self._local.generation = self._generation
             with self._readers_lock:
                 # connections of threads that have ended are closed here: short-lived threads (a
                 # background retrain each time) must not pile up connections, page caches and fds
@@ -233,13 +385,92 @@ class Store:
                 self._readers = alive
         return conn
 
+    # -- read-only mode -------------------------------------------------------------
+
+    @property
+    def read_only(self) -> str | None:
+        """Why the store refuses writes now (read-only file, folder or file system), or ``None`` when writable."""
+        return self._read_only
+
+    def _enter_read_only(self, reason: str) -> None:
+        """Refuse writes from now on (the file became unwritable while running; connections stay as they are)."""
+        if self._read_only is None:
+            log.warning("store %s became read-only (%s): serving reads, refusing writes", self.path, reason)
+        self._read_only = reason
+        self._probed_at = time.monotonic()
+
+    def _probe_due(self) -> bool:
+        now = time.monotonic()
+        if now - self._probed_at < self._probe_every_s:
+            return False
+        self._probed_at = now
+        return True
+
+    def _try_leave_read_only(self) -> None:
+        """When a probe is due and the file looks writable: open a writer and probe-write (write lock held)."""
+        if self._read_only is None or not self._probe_due():
+            return
+        reason = unwritable_reason(self.path)
+        if reason is not None:
+            self._read_only = reason
+            return
+        try:
+            writer = self._writer or self._open_writer()
+        except sqlite3.Error as exc:
+            log.info("store %s still read-only: %s", self.path, exc)
+            return
+        try:
+            writer.execute("BEGIN IMMEDIATE")
+            self._probe_write(writer)
+            writer.execute("COMMIT")
+        except sqlite3.Error as exc:
+            if writer.in_transaction:
+                with suppress(sqlite3.Error):
+                    writer.execute("ROLLBACK")
+            if writer is not self._writer:
+                writer.close()
+            log.info("store %s still read-only: %s", self.path, exc)
+            return
+        self._writer = writer
+        if self._read_uri is not None:  # opened read-only: every thread reopens a normal read connection
+            self._read_uri = None
+            self._generation += 1
+        log.warning("store %s is writable again (was: %s): writes resume", self.path, self._read_only)
+        self._read_only = None
+        self._write_failure = None
+
+    @staticmethod
+    def _probe_write(conn: sqlite3.Connection) -> None:
+        conn.execute(
+            "INSERT INTO state (key, value) VALUES ('write_probe', ?)"
+            " ON CONFLICT(key) DO UPDATE SET value = excluded.value",
+            (str(time.time()),),
+        )
+
+    def require_writable(self) -> None:
+        """Raise :class:`StoreReadOnlyError` when the store is read-only (looking again when a probe is due)."""
+        if self._read_only is None:
+            return
+        with self._write_lock:
+            self._try_leave_read_only()
+            if self._read_only is not None:
+                raise StoreReadOnlyError(self.path, self._read_only)
+
     @contextmanager
     def _transaction(self) -> Iterator[sqlite3.Connection]:
-        """One ``BEGIN IMMEDIATE .. COMMIT`` on the write connection; rolled back on error."""
+        """One ``BEGIN IMMEDIATE .. COMMIT`` on the write connection; rolled back on error.
+
+        In read-only mode it raises :class:`StoreReadOnlyError` without touching
+        SQLite; a write that fails because the file just became unwritable
+        switches to read-only mode and raises the same.
+        """
         with self._write_lock:
             if self._closed:
                 raise RuntimeError("store is closed")
+            self._try_leave_read_only()
             conn = self._writer
+            if self._read_only is not None or conn is None:
+                raise StoreReadOnlyError(self.path, self._read_only or "no write connection")
             try:
                 conn.execute("BEGIN IMMEDIATE")
                 try:
@@ -252,27 +483,37 @@ class Store:
                             conn.execute("ROLLBACK")
                     raise
             except sqlite3.Error as exc:
+                reason = unwritable_reason(self.path)
+                if reason is not None:  # EROFS / EPERM come back as "disk I/O error": os.access says which
+                    self._enter_read_only(reason)
+                    raise StoreReadOnlyError(self.path, reason) from exc
                 self._write_failure = f"{type(exc).__name__}: {exc}"
                 raise
             self._write_failure = None
 
     def check_writable(self) -> None:
-        """Raise the last write failure's kind again unless a tiny probe write now succeeds (for readiness).
+        """Raise unless the store can take writes now (for readiness).
 
-        Costs nothing while writes succeed; after a failed write (disk full, read-only file)
-        it retries one small write, so readiness comes back by itself once the cause is gone.
+        Read-only mode: :class:`StoreReadOnlyError` until a probe (at most every
+        ``probe_every_s``) finds the file writable again.  Otherwise it looks with
+        ``os.access`` at most every ``probe_every_s`` (so readiness turns false
+        when the file becomes unwritable even while nothing is written), and after
+        a failed write (disk full) it retries one tiny write, so readiness comes
+        back by itself once the cause is gone.
         """
+        if self._read_only is None and self._probe_due():
+            reason = unwritable_reason(self.path)
+            if reason is not None:
+                with self._write_lock:
+                    self._enter_read_only(reason)
+        self.require_writable()
         if self._write_failure is None:
             return
         with self._transaction() as conn:
-            conn.execute(
-                "INSERT INTO state (key, value) VALUES ('write_probe', ?)"
-                " ON CONFLICT(key) DO UPDATE SET value = excluded.value",
-                (str(time.time()),),
-            )
+            self._probe_write(conn)
 
     def close(self) -> None:
-        """Close every connection (the WAL is checkpointed by SQLite on the last close)."""
+        """Close every connection (the WAL is checkpointed by SQLite on the last close, when it can write)."""
         with self._write_lock:
             if self._closed:
                 return
@@ -281,7 +522,8 @@ class Store:
                 for _, conn in self._readers:
                     conn.close()
                 self._readers.clear()
-            self._writer.close()
+            if self._writer is not None:
+                self._writer.close()
 
     def pragma(self, name: str) -> Any:
         """The value of ``PRAGMA name`` on a read connection (for tests and diagnostics)."""

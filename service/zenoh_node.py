@@ -351,8 +351,12 @@ class ZenohNode:
                 self._publish_estimate(obs.robot_id, est)
 
     def _store(self, observations: list[wire.Observation]) -> list[wire.Estimate | None]:
-        """``engine.observe_many`` in one transaction; anything the engine still refuses it skips and counts."""
-        return self._engine.observe_many(observations, source=SOURCE, on_invalid="skip")
+        """``engine.observe_many`` in one transaction; anything the engine still refuses it skips and counts.
+
+        A read-only store still answers (estimates from the active model are
+        published) but keeps nothing: counted as ``store_read_only`` drops.
+        """
+        return self._engine.observe_many(observations, source=SOURCE, on_invalid="skip", on_read_only="answer")
 
     def _publish_estimate(self, robot_id: str, estimate: wire.Estimate) -> None:
         session = self._session

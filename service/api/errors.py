@@ -19,6 +19,7 @@ from fastapi.responses import JSONResponse
 from pydantic import ValidationError
 
 from service.core.errors import BearlocError
+from service.store import StoreReadOnlyError
 
 _CAMEL = re.compile(r"(?<!^)(?=[A-Z])")
 
@@ -76,7 +77,21 @@ async def store_error_handler(request: Request, exc: Exception) -> JSONResponse:
     )
 
 
+async def store_read_only_handler(request: Request, exc: Exception) -> JSONResponse:
+    """The store is in read-only mode (file, folder or file system not writable) -> 503 ``store_read_only``.
+
+    Reads keep working; the write was refused before SQLite was asked, so
+    nothing changed.  ``Retry-After``: the store looks for write access again every second or so.
+    """
+    return JSONResponse(
+        detail(["body"], str(exc), "store_read_only"),
+        status_code=503,
+        headers={"Retry-After": "5"},
+    )
+
+
 def install(app: FastAPI) -> None:
     """Register the handlers on ``app``."""
     app.add_exception_handler(BearlocError, bearloc_error_handler)
     app.add_exception_handler(sqlite3.Error, store_error_handler)
+    app.add_exception_handler(StoreReadOnlyError, store_read_only_handler)

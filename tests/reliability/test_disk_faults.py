@@ -1,9 +1,8 @@
-"""A full disk and a read-only database file: a clear error, readiness false, nothing corrupt, then recovery.
+"""A full disk: a clear error, readiness false, nothing corrupt, then recovery (read-only: test_read_only_store.py).
 
 The service runs as its own process inside a private mount namespace
 (``unshare -m``) whose data folder is a small tmpfs, so the test can really fill
-the disk and really remount it read-only (root ignores file permission bits,
-so ``chmod`` would prove nothing).  The test enters that namespace with
+the disk.  The test enters that namespace with
 ``nsenter`` to fill/free the disk, to remount, and to run
 ``PRAGMA integrity_check`` on the file.  Skipped (with the reason) where the
 machine does not allow mount namespaces.
@@ -136,41 +135,3 @@ def test_full_disk_gives_a_clear_error_readiness_false_and_nothing_corrupt(mount
         }
     assert {(o["robot_id"], o["t"]) for o in acked} <= stored
     assert mounted.integrity() == "ok"
-
-
-SEED = """
-from service.store import NewObservation, Store
-import numpy as np
-store = Store("{db}")
-store.add_observations([NewObservation("seed", float(i), np.full(4, 0.1 * i), None, None, "rest") for i in range(50)])
-store.close()
-"""
-
-
-def test_read_only_database_file_refuses_to_start_with_a_clear_error_and_stays_intact(tmp_path: Path) -> None:
-    folder = tmp_path / "ro"
-    folder.mkdir()
-    db = folder / "bearloc.db"
-    service = f"{sys.executable} -m service --host 127.0.0.1 --port {free_port()} --db {db}"
-    script = "; ".join(
-        [
-            f"mount -t tmpfs -o size={TMPFS_SIZE} tmpfs {folder}",
-            f"{sys.executable} -c {shlex.quote(SEED.format(db=db))}",
-            f"sha256sum {db} > {tmp_path}/before.sha",
-            f"mount -o remount,ro {folder}",
-            f"timeout 60 {service}; echo exit=$?",
-            f"sha256sum {db} > {tmp_path}/after.sha",
-            f"echo integrity=$({_sql(f'file:{db}?immutable=1', 'PRAGMA integrity_check')})",
-            f"echo rows=$({_sql(f'file:{db}?immutable=1', 'SELECT COUNT(*) FROM observations')})",
-        ]
-    )
-    env = {**os.environ, "BEARLOC_ZENOH__ENABLED": "false", "PYTHONPATH": str(REPO)}
-    done = subprocess.run(["unshare", "-m", "sh", "-c", script], env=env, cwd=REPO, capture_output=True, text=True)
-    out = done.stdout.splitlines()
-    assert "exit=2" in out, done.stdout + done.stderr  # refused to start, no traceback, no half-started server
-    errors = [line for line in done.stderr.splitlines() if "ERROR" in line]
-    assert len(errors) == 1 and str(db) in errors[0] and "not writable" in errors[0], done.stderr
-    assert "Traceback" not in done.stderr
-    assert "integrity=ok" in out and "rows=50" in out
-    before, after = ((tmp_path / n).read_text().split()[0] for n in ("before.sha", "after.sha"))
-    assert before == after  # not one byte changed

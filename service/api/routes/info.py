@@ -10,6 +10,7 @@ from fastapi import APIRouter, Depends, Response
 from service import wire
 from service.api.deps import get_engine, json_response
 from service.engine import Engine
+from service.store import StoreReadOnlyError
 from service.telemetry import CONTENT_TYPE
 
 router = APIRouter(tags=["service"])
@@ -37,10 +38,20 @@ async def healthz() -> dict[str, str]:
 
 @router.get("/readyz", summary="Readiness: the store answers; says whether a model is active")
 def readyz(engine: EngineDep) -> Response:
-    """200 when the store answers (ingest works), 503 otherwise; ``model_version`` is null until a model is active."""
+    """200 when the store answers (ingest works), 503 otherwise; ``model_version`` is null until a model is active.
+
+    A read-only store (file, folder or file system not writable) is 503 with an
+    ``error`` starting ``store read-only:`` while reads are still served; it
+    turns 200 by itself once the file can be written again.
+    """
     try:
         engine.store.max_observation_id()
         engine.store.check_writable()
+    except StoreReadOnlyError as exc:
+        snap = engine.snapshot
+        serving = "no model active" if snap is None else f"serving reads from model version {snap.version}"
+        reply = wire.ErrorReply(error=f"store read-only: {exc}; {serving}", field="store", status=503)
+        return json_response(reply, status_code=503)
     except Exception as exc:  # any store failure means "not ready", with its kind
         reply = wire.ErrorReply(error=f"store unavailable: {type(exc).__name__}: {exc}", status=503)
         return json_response(reply, status_code=503)
