@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import os
 import signal
-import socket
 import statistics
 import subprocess
 import sys
@@ -29,6 +28,8 @@ from typing import Any
 
 import httpx
 import numpy as np
+
+from client.local import free_port, wait_healthy
 
 REPO = Path(__file__).resolve().parents[1]
 TARGET_RATIO = 0.70
@@ -48,26 +49,6 @@ class Result:
     def rps(self) -> float:
         """Requests answered per second."""
         return self.requests / self.seconds
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def _wait_healthy(url: str, proc: subprocess.Popen[bytes], deadline_s: float = 60.0) -> None:
-    end = time.monotonic() + deadline_s
-    while time.monotonic() < end:
-        if proc.poll() is not None:
-            raise RuntimeError(f"server exited with {proc.returncode}")
-        try:
-            if httpx.get(url + "/healthz", timeout=1.0).status_code == 200:
-                return
-        except httpx.TransportError:
-            pass
-        time.sleep(0.05)
-    raise TimeoutError(url)
 
 
 def serve_bare(port: int) -> None:
@@ -120,7 +101,7 @@ def prepare_store(db: Path) -> None:
 
 def _start(cmd: list[str], port: int, env: dict[str, str]) -> subprocess.Popen[bytes]:
     proc = subprocess.Popen(cmd, cwd=REPO, env=env)
-    _wait_healthy(f"http://127.0.0.1:{port}", proc)
+    wait_healthy(f"http://127.0.0.1:{port}", proc)
     return proc
 
 
@@ -178,7 +159,7 @@ def run(*, connections: int = 4, requests: int = 4000, warmup: int = 400, rounds
     with tempfile.TemporaryDirectory() as tmp:
         db = Path(tmp) / "bench.db"
         prepare_store(db)
-        bare_port, svc_port = _free_port(), _free_port()
+        bare_port, svc_port = free_port(), free_port()
         bare = _start([sys.executable, __file__, "--serve-bare", str(bare_port)], bare_port, env)
         svc = _start(
             [sys.executable, "-m", "service", "--port", str(svc_port), "--db", str(db), "--no-zenoh"], svc_port, env

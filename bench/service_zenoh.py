@@ -40,7 +40,6 @@ import json
 import math
 import os
 import signal
-import socket
 import sqlite3
 import statistics
 import subprocess
@@ -62,6 +61,7 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:  # run as a script: bench/ is on sys.path and bench/service.py would shadow `service`
     sys.path.insert(0, str(REPO))
 
+from client.local import free_port, wait_healthy  # noqa: E402
 from service import wire  # noqa: E402
 from service.core.world import noisy_bearings, preset  # noqa: E402
 from service.settings import ZenohSettings  # noqa: E402
@@ -133,12 +133,6 @@ class ZenohBenchResult:
         )
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def _client_config(port: int) -> zenoh.Config:
     """A peer that connects to one loopback port, listens nowhere and never scouts by multicast."""
     return build_config(ZenohSettings(listen=[], connect=[f"tcp/127.0.0.1:{port}"], multicast_scouting=False))
@@ -183,20 +177,6 @@ def _process(cmd: list[str], env: dict[str, str]) -> Iterator[subprocess.Popen[b
         yield proc
     finally:
         _stop(proc)
-
-
-def _wait_healthy(url: str, proc: subprocess.Popen[bytes]) -> None:
-    end = time.monotonic() + START_TIMEOUT_S
-    while time.monotonic() < end:
-        if proc.poll() is not None:
-            raise RuntimeError(f"service exited with {proc.returncode}")
-        try:
-            if httpx.get(url + "/healthz", timeout=1.0).status_code == 200:
-                return
-        except httpx.TransportError:
-            pass
-        time.sleep(0.05)
-    raise TimeoutError(url)
 
 
 def _train_over_rest(url: str) -> None:
@@ -304,7 +284,7 @@ def measure(
 ) -> ZenohBenchResult:
     """Start both servers, time the interleaved query rounds, then the ingest; see the module docstring."""
     db = workdir / "bench.db"
-    http_port, service_port, echo_port = _free_port(), _free_port(), _free_port()
+    http_port, service_port, echo_port = free_port(), free_port(), free_port()
     env = {
         **os.environ,
         "PYTHONPATH": str(REPO),
@@ -319,7 +299,7 @@ def measure(
     body = json.dumps({"bearings": _survey(1, seed=1)[0]["bearings"]}).encode()
     localize_key = wire.localize_key()
     with _process(service_cmd, env) as service, _process(echo_cmd, env) as echo:
-        _wait_healthy(f"http://127.0.0.1:{http_port}", service)
+        wait_healthy(f"http://127.0.0.1:{http_port}", service, START_TIMEOUT_S)
         _train_over_rest(f"http://127.0.0.1:{http_port}")
         with zenoh.open(_client_config(service_port)) as to_service, zenoh.open(_client_config(echo_port)) as to_echo:
             _wait_answering(to_service, localize_key, body, service)

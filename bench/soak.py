@@ -32,7 +32,6 @@ import argparse
 import json
 import os
 import signal
-import socket
 import sqlite3
 import subprocess
 import sys
@@ -50,6 +49,7 @@ import httpx  # noqa: E402
 import numpy as np  # noqa: E402
 import zenoh  # noqa: E402
 
+from client.local import free_port  # noqa: E402
 from service import wire  # noqa: E402
 from service.core.world import noisy_bearings, paper_world  # noqa: E402
 
@@ -58,13 +58,6 @@ NOISE_RAD = 0.02
 RSS_EVERY_S = 5.0
 WARMUP_S = 10.0
 DRAIN_S = 30.0
-
-
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that nothing listens on right now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def rss_kib(pid: int) -> int:

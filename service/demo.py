@@ -40,6 +40,7 @@ from typing import IO, Any
 
 from client.errors import BearlocClientError
 from client.http import HttpClient
+from client.local import free_port
 from service import wire
 
 SURVEY_IDS = ("s1", "s2")
@@ -61,15 +62,9 @@ def _port_is_free(port: int) -> bool:
     return True
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def pick_port(wanted: int) -> int:
     """``wanted`` when it is free on 127.0.0.1, otherwise any free port (``0`` also means any)."""
-    return wanted if wanted and _port_is_free(wanted) else _free_port()
+    return wanted if wanted and _port_is_free(wanted) else free_port()
 
 
 @dataclass

@@ -9,18 +9,16 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
-import time
 from pathlib import Path
 from typing import Any
 
-import httpx
 import numpy as np
 import uvicorn
 
+from client.local import free_port, wait_healthy
 from service import wire
 from service.api.app import create_app
 from service.bootstrap import Runtime, build
@@ -29,28 +27,6 @@ from service.settings import Settings
 
 DEADLINE_S = 30.0
 REPO = Path(__file__).resolve().parents[2]
-
-
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that nothing listens on right now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def wait_healthy(base_url: str, deadline_s: float = DEADLINE_S, proc: subprocess.Popen[bytes] | None = None) -> None:
-    """Poll ``GET /healthz`` until it answers 200 (or fail when the deadline passes / the process dies)."""
-    end = time.monotonic() + deadline_s
-    while time.monotonic() < end:
-        if proc is not None and proc.poll() is not None:
-            raise RuntimeError(f"server exited with {proc.returncode} before it was healthy")
-        try:
-            if httpx.get(base_url + "/healthz", timeout=1.0).status_code == 200:
-                return
-        except httpx.TransportError:
-            pass
-        time.sleep(0.05)
-    raise TimeoutError(f"{base_url} never became healthy")
 
 
 def settings_for(db: Path, **overrides: Any) -> Settings:

@@ -15,7 +15,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import threading
 import time
@@ -29,6 +28,7 @@ import uvicorn
 import zenoh
 from pydantic import SecretStr
 
+from client.local import free_port
 from service import wire
 from service.api.app import create_app
 from service.bootstrap import Runtime, build
@@ -38,13 +38,6 @@ from service.settings import Settings
 T = TypeVar("T")
 DEADLINE_S = 45.0
 REPO = Path(__file__).resolve().parents[2]
-
-
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that nothing listens on right now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def wait_for(probe: Callable[[], T | None], what: str, deadline_s: float = DEADLINE_S, every_s: float = 0.05) -> T:

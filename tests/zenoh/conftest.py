@@ -8,7 +8,6 @@ happen and fail only if it never does; no test asserts on how long it took.
 from __future__ import annotations
 
 import json
-import socket
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -18,6 +17,7 @@ import numpy as np
 import pytest
 import zenoh
 
+from client.local import free_port
 from service import wire
 from service.core.walk import random_walk
 from service.core.world import noisy_bearings, preset
@@ -28,13 +28,6 @@ from service.zenoh_node import ZenohNode
 
 T = TypeVar("T")
 DEADLINE_S = 15.0
-
-
-def free_port() -> int:
-    """A TCP port on 127.0.0.1 that nothing listens on right now."""
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def session_config(
