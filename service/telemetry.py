@@ -106,6 +106,20 @@ class Telemetry:
         children[0].inc()
         children[1].observe(seconds)
 
+    def observe_queries(self, key: str, ok: bool, seconds: float, n: int) -> None:
+        """``n`` zenoh queries on ``key`` answered together, each after ``seconds`` (one label lookup for all)."""
+        children = self._query_children.get((key, ok))
+        if children is None:
+            self.observe_query(key, ok, seconds)
+            n -= 1
+            children = self._query_children[(key, ok)]
+        if n <= 0:
+            return
+        children[0].inc(n)
+        observe = children[1].observe
+        for _ in range(n):
+            observe(seconds)
+
     def set_model_version(self, version: int) -> None:
         """The active model version is now ``version`` (0 when none)."""
         self._model_version.set(version)

@@ -448,25 +448,41 @@ class ZenohNode:
             else:
                 singles.append((query, request))
         if singles:
-            answers = self._localize_together([q for _, q in singles])
-            for (query, _), result in zip(singles, answers, strict=True):
-                compute = _raiser(result) if isinstance(result, Exception) else partial(_same, result)
-                self._respond(query, key, started, compute)
+            self._answer_singles(singles, key, started)
 
-    def _localize_together(self, queries: list[wire.LocalizeQuery]) -> list[wire.Estimate | Exception]:
-        """One estimate (or the error for that query) per query, vectorised when there are several."""
-        if len(queries) > 1:
+    def _answer_singles(self, singles: list[tuple[zenoh.Query, wire.LocalizeQuery]], key: str, started: float) -> None:
+        """Answer single queries together: one vectorised engine call, one JSON serialisation for the group.
+
+        Every query is replied to first, the group is counted in one telemetry
+        call, then the queries are finalised, so a caller whose ``get()`` has
+        ended already sees its query in the metrics.  When the vectorised call
+        refuses (one bad query, no model) each query is answered alone, so each
+        caller gets its own answer or its own reason.
+        """
+        if len(singles) == 1:
+            query, q = singles[0]
+            self._respond(query, key, started, partial(self._engine.localize, q))
+            return
+        try:
+            batch = self._engine.localize_batch(wire.LocalizeBatch(queries=[q for _, q in singles]))
+            bodies = split_estimates(batch)
+        except Exception:
+            for query, q in singles:
+                self._respond(query, key, started, partial(self._engine.localize, q))
+            return
+        try:
+            for (query, _), body in zip(singles, bodies, strict=True):
+                try:
+                    query.reply(query.key_expr, body, encoding=_JSON)
+                except zenoh.ZError as e:
+                    log.debug("zenoh: reply on %s not sent: %s", query.key_expr, e)
             try:
-                return list(self._engine.localize_batch(wire.LocalizeBatch(queries=queries)).estimates)
+                self._engine.telemetry.observe_queries(key, True, time.perf_counter() - started, len(bodies))
             except Exception:
-                pass  # one bad query (or no model): answer each alone so each gets its own reason
-        out: list[wire.Estimate | Exception] = []
-        for q in queries:
-            try:
-                out.append(self._engine.localize(q))
-            except Exception as e:
-                out.append(e)
-        return out
+                log.exception("zenoh: telemetry for %s failed", key)
+        finally:
+            for query, _ in singles:
+                _quietly(query.drop)  # finalises the query: the caller's get() ends now
 
     def _respond(self, query: zenoh.Query, key: str, started: float, compute: Callable[[], BaseModel]) -> None:
         """Reply with ``compute()`` (or its error), count it, finalise the query. Never raises."""
@@ -534,13 +550,27 @@ def read_localize(payload: bytes | None) -> wire.LocalizeQuery | wire.LocalizeBa
     return _validate(wire.LocalizeQuery, doc)
 
 
+#: what starts every ``Estimate`` document after the first in a dumped list (its first field is ``cell``)
+_NEXT_ESTIMATE = b',{"cell":'
+
+
+def split_estimates(batch: wire.EstimateBatch) -> list[bytes]:
+    """``[e.model_dump_json().encode() for e in batch.estimates]``, from one serialisation of the whole batch.
+
+    One pydantic-core call for the group instead of one per estimate.  Cutting
+    the list at ``,{"cell":`` is exact: the only strings in an ``Estimate`` are
+    ``metric`` (a measure name) and ``robot_id`` (``[A-Za-z0-9_.-]``), neither
+    of which can hold ``{`` or ``"``.
+    """
+    dumped = batch.model_dump_json().encode()
+    inner = dumped[len(b'{"estimates":[') : -2]  # between '{"estimates":[' and ']}'
+    parts = inner.split(_NEXT_ESTIMATE)
+    return [parts[0], *(b'{"cell":' + p for p in parts[1:])]
+
+
 def _payload(query: zenoh.Query) -> bytes | None:
     payload = query.payload
     return payload.to_bytes() if payload is not None else None
-
-
-def _same(model: BaseModel) -> BaseModel:
-    return model
 
 
 def _raiser(error: Exception) -> Callable[[], BaseModel]:
