@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import signal
 import statistics
 import subprocess
 import sys
@@ -29,7 +28,7 @@ from typing import Any
 import httpx
 import numpy as np
 
-from client.local import free_port, wait_healthy
+from client.local import free_port, stop_process, wait_healthy
 
 REPO = Path(__file__).resolve().parents[1]
 TARGET_RATIO = 0.70
@@ -105,16 +104,6 @@ def _start(cmd: list[str], port: int, env: dict[str, str]) -> subprocess.Popen[b
     return proc
 
 
-def _stop(proc: subprocess.Popen[bytes]) -> None:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-
-
 def closed_loop(name: str, url: str, body: dict[str, Any], *, connections: int, requests: int, warmup: int) -> Result:
     """``connections`` threads each send ``requests // connections`` requests back to back; latency per request."""
     per = max(1, requests // connections)
@@ -172,8 +161,8 @@ def run(*, connections: int = 4, requests: int = 4000, warmup: int = 400, rounds
                     kw = {"connections": connections, "requests": requests, "warmup": warmup}
                     results[name].append(closed_loop(name, url, query, **kw))
         finally:
-            _stop(bare)
-            _stop(svc)
+            stop_process(bare)
+            stop_process(svc)
     best = {name: max(rs, key=lambda r: r.rps) for name, rs in results.items()}
     ratio = best["service"].rps / best["bare"].rps
     print(f"REST POST /localize, {connections} connections, {requests} requests x {rounds} rounds (best round shown)")

@@ -39,7 +39,6 @@ import argparse
 import json
 import math
 import os
-import signal
 import sqlite3
 import statistics
 import subprocess
@@ -61,7 +60,7 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:  # run as a script: bench/ is on sys.path and bench/service.py would shadow `service`
     sys.path.insert(0, str(REPO))
 
-from client.local import free_port, wait_healthy  # noqa: E402
+from client.local import free_port, stop_process, wait_healthy  # noqa: E402
 from service import wire  # noqa: E402
 from service.core.world import noisy_bearings, preset  # noqa: E402
 from service.settings import ZenohSettings  # noqa: E402
@@ -159,24 +158,13 @@ def _unlabelled_bodies(n: int, seed: int) -> list[bytes]:
     return [json.dumps({"bearings": b.tolist(), "t": float(i)}).encode() for i, b in enumerate(X)]
 
 
-def _stop(proc: subprocess.Popen[bytes]) -> None:
-    """SIGTERM, then wait (kill after 30 s)."""
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-        try:
-            proc.wait(timeout=30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-
-
 @contextmanager
 def _process(cmd: list[str], env: dict[str, str]) -> Iterator[subprocess.Popen[bytes]]:
     proc = subprocess.Popen(cmd, cwd=REPO, env=env)
     try:
         yield proc
     finally:
-        _stop(proc)
+        stop_process(proc)
 
 
 def _train_over_rest(url: str) -> None:

@@ -31,7 +31,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import signal
 import sqlite3
 import subprocess
 import sys
@@ -49,7 +48,7 @@ import httpx  # noqa: E402
 import numpy as np  # noqa: E402
 import zenoh  # noqa: E402
 
-from client.local import free_port  # noqa: E402
+from client.local import free_port, stop_process  # noqa: E402
 from service import wire  # noqa: E402
 from service.core.world import noisy_bearings, paper_world  # noqa: E402
 
@@ -118,14 +117,7 @@ class ServiceProcess:
 
     def stop(self) -> int:
         """SIGTERM, wait for the clean shutdown (kill after 30 s); the exit status."""
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        return int(self.proc.returncode)
+        return stop_process(self.proc)
 
 
 def zenoh_client(port: int) -> zenoh.Session:

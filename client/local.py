@@ -6,6 +6,7 @@ they share these two helpers instead of each carrying its own copy.
 
 from __future__ import annotations
 
+import signal
 import socket
 import subprocess
 import time
@@ -37,3 +38,15 @@ def wait_healthy(base_url: str, proc: subprocess.Popen[bytes] | None = None, dea
             pass
         time.sleep(0.05)
     raise TimeoutError(f"{base_url} never became healthy within {deadline_s:g} s")
+
+
+def stop_process(proc: subprocess.Popen[bytes], timeout_s: float = 30.0) -> int:
+    """SIGTERM ``proc`` and wait for its clean shutdown (SIGKILL after ``timeout_s``); returns the exit status."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    return int(proc.returncode)

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import uvicorn
 
-from client.local import free_port, wait_healthy
+from client.local import free_port, stop_process, wait_healthy
 from service import wire
 from service.api.app import create_app
 from service.bootstrap import Runtime, build
@@ -98,14 +98,7 @@ class ProcessServer:
     def stop(self) -> int:
         """SIGTERM and wait for a clean exit; returns the exit status."""
         assert self.proc is not None
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout=DEADLINE_S)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        return int(self.proc.returncode)
+        return stop_process(self.proc, DEADLINE_S)
 
     def __enter__(self) -> ProcessServer:
         return self.start()
