@@ -23,6 +23,7 @@ test: $(STAMP)
 # Benchmarks run as modules from the repo root (python -m bench.X), so that
 # bench/service.py never shadows the `service` package.
 bench: $(STAMP)
+	@bash .ci/system-deps
 	$(PY) -m bench.core
 	$(PY) -m bench.graph
 	$(PY) -m bench.service

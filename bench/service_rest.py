@@ -8,13 +8,23 @@ closed-loop client (``connections`` threads, each with its own keep-alive
 answered) sends a bounded number of identical single-vector queries.  The
 target is a service throughput of at least 70 % of the bare baseline.
 
+Load generator: ``wrk`` (Debian's package; ``.ci/system-deps`` installs it)
+when it is on the PATH, otherwise the Python client above.  The Python client
+cannot saturate a uvicorn worker on this 2-core machine (it tops out near
+1,300 requests/s for both servers), so its ratio mostly measures the client;
+``wrk`` (one thread, ``connections`` keep-alive connections, a fixed duration)
+drives both servers to their limit and is the figure to quote.
+
 Run alone: ``.venv/bin/python bench/service_rest.py`` (or via ``bench/service.py``).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import re
+import shutil
 import statistics
 import subprocess
 import sys
@@ -139,8 +149,46 @@ def closed_loop(name: str, url: str, body: dict[str, Any], *, connections: int, 
     return Result(name, len(flat), seconds, statistics.median(flat) * 1e3, p99 * 1e3)
 
 
-def run(*, connections: int = 4, requests: int = 4000, warmup: int = 400, rounds: int = 2) -> dict[str, Any]:
-    """Benchmark both servers (alternating ``rounds`` times) and print the ratio; returns the figures."""
+_WRK_UNITS = {"us": 1e-3, "ms": 1.0, "s": 1e3}
+
+
+def _wrk_ms(text: str, label: str) -> float:
+    """A latency percentile line of ``wrk --latency`` (e.g. ``     50%  694.00us``) in milliseconds."""
+    m = re.search(rf"^\s*{re.escape(label)}\s+([0-9.]+)(us|ms|s)\s*$", text, re.M)
+    if m is None:
+        raise RuntimeError(f"wrk printed no {label} latency:\n{text}")
+    return float(m.group(1)) * _WRK_UNITS[m.group(2)]
+
+
+def wrk_loop(name: str, url: str, body: dict[str, Any], *, connections: int, seconds: float) -> Result:
+    """``wrk`` posts ``body`` to ``/localize`` over ``connections`` keep-alive connections for ``seconds``."""
+    with tempfile.NamedTemporaryFile("w", suffix=".lua", delete=False) as lua:
+        lua.write(f'wrk.method = "POST"\nwrk.body = {json.dumps(json.dumps(body))}\n')
+        lua.write('wrk.headers["Content-Type"] = "application/json"\n')
+    try:
+        cmd = ["wrk", "-t1", f"-c{connections}", f"-d{seconds:g}s", "--latency", "-s", lua.name, url + "/localize"]
+        out = subprocess.run(cmd, capture_output=True, text=True, check=True, timeout=seconds + 60).stdout
+    finally:
+        os.unlink(lua.name)
+    if re.search(r"Non-2xx or 3xx responses|Socket errors", out):
+        raise RuntimeError(f"{name}: wrk saw failed requests:\n{out}")
+    m = re.search(r"^\s*(\d+) requests in ([0-9.]+)(us|ms|s)", out, re.M)
+    if m is None:
+        raise RuntimeError(f"wrk printed no request count:\n{out}")
+    elapsed = float(m.group(2)) * _WRK_UNITS[m.group(3)] / 1e3
+    return Result(name, int(m.group(1)), elapsed, _wrk_ms(out, "50%"), _wrk_ms(out, "99%"))
+
+
+def run(
+    *, connections: int = 4, requests: int = 4000, warmup: int = 400, rounds: int = 2, seconds: float = 8.0
+) -> dict[str, Any]:
+    """Benchmark both servers (alternating ``rounds`` times) and print the ratio; returns the figures.
+
+    With ``wrk`` installed each round lasts ``seconds`` per server over
+    ``connections * 2`` connections; otherwise each round is ``requests``
+    requests from the Python client.
+    """
+    use_wrk = shutil.which("wrk") is not None
     from service.core.world import paper_world
 
     query = {"bearings": list(map(float, paper_world().bearings((1.3, 2.7)))), "metric": "auto"}
@@ -158,20 +206,31 @@ def run(*, connections: int = 4, requests: int = 4000, warmup: int = 400, rounds
             for _ in range(rounds):
                 for name, port in (("bare", bare_port), ("service", svc_port)):
                     url = f"http://127.0.0.1:{port}"
-                    kw = {"connections": connections, "requests": requests, "warmup": warmup}
-                    results[name].append(closed_loop(name, url, query, **kw))
+                    if use_wrk:
+                        results[name].append(wrk_loop(name, url, query, connections=2 * connections, seconds=seconds))
+                    else:
+                        kw = {"connections": connections, "requests": requests, "warmup": warmup}
+                        results[name].append(closed_loop(name, url, query, **kw))
         finally:
             stop_process(bare)
             stop_process(svc)
     best = {name: max(rs, key=lambda r: r.rps) for name, rs in results.items()}
     ratio = best["service"].rps / best["bare"].rps
-    print(f"REST POST /localize, {connections} connections, {requests} requests x {rounds} rounds (best round shown)")
+    if use_wrk:
+        shape = f"{2 * connections} connections, {seconds:g} s x {rounds} rounds"
+        print(f"REST POST /localize, wrk, {shape} (best round shown)")
+    else:
+        print(
+            f"REST POST /localize, Python client (wrk not installed: the ratio is client-bound), "
+            f"{connections} connections, {requests} requests x {rounds} rounds (best round shown)"
+        )
     for r in best.values():
         print(f"  {r.name:8s} {r.rps:8.0f} req/s   p50 {r.p50_ms:6.2f} ms   p99 {r.p99_ms:6.2f} ms")
     verdict = "OK" if ratio >= TARGET_RATIO else "BELOW TARGET"
     print(f"  ratio service/bare = {ratio:.2f} (target >= {TARGET_RATIO:.2f}): {verdict}")
     return {
         "ratio": ratio,
+        "load_generator": "wrk" if use_wrk else "python",
         "target": TARGET_RATIO,
         **{f"{n}_{k}": getattr(r, k) for n, r in best.items() for k in ("rps", "p50_ms", "p99_ms")},
     }
@@ -184,11 +243,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--connections", type=int, default=4)
     p.add_argument("--requests", type=int, default=4000)
     p.add_argument("--rounds", type=int, default=2)
+    p.add_argument("--seconds", type=float, default=8.0, help="duration of one wrk round per server")
     args = p.parse_args(argv)
     if args.serve_bare:
         serve_bare(args.serve_bare)
         return 0
-    run(connections=args.connections, requests=args.requests, rounds=args.rounds)
+    run(connections=args.connections, requests=args.requests, rounds=args.rounds, seconds=args.seconds)
     return 0
 
 
