@@ -32,6 +32,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel
+from pydantic_core import to_json
 
 from service import wire
 from service.core.classifier import CellClassifier
@@ -228,13 +229,67 @@ class Engine:
             for i in range(X.shape[0])
         ]
 
-    def localize(self, q: wire.LocalizeQuery) -> wire.Estimate:
-        """Where ``q.bearings`` were seen, with the active model; NotReadyError (409) before any model."""
-        snap = self._require_snapshot()
+    def _estimate_fields(self, snap: Snapshot, q: wire.LocalizeQuery) -> dict[str, Any] | None:
+        """The fields of ``q``'s :class:`wire.Estimate` as plain Python values, in the model's field order.
+
+        The one-query path without a SOM part: bearings converted, scored and
+        tested as Python floats (:meth:`CellClassifier.predict_proba_unknown_one`),
+        with the same checks, errors and arithmetic as :meth:`_estimates` on one
+        row, so the values are equal bit for bit.  ``None`` when the snapshot has
+        a SOM part (its neuron fields come from the vectorised path).
+        """
+        if snap.som is not None:
+            return None
+        x = wire.to_radians_list(q.bearings, q.unit)
+        n = snap.world.n_landmarks
+        if len(x) != n:
+            raise InvalidInputError(f"expected {n} bearings (one per landmark), got {len(x)}", field="bearings")
+        metric = self._resolve_metric(snap, q.metric)
+        probabilities, unknown = snap.classifier.predict_proba_unknown_one(x, metric, self.settings.model.unknown_level)
+        best = max(range(len(probabilities)), key=probabilities.__getitem__)  # the first maximum, as np.argmax
+        # the same (1, K) @ (K, 2) product as the vectorised path, so the position matches it to the last bit
+        x_pos, y_pos = (np.array([probabilities]) @ snap.centres)[0].tolist()
+        return {
+            "cell": best + 1,
+            "probabilities": probabilities,
+            "position": {"x": x_pos, "y": y_pos},
+            "unknown": unknown,
+            "metric": metric,
+            "model_version": snap.version,
+            "robot_id": q.robot_id,
+            "t": None,
+            "neuron": None,
+            "neuron_probabilities": None,
+        }
+
+    def _localize_one(self, snap: Snapshot, q: wire.LocalizeQuery) -> wire.Estimate:
+        """:meth:`localize` through the vectorised path (any snapshot, SOM part included)."""
         x = q.radians()
         self._check_length(snap, x, "bearings")
         metric = self._resolve_metric(snap, q.metric)
         return self._estimates(snap, x[None, :], metric, [(q.robot_id, None)])[0]
+
+    def localize(self, q: wire.LocalizeQuery) -> wire.Estimate:
+        """Where ``q.bearings`` were seen, with the active model; NotReadyError (409) before any model."""
+        snap = self._require_snapshot()
+        fields = self._estimate_fields(snap, q)
+        if fields is None:
+            return self._localize_one(snap, q)
+        return wire.Estimate.model_validate(fields)
+
+    def localize_json(self, q: wire.LocalizeQuery) -> bytes:
+        """:meth:`localize` serialised: the bytes of ``localize(q).model_dump_json()``, without the model object.
+
+        The plain field values go straight to pydantic-core's serialiser (the
+        float formatting, ``null``s and key order of ``Estimate.model_dump_json``;
+        infinities and NaN as ``null`` like the model's default), which saves
+        building and validating an ``Estimate`` and its ``Position`` per request.
+        """
+        snap = self._require_snapshot()
+        fields = self._estimate_fields(snap, q)
+        if fields is None:
+            return self._localize_one(snap, q).model_dump_json().encode()
+        return to_json(fields, inf_nan_mode="null")
 
     def localize_batch(self, b: wire.LocalizeBatch) -> wire.EstimateBatch:
         """Answers to every query of ``b`` in order, all from the same snapshot (vectorised per measure)."""

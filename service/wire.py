@@ -89,6 +89,30 @@ def to_radians(bearings: list[float | None], unit: str) -> NDArray[np.float64]:
     return np.mod(a + np.pi, 2 * np.pi) - np.pi
 
 
+_DEG_TO_RAD = math.pi / 180.0  # the factor numpy's deg2rad multiplies by
+_TWO_PI = 2.0 * math.pi
+
+
+def to_radians_list(bearings: list[float | None], unit: str) -> list[float]:
+    """:func:`to_radians` as plain Python floats, equal bit for bit (NaN where unseen); length ``n``.
+
+    One query's vector is a handful of numbers, where each numpy call costs more
+    than the arithmetic: the single-query localize path uses this instead.
+    The operations are those of :func:`to_radians` in the same order
+    (``x * pi/180``, then ``(x + pi) mod 2pi - pi`` with Python's floor modulo,
+    which numpy's ``mod`` equals for floats).
+    """
+    deg = unit == "deg"
+    out: list[float] = []
+    for b in bearings:
+        if b is None:
+            out.append(math.nan)
+            continue
+        v = float(b) * _DEG_TO_RAD if deg else float(b)
+        out.append((v + math.pi) % _TWO_PI - math.pi)
+    return out
+
+
 def rows_to_radians(rows: Sequence[Sequence[float | None]], units: Sequence[str]) -> NDArray[np.float64]:
     """Several bearing vectors of one length in one numpy pass: :func:`to_radians` of each row, stacked.
 

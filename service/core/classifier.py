@@ -104,6 +104,15 @@ def single_vector(X: ArrayLike, n_landmarks: int) -> tuple[list[float], int] | N
     x: list[float] = X.ravel().tolist()
     if len(x) != n_landmarks:
         return None  # check_query words the error
+    return x, count_seen(x)
+
+
+def count_seen(x: list[float]) -> int:
+    """How many of the plain-float bearings ``x`` are seen (not NaN), refusing what :func:`check_query` refuses.
+
+    Raises :class:`InvalidInputError` (field ``bearings``) with :func:`check_query`'s
+    messages for an infinity or a vector with no landmark seen.
+    """
     seen = 0
     for v in x:
         if v == v:
@@ -112,7 +121,7 @@ def single_vector(X: ArrayLike, n_landmarks: int) -> tuple[list[float], int] | N
             seen += 1
     if not seen:
         raise InvalidInputError("every bearing vector must see at least one landmark", field="bearings")
-    return x, seen
+    return seen
 
 
 @dataclass(frozen=True)
@@ -401,3 +410,22 @@ class CellClassifier:
             return np.array([values]), np.array([bool(chdtrc(one[1], d2_one) < level)])
         proba, d2, dof = self.predict_proba_distance(X, metric)
         return proba, np.asarray(chdtrc(dof, d2) < level, dtype=np.bool_)
+
+    def predict_proba_unknown_one(self, x: list[float], metric: str, level: float = 1e-3) -> tuple[list[float], bool]:
+        """:meth:`predict_proba_unknown` of ONE vector given as ``L`` plain floats (radians, NaN = unseen).
+
+        Returns ``(n_cells probabilities, unknown)`` as Python values, equal bit for
+        bit to row 0 of :meth:`predict_proba_unknown` on ``np.array([x])`` (the same
+        :meth:`FusedScorer.score_one <service.core.metrics.FusedScorer.score_one>`
+        underneath), without wrapping the answer in arrays: a single query
+        (REST ``POST /localize``) then costs no numpy call but its one matrix product.
+        Raises what :meth:`predict_proba_unknown` raises, in the same order.
+        """
+        if not (0.0 < level < 1.0):
+            raise InvalidInputError(f"level must lie in (0, 1), got {level!r}", field="level")
+        fitted = self._ready_model(metric)
+        if len(x) != self.n_landmarks_:
+            raise InvalidInputError(f"expected {self.n_landmarks_} bearings per vector, got {len(x)}", field="bearings")
+        seen = count_seen(x)
+        values, _, d2 = fitted.fused[metric].score_one(x, "proba")
+        return values, bool(chdtrc(seen, d2) < level)

@@ -45,7 +45,7 @@ async def localize(request: Request) -> Response:
         if len(q.queries) > limit:
             return json_response(await run_in_threadpool(engine.localize_batch, q))
         return json_response(engine.localize_batch(q))
-    return json_response(engine.localize(q))
+    return Response(content=engine.localize_json(q), media_type="application/json")
 
 
 @router.post(

@@ -1,0 +1,106 @@
+"""The single-query fast path: ``Engine.localize_json`` bytes equal ``Estimate.model_dump_json`` of the vectorised path.
+
+An engine over a real SQLite store in a temporary folder, trained on a noisy
+survey of the paper's room (cells only: the fast path's case).  Hypothesis draws
+queries (units, unseen landmarks, out-of-room bearings, metrics, robot ids) and
+every answer must be byte-identical to the one the vectorised path serialises.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from service import wire
+from service.core.errors import InvalidInputError
+from service.core.world import noisy_bearings, paper_world
+from service.engine import Engine
+from service.settings import Settings
+from service.store import Store
+
+N_LANDMARKS = paper_world().n_landmarks
+
+
+@pytest.fixture(scope="module")
+def engine(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Engine]:
+    """A started engine with a trained cells-only model (graph and SOM off)."""
+    db: Path = tmp_path_factory.mktemp("fast") / "bearloc.db"
+    cfg = Settings(store={"path": db}, zenoh={"enabled": False}, graph={"enabled": False})  # type: ignore[arg-type]
+    world = paper_world()
+    rng = np.random.default_rng(3)
+    pos, _ = world.random_positions(30, rng)
+    X = noisy_bearings(world, pos, 0.02, rng)
+    store = Store(db)
+    eng = Engine(store, cfg)
+    eng.start()
+    eng.observe_many(
+        [
+            wire.Observation(robot_id="survey", bearings=list(x), position=wire.Position(x=p[0], y=p[1]))
+            for x, p in zip(X, pos, strict=True)
+        ]
+    )
+    eng.train(wire.TrainRequest())
+    try:
+        yield eng
+    finally:
+        eng.close()
+        store.close()
+
+
+def _vectorised_json(engine: Engine, q: wire.LocalizeQuery) -> bytes:
+    snap = engine.snapshot
+    assert snap is not None
+    return engine._localize_one(snap, q).model_dump_json().encode()
+
+
+def _query(draw: st.DrawFn) -> wire.LocalizeQuery:
+    unit = draw(st.sampled_from(["rad", "deg"]))
+    limit = 360.0 if unit == "deg" else 2.0 * math.pi
+    bearing = st.floats(-limit, limit, allow_nan=False)
+    bearings = draw(st.lists(st.one_of(bearing, st.none()), min_size=N_LANDMARKS, max_size=N_LANDMARKS))
+    if all(b is None for b in bearings):
+        bearings[0] = 0.5
+    return wire.LocalizeQuery(
+        bearings=bearings,
+        unit=unit,  # type: ignore[arg-type]
+        metric=draw(st.sampled_from(["auto", *wire.MEASURES])),  # type: ignore[arg-type]
+        robot_id=draw(st.one_of(st.none(), st.sampled_from(["r1", "robot_7.b"]))),
+    )
+
+
+queries = st.composite(_query)
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(q=queries())
+def test_localize_json_is_byte_identical_to_the_vectorised_estimate(engine: Engine, q: wire.LocalizeQuery) -> None:
+    expected = _vectorised_json(engine, q)
+    assert engine.localize_json(q) == expected
+    assert engine.localize(q).model_dump_json().encode() == expected
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    unit=st.sampled_from(["rad", "deg"]),
+    bearings=st.lists(st.one_of(st.floats(-720.0, 720.0, allow_nan=False), st.none()), min_size=0, max_size=6),
+)
+def test_radians_as_plain_floats_equal_the_numpy_conversion(unit: str, bearings: list[float | None]) -> None:
+    got = np.array(wire.to_radians_list(bearings, unit), dtype=np.float64)
+    assert got.tobytes() == wire.to_radians(bearings, unit).tobytes()
+
+
+def test_a_wrong_length_is_refused_as_by_the_vectorised_path(engine: Engine) -> None:
+    q = wire.LocalizeQuery(bearings=[0.1, 0.2])
+    with pytest.raises(InvalidInputError) as fast:
+        engine.localize_json(q)
+    snap = engine.snapshot
+    assert snap is not None
+    with pytest.raises(InvalidInputError) as slow:
+        engine._localize_one(snap, q)
+    assert (fast.value.message, fast.value.field) == (slow.value.message, slow.value.field)
