@@ -48,6 +48,20 @@ async def localize(request: Request) -> Response:
     return Response(content=engine.localize_json(q), media_type="application/json")
 
 
+def answer_one(engine: Engine, raw: bytes) -> bytes:
+    """The JSON answer to a body holding ONE strict-JSON ``LocalizeQuery``, as :func:`localize` answers it.
+
+    The fast path of :class:`~service.api.middleware.BodyLimit` calls this for a
+    ``POST /localize`` without the routing stack.  It raises for everything else
+    (a batch, a body :func:`parse_one_or_batch` decodes leniently, any invalid
+    input, no model); the caller then hands the request to the app, whose route
+    answers it as before, errors included.
+    """
+    if b'"queries"' in raw:
+        raise ValueError("a batch: answered by the route")
+    return engine.localize_json(wire.LocalizeQuery.model_validate_json(raw))
+
+
 @router.post(
     "/distance",
     response_model=wire.DistanceAnswer,
