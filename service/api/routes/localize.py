@@ -51,7 +51,7 @@ async def localize(request: Request) -> Response:
 def answer_one(engine: Engine, raw: bytes) -> bytes:
     """The JSON answer to a body holding ONE strict-JSON ``LocalizeQuery``, as :func:`localize` answers it.
 
-    The fast path of :class:`~service.api.middleware.BodyLimit` calls this for a
+    The fast path :class:`~service.api.fast_localize.LocalizeFastPath` calls this for a
     ``POST /localize`` without the routing stack.  It raises for everything else
     (a batch, a body :func:`parse_one_or_batch` decodes leniently, any invalid
     input, no model); the caller then hands the request to the app, whose route
