@@ -40,7 +40,8 @@ Metric = Literal["auto", "euclidean", "naive_bayes", "mahalanobis"]
 MEASURES: tuple[str, ...] = ("euclidean", "naive_bayes", "mahalanobis")
 
 RobotId = Annotated[str, Field(pattern=ROBOT_ID_PATTERN, description="robot name: 1-64 of [A-Za-z0-9_.-]")]
-Bearing = Annotated[float | None, Field(allow_inf_nan=False)]
+# strict: a JSON true/false or "1.5" is not a bearing (lax mode would coerce it to a number)
+Bearing = Annotated[float | None, Field(allow_inf_nan=False, strict=True)]
 BearingList = Annotated[
     list[Bearing],
     Field(
@@ -131,8 +132,8 @@ def rows_to_radians(rows: Sequence[Sequence[float | None]], units: Sequence[str]
 class Position(_Model):
     """A point on the ground, metres in the room frame."""
 
-    x: float = Field(allow_inf_nan=False)
-    y: float = Field(allow_inf_nan=False)
+    x: float = Field(allow_inf_nan=False, strict=True)
+    y: float = Field(allow_inf_nan=False, strict=True)
 
 
 class _Bearings(_Model):
@@ -158,9 +159,9 @@ class Observation(_Bearings):
     """One bearing vector seen by a robot, optionally with the truth (survey mode)."""
 
     robot_id: RobotId
-    t: float | None = Field(default=None, allow_inf_nan=False, description="robot time, seconds")
+    t: float | None = Field(default=None, allow_inf_nan=False, strict=True, description="robot time, seconds")
     position: Position | None = Field(default=None, description="true position when known (survey)")
-    cell: int | None = Field(default=None, ge=1, description="true 1-based cell when known")
+    cell: int | None = Field(default=None, ge=1, strict=True, description="true 1-based cell when known")
 
 
 class ObservationBatch(_Model):

@@ -108,3 +108,27 @@ def test_huge_body_is_413(client: httpx.Client) -> None:
     r = client.post("/localize", content=chunks(), headers={"content-type": "application/json"})
     assert r.status_code == 413
     assert client.get("/observations").json()["observations"] == []
+
+
+@pytest.mark.parametrize(
+    ("body", "loc"),
+    [
+        ({"bearings": [False, 0.1, 0.2, 0.3]}, ["body", "bearings", 0]),
+        ({"bearings": ["1.5", 0.1, 0.2, 0.3]}, ["body", "bearings", 0]),
+    ],
+)
+def test_non_numbers_are_not_coerced_into_bearings(
+    tclient: httpx.Client, body: dict[str, object], loc: list[object]
+) -> None:
+    """JSON booleans and numeric strings are refused (lax parsing would turn them into 0.0 / 1.5)."""
+    r = tclient.post("/localize", json=body)
+    assert r.status_code == 422, r.text
+    assert any(d["loc"] == loc for d in r.json()["detail"]), r.text
+
+
+def test_boolean_cell_is_refused(client: httpx.Client) -> None:
+    """A survey observation's cell must be an integer, not ``true``."""
+    obs = {"robot_id": "r1", "bearings": [0.1, 0.2, 0.3, 0.4], "cell": True}
+    r = client.post("/observations", json=obs)
+    assert r.status_code == 422, r.text
+    assert any(d["loc"][-1] == "cell" for d in r.json()["detail"]), r.text
