@@ -15,9 +15,10 @@ import json
 import sys
 from dataclasses import replace
 
+from service.commands.world_options import add_world_arguments, world_from_args
 from service.core.errors import BearlocError, InvalidInputError
 from service.core.evaluate import ExperimentConfig, MeasureResult, most_confused, run_experiment
-from service.core.world import PRESETS, World, parse_landmarks, preset
+from service.core.world import World
 
 PAPER_ACCURACY = {"euclidean": 92.17, "naive_bayes": 97.14, "mahalanobis": 99.32}
 SWEEP_NOISE_DEG = (0.0, 0.1, 0.5, 2.0)
@@ -26,10 +27,7 @@ MEASURE_TITLES = {"euclidean": "Euclidean", "naive_bayes": "Naive Bayes", "mahal
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``bearloc evaluate``."""
-    parser.add_argument("--preset", default="paper", choices=sorted(PRESETS), help="world preset (default: paper)")
-    parser.add_argument(
-        "--landmarks", default=None, metavar="X,Y;X,Y;...", help="replace the preset's landmarks (metres)"
-    )
+    add_world_arguments(parser)
     parser.add_argument("--noise-deg", type=float, default=0.0, help="bearing noise std, degrees (default 0)")
     parser.add_argument(
         "--train", choices=("lattice", "random"), default="lattice", help="training points per cell (default lattice)"
@@ -46,14 +44,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help=f"print a markdown table over noise {', '.join(f'{n:g}' for n in SWEEP_NOISE_DEG)} deg "
         "x lattice/random training instead (ignores --noise-deg and --train)",
     )
-
-
-def world_from_args(args: argparse.Namespace) -> World:
-    """The preset named by ``--preset``, with ``--landmarks`` applied."""
-    world = preset(args.preset)
-    if args.landmarks:
-        world = world.with_landmarks(parse_landmarks(args.landmarks))
-    return world
 
 
 def as_json(results: dict[str, MeasureResult], top: int) -> dict[str, dict[str, object]]:

@@ -17,17 +17,14 @@ import json
 import math
 import sys
 
+from service.commands.world_options import add_world_arguments, world_from_args
 from service.core.errors import BearlocError, InvalidInputError
 from service.core.graph_eval import DISTANCE_METHODS, GraphExperimentConfig, run_graph_experiment
-from service.core.world import PRESETS, World, parse_landmarks, preset
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``bearloc evaluate-graph``."""
-    parser.add_argument("--preset", default="paper", choices=sorted(PRESETS), help="world preset (default: paper)")
-    parser.add_argument(
-        "--landmarks", default=None, metavar="X,Y;X,Y;...", help="replace the preset's landmarks (metres)"
-    )
+    add_world_arguments(parser)
     parser.add_argument("--n", type=int, default=2000, help="observations (steps) per walk (default 2000)")
     parser.add_argument("--step", type=float, default=0.1, help="step length, metres (default 0.1)")
     parser.add_argument("--noise-deg", type=float, default=2.0, help="bearing noise std, degrees (default 2)")
@@ -63,14 +60,6 @@ def config_from_args(args: argparse.Namespace) -> GraphExperimentConfig:
         pairs=args.pairs,
         methods=methods,
     )
-
-
-def world_from_args(args: argparse.Namespace) -> World:
-    """The preset named by ``--preset``, with ``--landmarks`` applied."""
-    world = preset(args.preset)
-    if args.landmarks:
-        world = world.with_landmarks(parse_landmarks(args.landmarks))
-    return world
 
 
 def format_table(results: dict[str, dict[str, dict[str, float]]], config: GraphExperimentConfig) -> str:

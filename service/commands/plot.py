@@ -18,11 +18,11 @@ from typing import Any
 
 import numpy as np
 
-from service.commands.evaluate import world_from_args
+from service.commands.world_options import add_world_arguments, world_from_args
 from service.core.classifier import MEASURES, CellClassifier
 from service.core.errors import BearlocError
 from service.core.evaluate import ground_partition
-from service.core.world import PRESETS, World
+from service.core.world import World
 
 TITLES = {"euclidean": "Euclidean", "naive_bayes": "Naive Bayes", "mahalanobis": "Mahalanobis"}
 
@@ -30,10 +30,7 @@ TITLES = {"euclidean": "Euclidean", "naive_bayes": "Naive Bayes", "mahalanobis":
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``bearloc plot``."""
     parser.add_argument("--out", required=True, type=Path, help="directory for the PNG files (created if missing)")
-    parser.add_argument("--preset", default="paper", choices=sorted(PRESETS), help="world preset (default: paper)")
-    parser.add_argument(
-        "--landmarks", default=None, metavar="X,Y;X,Y;...", help="replace the preset's landmarks (metres)"
-    )
+    add_world_arguments(parser)
     parser.add_argument("--per-side", type=int, default=16, help="training lattice side per cell (default 16)")
     parser.add_argument("--resolution", type=int, default=100, help="ground grid points per metre (default 100)")
     parser.add_argument("--dpi", type=int, default=120, help="PNG resolution (default 120)")
