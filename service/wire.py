@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Annotated, Literal
+from typing import Annotated, Literal, cast
 
 import numpy as np
 from numpy.typing import NDArray
@@ -59,7 +59,8 @@ class _Model(BaseModel):
 def _range_error(bearings: list[float | None], unit: str) -> str | None:
     """Why ``bearings`` are out of range for ``unit``, or ``None`` when they are fine."""
     limit = 360.0 if unit == "deg" else 2.0 * math.pi
-    seen = [b for b in bearings if b is not None]
+    # no copy in the common case of every landmark seen
+    seen = [b for b in bearings if b is not None] if None in bearings else cast("list[float]", bearings)
     if not seen or (max(seen) <= limit and min(seen) >= -limit):  # the common case: one C-level pass each
         return None
     for i, b in enumerate(bearings):
@@ -72,11 +73,13 @@ def _raise_range_errors(model: BaseModel, unit: str, names: tuple[str, ...]) -> 
     """Raise a pydantic ValidationError located at each bearing field of ``model`` that is out of range."""
     errors: list[InitErrorDetails] = []
     for name in names:
-        value = list(getattr(model, name))
+        value = getattr(model, name)
         reason = _range_error(value, unit)
         if reason is not None:
             errors.append(
-                InitErrorDetails(type=PydanticCustomError("bearing_range", name + reason), loc=(name,), input=value)
+                InitErrorDetails(
+                    type=PydanticCustomError("bearing_range", name + reason), loc=(name,), input=list(value)
+                )
             )
     if errors:
         raise ValidationError.from_exception_data(type(model).__name__, errors)
