@@ -203,29 +203,49 @@ class Engine:
         With a SOM part each estimate also names its neuron; a snapshot without
         usable cells (trained from unlabelled data) answers from the SOM alone.
         """
+        rows = self._estimate_rows(snap, X, metric, tags)
+        if rows is None:
+            return som_estimates(snap, X, metric, tags, self.settings.model.unknown_level)
+        validate = wire.Estimate.model_validate  # in pydantic-core: faster than model_construct's Python defaults
+        return [validate(row) for row in rows]
+
+    def _estimate_rows(
+        self,
+        snap: Snapshot,
+        X: NDArray[np.float64],
+        metric: str,
+        tags: Sequence[tuple[str | None, float | None]],
+    ) -> list[dict[str, Any]] | None:
+        """The fields of each row's :class:`wire.Estimate` as plain values, in the model's field order.
+
+        ``None`` for a snapshot without usable cells (its answers come from the SOM
+        part alone: :func:`som_estimates`).
+        """
         level = self.settings.model.unknown_level
         if not snap.has_cells and snap.som is not None:
-            return som_estimates(snap, X, metric, tags, level)
+            return None
         neurons = neuron_fields(snap.som, X, metric, level)
         # one scoring pass for the posterior and the unknown-place test (the Mahalanobis best cell and d²)
-        P, unknown = snap.classifier.predict_proba_unknown(X, metric, self.settings.model.unknown_level)
-        best = np.argmax(P, axis=1) + 1
-        pos = P @ snap.centres
-        # Plain construction (validated by pydantic-core) is about twice as fast as model_construct, whose
-        # per-field default handling runs in Python: 2.9 vs 5.2 us per estimate with its position.
-        position = wire.Position
+        P, unknown = snap.classifier.predict_proba_unknown(X, metric, level)
+        best = (np.argmax(P, axis=1) + 1).tolist()
+        pos = (P @ snap.centres).tolist()
+        probabilities = P.tolist()
+        unknown_list = unknown.tolist()
+        version = snap.version
         return [
-            wire.Estimate(
-                cell=int(best[i]),
-                probabilities=P[i].tolist(),
-                position=position(x=float(pos[i, 0]), y=float(pos[i, 1])),
-                unknown=bool(unknown[i]),
-                metric=metric,
-                model_version=snap.version,
-                robot_id=tags[i][0],
-                t=tags[i][1],
+            {
+                "cell": best[i],
+                "probabilities": probabilities[i],
+                "position": {"x": pos[i][0], "y": pos[i][1]},
+                "unknown": unknown_list[i],
+                "metric": metric,
+                "model_version": version,
+                "robot_id": tags[i][0],
+                "t": tags[i][1],
+                "neuron": None,
+                "neuron_probabilities": None,
                 **neurons[i],
-            )
+            }
             for i in range(X.shape[0])
         ]
 
@@ -294,6 +314,38 @@ class Engine:
     def localize_batch(self, b: wire.LocalizeBatch) -> wire.EstimateBatch:
         """Answers to every query of ``b`` in order, all from the same snapshot (vectorised per measure)."""
         snap = self._require_snapshot()
+        X, metrics = self._batch_rows(snap, b)
+        out: list[wire.Estimate | None] = [None] * len(b.queries)
+        for metric, idx in _by_metric(metrics):
+            tags = [(b.queries[i].robot_id, None) for i in idx]
+            for i, est in zip(idx, self._estimates(snap, _rows(X, idx), metric, tags), strict=True):
+                out[i] = est
+        return wire.EstimateBatch(estimates=[e for e in out if e is not None])
+
+    def localize_batch_json(self, b: wire.LocalizeBatch) -> list[bytes]:
+        """:meth:`localize_batch` serialised per query: ``[e.model_dump_json().encode() for e in ...estimates]``.
+
+        The rows' plain values go straight to pydantic-core's serialiser, as in
+        :meth:`localize_json`, without an ``Estimate`` object per query (the
+        zenoh node answers each query of a coalesced group with its own bytes).
+        """
+        snap = self._require_snapshot()
+        X, metrics = self._batch_rows(snap, b)
+        out: list[bytes] = [b""] * len(b.queries)
+        for metric, idx in _by_metric(metrics):
+            tags = [(b.queries[i].robot_id, None) for i in idx]
+            Xm = _rows(X, idx)
+            rows = self._estimate_rows(snap, Xm, metric, tags)
+            if rows is None:  # SOM-only snapshot: through the models
+                bodies = [e.model_dump_json().encode() for e in self._estimates(snap, Xm, metric, tags)]
+            else:
+                bodies = [to_json(row, inf_nan_mode="null") for row in rows]
+            for i, body in zip(idx, bodies, strict=True):
+                out[i] = body
+        return out
+
+    def _batch_rows(self, snap: Snapshot, b: wire.LocalizeBatch) -> tuple[NDArray[np.float64], list[str]]:
+        """``(X (m, n_landmarks) radians, the measure of each query)`` for a batch, checking every length."""
         queries = b.queries
         n = snap.world.n_landmarks
         metrics: list[str] = []
@@ -304,19 +356,7 @@ class Engine:
                 )
             metrics.append(self._resolve_metric(snap, q.metric))
         # every row converted in one numpy pass (per-row conversion costs a few numpy calls per query)
-        X = wire.rows_to_radians([q.bearings for q in queries], [q.unit for q in queries])
-        distinct = set(metrics)
-        if len(distinct) == 1:  # the usual case: one measure for the whole batch, no regrouping
-            return wire.EstimateBatch(
-                estimates=self._estimates(snap, X, metrics[0], [(q.robot_id, None) for q in queries])
-            )
-        out: list[wire.Estimate | None] = [None] * len(queries)
-        for metric in sorted(distinct):
-            idx = [i for i, m in enumerate(metrics) if m == metric]
-            tags = [(b.queries[i].robot_id, None) for i in idx]
-            for i, est in zip(idx, self._estimates(snap, X[idx], metric, tags), strict=True):
-                out[i] = est
-        return wire.EstimateBatch(estimates=[e for e in out if e is not None])
+        return wire.rows_to_radians([q.bearings for q in queries], [q.unit for q in queries]), metrics
 
     # -- observe ----------------------------------------------------------------------------
 
@@ -852,3 +892,16 @@ class Engine:
             landmarks=[wire.Position(x=float(x), y=float(y)) for x, y in w.landmarks],
             cell_centres=[wire.Position(x=float(x), y=float(y)) for x, y in w.cell_centres()],
         )
+
+
+def _by_metric(metrics: list[str]) -> list[tuple[str, list[int]]]:
+    """The queries of each measure: ``[(measure, their indices)]``, measures in name order."""
+    distinct = set(metrics)
+    if len(distinct) == 1:  # the usual case: one measure for the whole batch
+        return [(metrics[0], list(range(len(metrics))))]
+    return [(m, [i for i, q in enumerate(metrics) if q == m]) for m in sorted(distinct)]
+
+
+def _rows(X: NDArray[np.float64], idx: list[int]) -> NDArray[np.float64]:
+    """The rows ``idx`` of ``X``; ``X`` itself when they are all of them, in order (no copy)."""
+    return X if len(idx) == X.shape[0] else X[idx]

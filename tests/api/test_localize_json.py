@@ -1,4 +1,4 @@
-"""The single-query fast path: ``Engine.localize_json`` bytes equal ``Estimate.model_dump_json`` of the vectorised path.
+"""The serialised paths: ``Engine.localize_json`` / ``localize_batch_json`` bytes equal ``Estimate.model_dump_json``.
 
 An engine over a real SQLite store in a temporary folder, trained on a noisy
 survey of the paper's room (cells only: the fast path's case).  Hypothesis draws
@@ -83,6 +83,33 @@ def test_localize_json_is_byte_identical_to_the_vectorised_estimate(engine: Engi
     expected = _vectorised_json(engine, q)
     assert engine.localize_json(q) == expected
     assert engine.localize(q).model_dump_json().encode() == expected
+
+
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(batch=st.lists(queries(), min_size=1, max_size=12))
+def test_batch_json_is_byte_identical_to_each_serialised_estimate(
+    engine: Engine, batch: list[wire.LocalizeQuery]
+) -> None:
+    b = wire.LocalizeBatch(queries=batch)  # mixed measures, units, unseen landmarks and robot ids
+    assert engine.localize_batch_json(b) == [e.model_dump_json().encode() for e in engine.localize_batch(b).estimates]
+
+
+def test_batch_json_refuses_a_wrong_length_as_the_batch_does(engine: Engine) -> None:
+    b = wire.LocalizeBatch(
+        queries=[wire.LocalizeQuery(bearings=[0.1] * N_LANDMARKS), wire.LocalizeQuery(bearings=[0.1])]
+    )
+    with pytest.raises(InvalidInputError) as fast:
+        engine.localize_batch_json(b)
+    with pytest.raises(InvalidInputError) as slow:
+        engine.localize_batch(b)
+    assert (
+        (fast.value.message, fast.value.field)
+        == (slow.value.message, slow.value.field)
+        == (
+            fast.value.message,
+            "queries.1.bearings",
+        )
+    )
 
 
 @settings(max_examples=200, deadline=None)
