@@ -57,6 +57,10 @@ log = logging.getLogger("bearloc.zenoh")
 SOURCE = "zenoh"
 #: most waiting localize queries answered by one vectorised ``engine.localize_batch``
 LOCALIZE_COALESCE = 64
+#: fewest waiting single localize queries worth one vectorised ``engine.localize_batch``; smaller groups are
+#: answered one by one through ``engine.localize_json`` (the vectorised pass has a fixed cost of a few single
+#: queries: ``python -m bench.service_zenoh`` with a window of 16 sees groups of every size from 1 to 16)
+VECTORISE_FROM = 12
 #: how long :meth:`ZenohNode.close` waits for each worker thread, seconds
 JOIN_TIMEOUT_S = 10.0
 _JSON = zenoh.Encoding.APPLICATION_JSON
@@ -404,19 +408,27 @@ class ZenohNode:
                 query = channel.recv()
             except zenoh.ZError:
                 return
-            self._respond(query, key, time.perf_counter(), partial(answer, _payload(query)))
+            started = time.perf_counter()
+            self._send([query], [_compute(partial(answer, _payload(query)))], key, started)
 
     def _localize_loop(self, channel: zenoh.handlers.Handler[zenoh.Query], key: str) -> None:
-        """Answer localize queries; single queries already waiting in the channel are answered together.
+        """Answer localize queries; the ones already waiting in the channel are answered as a group.
 
-        Up to :data:`LOCALIZE_COALESCE` waiting ``LocalizeQuery`` bodies go through
-        one ``engine.localize_batch`` (one vectorised pass over the same snapshot)
-        instead of one ``engine.localize`` each.  A caller with one query in flight
-        sees no difference; many concurrent callers get several times the rate.
-        Answers equal the one-by-one ones up to floating-point rounding (a
-        vectorised pass may differ in the last bits), and a query the batch
-        refuses (wrong length...) makes the group fall back to one call each,
-        so every caller gets its own answer or its own reason.
+        The worker takes up to :data:`LOCALIZE_COALESCE` waiting queries at once
+        and answers them in phases (parse all, compute all, reply to all, count,
+        finalise all), so each phase's code runs back to back while it is in the
+        CPU's caches.  When :data:`VECTORISE_FROM` or more of them are single
+        ``LocalizeQuery`` bodies, those go through one ``engine.localize_batch``
+        (one vectorised pass over the same snapshot); fewer are answered one by
+        one through ``engine.localize_json``, the single-query path (the
+        serialised answer without building an ``Estimate``), which is cheaper
+        than a vectorised pass for a handful of vectors.  A caller with one
+        query in flight sees no difference; many concurrent callers get several
+        times the rate.  Vectorised answers equal the one-by-one ones up to
+        floating-point rounding (a vectorised pass may differ in the last bits),
+        and a query the batch refuses (wrong length...) makes the group fall
+        back to one call each, so every caller gets its own answer or its own
+        reason.
         """
         while True:
             try:
@@ -434,90 +446,71 @@ class ZenohNode:
                 log.exception("zenoh: localize group of %d queries failed", len(queries))
 
     def _answer_localize_group(self, queries: list[zenoh.Query], key: str) -> None:
-        """Answer queries received together; the single ones through one vectorised engine call."""
+        """Answer queries received together: parse all, compute all, then :meth:`_send`."""
         started = time.perf_counter()
-        singles: list[tuple[zenoh.Query, wire.LocalizeQuery]] = []
-        for query in queries:
+        answers: list[bytes | wire.ErrorReply] = []
+        singles: list[tuple[int, wire.LocalizeQuery]] = []
+        for i, query in enumerate(queries):
             try:
                 request = read_localize(_payload(query))
             except RejectedInputError as r:
-                self._respond(query, key, started, _raiser(r))
+                answers.append(r.reply())
                 continue
             if isinstance(request, wire.LocalizeBatch):
-                self._respond(query, key, started, partial(self._engine.localize_batch, request))
+                answers.append(_compute(partial(self._engine.localize_batch, request)))
             else:
-                singles.append((query, request))
+                answers.append(b"")  # filled in below
+                singles.append((i, request))
         if singles:
-            self._answer_singles(singles, key, started)
+            for (i, _), answer in zip(singles, self._answer_singles([q for _, q in singles]), strict=True):
+                answers[i] = answer
+        self._send(queries, answers, key, started)
 
-    def _answer_singles(self, singles: list[tuple[zenoh.Query, wire.LocalizeQuery]], key: str, started: float) -> None:
-        """Answer single queries together: one vectorised engine call, one JSON serialisation for the group.
+    def _answer_singles(self, singles: list[wire.LocalizeQuery]) -> list[bytes | wire.ErrorReply]:
+        """Answers to single queries: one by one when few, else one vectorised call and one serialisation.
 
-        Every query is replied to first, the group is counted in one telemetry
-        call, then the queries are finalised, so a caller whose ``get()`` has
-        ended already sees its query in the metrics.  When the vectorised call
-        refuses (one bad query, no model) each query is answered alone, so each
-        caller gets its own answer or its own reason.
+        When the vectorised call refuses (one bad query, no model) each query is
+        answered alone, so each caller gets its own answer or its own reason.
         """
-        if len(singles) == 1:
-            query, q = singles[0]
-            self._respond(query, key, started, partial(self._engine.localize, q))
-            return
+        if len(singles) >= VECTORISE_FROM:
+            try:
+                return list(self._engine.localize_batch_json(wire.LocalizeBatch(queries=singles)))
+            except Exception:
+                pass  # one by one below
+        localize_json = self._engine.localize_json
+        return [_compute(partial(localize_json, q)) for q in singles]
+
+    def _send(
+        self, queries: Sequence[zenoh.Query], answers: Sequence[bytes | wire.ErrorReply], key: str, started: float
+    ) -> None:
+        """Reply to every query (``reply`` with bytes, ``reply_err`` with an ErrorReply), count, finalise. No raise.
+
+        The answers are counted before the queries are finalised, so a caller
+        whose ``get()`` has ended already sees its query in the metrics.
+        """
         try:
-            batch = self._engine.localize_batch(wire.LocalizeBatch(queries=[q for _, q in singles]))
-            bodies = split_estimates(batch)
-        except Exception:
-            for query, q in singles:
-                self._respond(query, key, started, partial(self._engine.localize, q))
-            return
-        try:
-            for (query, _), body in zip(singles, bodies, strict=True):
+            ok = 0
+            for query, answer in zip(queries, answers, strict=True):
                 try:
-                    query.reply(query.key_expr, body, encoding=_JSON)
+                    if isinstance(answer, bytes):
+                        query.reply(query.key_expr, answer, encoding=_JSON)
+                        ok += 1
+                    else:
+                        query.reply_err(answer.model_dump_json(), encoding=_JSON)
                 except zenoh.ZError as e:
                     log.debug("zenoh: reply on %s not sent: %s", query.key_expr, e)
             try:
-                self._engine.telemetry.observe_queries(key, True, time.perf_counter() - started, len(bodies))
+                seconds = time.perf_counter() - started
+                telemetry = self._engine.telemetry
+                if ok:
+                    telemetry.observe_queries(key, True, seconds, ok)
+                if len(answers) > ok:
+                    telemetry.observe_queries(key, False, seconds, len(answers) - ok)
             except Exception:
                 log.exception("zenoh: telemetry for %s failed", key)
         finally:
-            for query, _ in singles:
+            for query in queries:
                 _quietly(query.drop)  # finalises the query: the caller's get() ends now
-
-    def _respond(self, query: zenoh.Query, key: str, started: float, compute: Callable[[], BaseModel]) -> None:
-        """Reply with ``compute()`` (or its error), count it, finalise the query. Never raises."""
-        with query:  # leaving the block finalises the query, so the caller's get() ends then
-            ok = self._reply(query, compute)
-            # counted before finalising: once the caller's get() ends, the metrics already show it
-            try:
-                self._engine.telemetry.observe_query(key, ok, time.perf_counter() - started)
-            except Exception:
-                log.exception("zenoh: telemetry for %s failed", key)
-
-    def _reply(self, query: zenoh.Query, compute: Callable[[], BaseModel]) -> bool:
-        """Compute and send one reply; ``True`` when it was not an error. Never raises."""
-        try:
-            body = compute().model_dump_json()
-        except RejectedInputError as r:
-            return self._reply_err(query, r.reply())
-        except BearlocError as e:
-            return self._reply_err(query, _from_bearloc(e, "rejected").reply())
-        except Exception:
-            log.exception("zenoh: query on %s failed", query.key_expr)
-            return self._reply_err(query, wire.ErrorReply(error="internal error", status=500))
-        try:
-            query.reply(query.key_expr, body, encoding=_JSON)
-        except zenoh.ZError as e:
-            log.debug("zenoh: reply on %s not sent: %s", query.key_expr, e)
-        return True
-
-    @staticmethod
-    def _reply_err(query: zenoh.Query, error: wire.ErrorReply) -> bool:
-        try:
-            query.reply_err(error.model_dump_json(), encoding=_JSON)
-        except zenoh.ZError as e:
-            log.debug("zenoh: reply_err on %s not sent: %s", query.key_expr, e)
-        return False
 
     # answers -------------------------------------------------------------------------
 
@@ -550,36 +543,27 @@ def read_localize(payload: bytes | None) -> wire.LocalizeQuery | wire.LocalizeBa
     return _validate(wire.LocalizeQuery, doc)
 
 
-#: what starts every ``Estimate`` document after the first in a dumped list (its first field is ``cell``)
-_NEXT_ESTIMATE = b',{"cell":'
-
-
-def split_estimates(batch: wire.EstimateBatch) -> list[bytes]:
-    """``[e.model_dump_json().encode() for e in batch.estimates]``, from one serialisation of the whole batch.
-
-    One pydantic-core call for the group instead of one per estimate.  Cutting
-    the list at ``,{"cell":`` is exact: the only strings in an ``Estimate`` are
-    ``metric`` (a measure name) and ``robot_id`` (``[A-Za-z0-9_.-]``), neither
-    of which can hold ``{`` or ``"``.
-    """
-    dumped = batch.model_dump_json().encode()
-    inner = dumped[len(b'{"estimates":[') : -2]  # between '{"estimates":[' and ']}'
-    parts = inner.split(_NEXT_ESTIMATE)
-    return [parts[0], *(b'{"cell":' + p for p in parts[1:])]
-
-
 def _payload(query: zenoh.Query) -> bytes | None:
     payload = query.payload
     return payload.to_bytes() if payload is not None else None
 
 
-def _raiser(error: Exception) -> Callable[[], BaseModel]:
-    """A thunk that raises ``error`` (so a known failure goes through the same reply path)."""
+def _compute(fn: Callable[[], BaseModel | bytes]) -> bytes | wire.ErrorReply:
+    """``fn()`` as a reply body (a model serialised, bytes as they are), or the ``ErrorReply`` for its failure.
 
-    def compute() -> BaseModel:
-        raise error
-
-    return compute
+    Never raises: an unexpected exception is logged and answered as a 500
+    without its details.
+    """
+    try:
+        answer = fn()
+        return answer if isinstance(answer, bytes) else answer.model_dump_json().encode()
+    except RejectedInputError as r:
+        return r.reply()
+    except BearlocError as e:
+        return _from_bearloc(e, "rejected").reply()
+    except Exception:
+        log.exception("zenoh: query failed")
+        return wire.ErrorReply(error="internal error", status=500)
 
 
 def _from_bearloc(e: BearlocError, reason: str) -> RejectedInputError:

@@ -10,6 +10,8 @@ import pytest
 import zenoh
 
 from service import wire
+from service.engine import Engine
+from service.zenoh_node import VECTORISE_FROM
 
 from .conftest import (
     DEADLINE_S,
@@ -132,39 +134,54 @@ def _assert_same_estimate(got: wire.Estimate, expected: wire.Estimate) -> None:
 BAD_IN_GROUP = {3: json.dumps({"bearings": [0.1]}), 5: "{"}
 
 
-@pytest.mark.parametrize("with_bad", [False, True], ids=["all-valid", "two-bad"])
-def test_waiting_queries_are_answered_together_each_with_its_own_answer(
-    trained: Service, client: zenoh.Session, monkeypatch: pytest.MonkeyPatch, with_bad: bool
-) -> None:
-    engine = trained.engine
+def _hold_then_pile_up(
+    engine: Engine, client: zenoh.Session, monkeypatch: pytest.MonkeyPatch, bodies: list[str]
+) -> tuple[list[list[zenoh.Reply]], list[int]]:
+    """Hold the localize worker on a first query, queue ``bodies`` behind it, release; their replies and batch sizes.
+
+    The first query's ``engine.localize_json`` waits on a gate, so every later
+    query piles up in the worker's channel; a ``bearloc/models`` query answered
+    afterwards proves they have all arrived (one link, in order).
+    """
     gate, first_in = threading.Event(), threading.Event()
-    real_localize, real_batch = engine.localize, engine.localize_batch
+    real_json, real_batch = engine.localize_json, engine.localize_batch_json
     batch_sizes: list[int] = []
 
-    def held_localize(q: wire.LocalizeQuery) -> wire.Estimate:
+    def held_json(q: wire.LocalizeQuery) -> bytes:
         first_in.set()
         gate.wait(DEADLINE_S)  # hold the worker so the next queries pile up in its channel
-        return real_localize(q)
+        return real_json(q)
 
-    def spy_batch(b: wire.LocalizeBatch) -> wire.EstimateBatch:
+    def spy_batch(b: wire.LocalizeBatch) -> list[bytes]:
         batch_sizes.append(len(b.queries))
         return real_batch(b)
 
-    monkeypatch.setattr(engine, "localize", held_localize)
-    monkeypatch.setattr(engine, "localize_batch", spy_batch)
+    monkeypatch.setattr(engine, "localize_json", held_json)
+    monkeypatch.setattr(engine, "localize_batch_json", spy_batch)
     first = client.get(wire.localize_key(), payload=json.dumps(GOOD), timeout=DEADLINE_S)
     assert first_in.wait(DEADLINE_S)
-    monkeypatch.setattr(engine, "localize", real_localize)
-    bodies = [json.dumps({"bearings": o.bearings, "robot_id": f"r{i}"}) for i, o in enumerate(survey(1, seed=8)[:8])]
-    if with_bad:
-        for i, body in BAD_IN_GROUP.items():
-            bodies[i] = body
+    monkeypatch.setattr(engine, "localize_json", real_json)
     pending = [client.get(wire.localize_key(), payload=b, timeout=DEADLINE_S) for b in bodies]
-    # all 8 sit in the localize channel once a later query on another key is answered (one link, in order)
     ask(client, wire.models_key())
     gate.set()
     assert len(list(first)) == 1
-    replies = [list(h) for h in pending]
+    return [list(h) for h in pending], batch_sizes
+
+
+def _bodies(n: int) -> list[str]:
+    return [json.dumps({"bearings": o.bearings, "robot_id": f"r{i}"}) for i, o in enumerate(survey(2, seed=8)[:n])]
+
+
+@pytest.mark.parametrize("with_bad", [False, True], ids=["all-valid", "two-bad"])
+def test_many_waiting_queries_are_answered_together_each_with_its_own_answer(
+    trained: Service, client: zenoh.Session, monkeypatch: pytest.MonkeyPatch, with_bad: bool
+) -> None:
+    n = VECTORISE_FROM + 4
+    bodies = _bodies(n)
+    if with_bad:
+        for i, body in BAD_IN_GROUP.items():
+            bodies[i] = body
+    replies, batch_sizes = _hold_then_pile_up(trained.engine, client, monkeypatch, bodies)
     assert all(len(r) == 1 for r in replies)
     for i, (body, (reply,)) in enumerate(zip(bodies, replies, strict=True)):
         if with_bad and i == 3:
@@ -172,10 +189,29 @@ def test_waiting_queries_are_answered_together_each_with_its_own_answer(
         elif with_bad and i == 5:
             assert "not JSON" in err_json(reply).error
         else:
-            expected = real_localize(wire.LocalizeQuery.model_validate_json(body))
+            expected = trained.engine.localize(wire.LocalizeQuery.model_validate_json(body))
             _assert_same_estimate(wire.Estimate.model_validate(ok_json(reply)), expected)
     # one vectorised call for every parseable query (the unparseable one never reaches the engine)
-    assert batch_sizes == [7 if with_bad else 8]
+    assert batch_sizes == [n - 1 if with_bad else n]
+
+
+def test_a_few_waiting_queries_are_answered_one_by_one_exactly(
+    trained: Service, client: zenoh.Session, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    bodies = _bodies(VECTORISE_FROM - 1)
+    bodies[2] = json.dumps({"bearings": [0.1]})
+    replies, batch_sizes = _hold_then_pile_up(trained.engine, client, monkeypatch, bodies)
+    assert batch_sizes == []  # below VECTORISE_FROM: the single-query path for each
+    assert all(len(r) == 1 for r in replies)
+    for i, (body, (reply,)) in enumerate(zip(bodies, replies, strict=True)):
+        if i == 2:
+            assert (err_json(reply).field, err_json(reply).status) == ("bearings", 422)
+        else:  # the single-query path: the engine's own answer, bit for bit
+            assert ok_json(reply) == trained.engine.localize(wire.LocalizeQuery.model_validate_json(body)).model_dump()
+    text = trained.engine.telemetry.render().decode()
+    key = wire.localize_key()
+    assert metric_value(text, "bearloc_zenoh_queries_total", key=key, ok="true") == len(bodies)  # first one included
+    assert metric_value(text, "bearloc_zenoh_queries_total", key=key, ok="false") == 1
 
 
 def test_an_engine_failure_answers_500_and_the_worker_goes_on(
