@@ -78,3 +78,30 @@ def test_openapi_documents_the_hand_parsed_bodies(client: httpx.Client) -> None:
     body = doc["paths"]["/localize"]["post"]["requestBody"]["content"]["application/json"]["schema"]
     assert {"$ref": "#/components/schemas/LocalizeBatch"} in body["oneOf"]
     assert client.get("/docs").status_code == 200
+
+
+#: what each operation must document besides its own answers: 401 (API key), 413 (body limit), 503 (store)
+OUTER_ANSWERS = {
+    ("post", "/observations"): {"401", "413", "503"},
+    ("get", "/observations"): {"503"},
+    ("get", "/robots"): {"503"},
+    ("get", "/readyz"): {"503"},
+    ("get", "/models"): {"503"},
+    ("post", "/models/train"): {"401", "413", "503"},
+    ("post", "/models/rollback"): {"401", "503"},
+    ("post", "/models/{version}/activate"): {"401", "503"},
+    ("delete", "/models/{version}"): {"401", "503"},
+    ("get", "/models/{version}/report"): {"503"},
+    ("get", "/models/{version}/som"): {"503"},
+    ("post", "/localize"): {"413"},
+    ("post", "/distance"): {"413"},
+}
+
+
+def test_openapi_lists_the_answers_given_outside_the_routes(client: httpx.Client) -> None:
+    paths = client.get("/openapi.json").json()["paths"]
+    for (method, path), codes in OUTER_ANSWERS.items():
+        documented = set(paths[path][method]["responses"])
+        assert codes <= documented, (method, path, codes - documented)
+    for method, path in (("post", "/localize"), ("post", "/distance"), ("get", "/world")):
+        assert not {"401", "503"} & set(paths[path][method]["responses"]), (method, path)  # open, no store

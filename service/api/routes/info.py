@@ -9,6 +9,7 @@ from fastapi import APIRouter, Depends, Response
 
 from service import wire
 from service.api.deps import get_engine, json_response
+from service.api.openapi import STORE_UNAVAILABLE
 from service.engine import Engine
 from service.store import StoreReadOnlyError
 from service.telemetry import CONTENT_TYPE
@@ -24,7 +25,12 @@ def world(engine: EngineDep) -> Response:
     return json_response(engine.world_info())
 
 
-@router.get("/robots", response_model=wire.RobotList, summary="Robots seen (observations) and alive (zenoh)")
+@router.get(
+    "/robots",
+    response_model=wire.RobotList,
+    responses=STORE_UNAVAILABLE,
+    summary="Robots seen (observations) and alive (zenoh)",
+)
 def robots(engine: EngineDep) -> Response:
     """Every robot heard from, with liveliness, last observation time and count."""
     return json_response(engine.robots())
@@ -36,7 +42,11 @@ async def healthz() -> dict[str, str]:
     return {"status": "ok"}
 
 
-@router.get("/readyz", summary="Readiness: the store answers; says whether a model is active")
+@router.get(
+    "/readyz",
+    responses={503: {"description": "not ready: the store is read-only or unavailable (the body says which)"}},
+    summary="Readiness: the store answers; says whether a model is active",
+)
 def readyz(engine: EngineDep) -> Response:
     """200 when the store answers (ingest works), 503 otherwise; ``model_version`` is null until a model is active.
 

@@ -11,7 +11,7 @@ from service import wire
 from service.api.auth import require_api_key
 from service.api.body import parse_model
 from service.api.deps import get_engine, json_response
-from service.api.openapi import body_of
+from service.api.openapi import API_KEY, STORE_UNAVAILABLE, body_of
 from service.engine import Engine
 
 router = APIRouter(prefix="/models", tags=["models"])
@@ -23,7 +23,9 @@ Version = Annotated[int, Path(ge=1, le=MAX_VERSION, description="model version")
 _AUTH = [Depends(require_api_key)]
 
 
-@router.get("", response_model=wire.ModelList, summary="All model versions and the active one")
+@router.get(
+    "", response_model=wire.ModelList, responses=STORE_UNAVAILABLE, summary="All model versions and the active one"
+)
 def list_models(engine: EngineDep) -> Response:
     """Every stored version, oldest first."""
     return json_response(engine.list_models())
@@ -35,6 +37,8 @@ def list_models(engine: EngineDep) -> Response:
     dependencies=_AUTH,
     openapi_extra=body_of(wire.TrainRequest, required=False),
     responses={
+        **API_KEY,
+        **STORE_UNAVAILABLE,
         409: {"description": "no labelled observations stored yet"},
         422: {"description": "invalid body, with the field at fault"},
     },
@@ -50,7 +54,7 @@ async def train(request: Request, engine: EngineDep) -> Response:
     "/rollback",
     response_model=wire.ModelInfo,
     dependencies=_AUTH,
-    responses={409: {"description": "no earlier active version"}},
+    responses={**API_KEY, **STORE_UNAVAILABLE, 409: {"description": "no earlier active version"}},
     summary="Re-activate the version that was active before the current one",
 )
 def rollback(engine: EngineDep) -> Response:
@@ -62,7 +66,7 @@ def rollback(engine: EngineDep) -> Response:
     "/{version}/activate",
     response_model=wire.ModelInfo,
     dependencies=_AUTH,
-    responses={404: {"description": "no such version"}},
+    responses={**API_KEY, **STORE_UNAVAILABLE, 404: {"description": "no such version"}},
     summary="Make a stored version the active model",
 )
 def activate(version: Version, engine: EngineDep) -> Response:
@@ -74,7 +78,12 @@ def activate(version: Version, engine: EngineDep) -> Response:
     "/{version}",
     status_code=204,
     dependencies=_AUTH,
-    responses={404: {"description": "no such version"}, 409: {"description": "the version is active"}},
+    responses={
+        **API_KEY,
+        **STORE_UNAVAILABLE,
+        404: {"description": "no such version"},
+        409: {"description": "the version is active"},
+    },
     summary="Delete a stored version (not the active one)",
 )
 def delete(version: Version, engine: EngineDep) -> Response:
@@ -85,7 +94,7 @@ def delete(version: Version, engine: EngineDep) -> Response:
 
 @router.get(
     "/{version}/report",
-    responses={404: {"description": "no such version"}},
+    responses={**STORE_UNAVAILABLE, 404: {"description": "no such version"}},
     summary="Held-out accuracy per measure, confusion matrices, counts per cell",
 )
 def report(version: Version, engine: EngineDep) -> dict[str, Any]:
@@ -96,7 +105,7 @@ def report(version: Version, engine: EngineDep) -> dict[str, Any]:
 @router.get(
     "/{version}/som",
     response_model=wire.SomInfo,
-    responses={404: {"description": "no such version, or the version has no SOM part"}},
+    responses={**STORE_UNAVAILABLE, 404: {"description": "no such version, or the version has no SOM part"}},
     summary="The version's geodesic SOM: grid, per-neuron observation counts, centroids and cells",
 )
 def som(version: Version, engine: EngineDep) -> Response:

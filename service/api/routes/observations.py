@@ -12,7 +12,7 @@ from service import wire
 from service.api.auth import require_api_key
 from service.api.body import parse_one_or_batch
 from service.api.deps import get_engine, json_response
-from service.api.openapi import body_of
+from service.api.openapi import API_KEY, STORE_UNAVAILABLE, body_of
 from service.engine import Engine
 
 router = APIRouter(tags=["observations"])
@@ -47,8 +47,8 @@ class ObservationPage(BaseModel):
     dependencies=[Depends(require_api_key)],
     openapi_extra=body_of(wire.Observation, wire.ObservationBatch),
     responses={
-        401: {"description": "API key required"},
-        413: {"description": "body too large"},
+        **API_KEY,
+        **STORE_UNAVAILABLE,
         422: {"description": "invalid input, with the field at fault"},
     },
     summary="Store observations (one or {'observations': [...]}); 202 once committed",
@@ -70,7 +70,9 @@ async def post_observations(request: Request, engine: EngineDep) -> Response:
     return json_response(wire.Accepted(accepted=len(items)), status_code=202)
 
 
-@router.get("/observations", response_model=ObservationPage, summary="Newest stored observations")
+@router.get(
+    "/observations", response_model=ObservationPage, responses=STORE_UNAVAILABLE, summary="Newest stored observations"
+)
 def get_observations(
     engine: EngineDep,
     robot: Annotated[str | None, Query(pattern=wire.ROBOT_ID_PATTERN, description="only this robot's")] = None,
