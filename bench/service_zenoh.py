@@ -16,11 +16,12 @@ Three processes, as in ``bench/service_rest.py``:
   connected to that server's endpoint only.
 
 1. Queries/s: ``get`` on ``bearloc/localize`` versus ``get`` on the echo key,
-   same single-query body, once with one query in flight and once with a window
-   of ``--window`` outstanding queries.  Rounds are interleaved (echo, service,
-   echo, service, ...) so a change in the machine's load lands on both; the
-   median and the best round of each are printed with their ratios.  Target:
-   the service reaches at least 70 % of the echo rate.
+   same single-query body, with each of ``--windows`` outstanding queries
+   (default 1, 4, 16 and 64: one closed-loop caller up to a crowd of robots).
+   Rounds are interleaved (echo, service, echo, service, ...) so a change in the
+   machine's load lands on both; the median and the best round of each are
+   printed with their ratios.  Target: the service reaches at least 70 % of the
+   echo rate at every window.
 2. Ingest: ``--observations`` unlabelled observations published on
    ``bearloc/robot/bench/observation`` through a reliable publisher with
    ``CongestionControl.BLOCK``; the rate counts from the first put until the
@@ -72,6 +73,16 @@ ECHO_KEY = "bench/echo"
 START_TIMEOUT_S = 60.0
 #: gets sent before each timed round (not timed)
 WARMUP = 50
+#: queries in flight timed by default: one closed-loop caller, then ever more concurrent callers
+WINDOWS = (1, 4, 16, 64)
+
+
+def _windows(text: str) -> tuple[int, ...]:
+    """``"1,16"`` -> ``(1, 16)``; each at least 1."""
+    values = tuple(int(v) for v in text.split(",") if v.strip())
+    if not values or min(values) < 1:
+        raise argparse.ArgumentTypeError(f"windows must be positive integers, got {text!r}")
+    return values
 
 
 @dataclass
@@ -99,13 +110,13 @@ class Rates:
 
 @dataclass
 class ZenohBenchResult:
-    """Every figure the benchmark prints (rates per second; ratios service / echo)."""
+    """Every figure the benchmark prints (rates per second; ratios service / echo).
 
-    echo_serial: Rates
-    localize_serial: Rates
-    echo_window: Rates
-    localize_window: Rates
-    window: int
+    ``echo`` and ``localize`` map each window (queries in flight) to its rounds.
+    """
+
+    echo: dict[int, Rates]
+    localize: dict[int, Rates]
     queries: int
     publish_rate: float
     ingest_rate: float
@@ -115,21 +126,13 @@ class ZenohBenchResult:
     estimates_received: int
     synchronous: str
 
-    @property
-    def ratio_serial(self) -> float:
-        """Median localize rate over median echo rate, one query in flight."""
-        return self.localize_serial.median / self.echo_serial.median
-
-    @property
-    def ratio_window(self) -> float:
-        """Median localize rate over median echo rate, ``window`` queries in flight."""
-        return self.localize_window.median / self.echo_window.median
+    def ratios(self) -> dict[int, float]:
+        """Median localize rate over median echo rate, per window."""
+        return {w: self.localize[w].median / self.echo[w].median for w in self.localize}
 
     def ok(self) -> bool:
         """Whether every target is met."""
-        return min(self.ratio_serial, self.ratio_window) >= QUERY_TARGET and (
-            self.ingest_rate >= INGEST_TARGET and self.lost == 0
-        )
+        return min(self.ratios().values()) >= QUERY_TARGET and (self.ingest_rate >= INGEST_TARGET and self.lost == 0)
 
 
 def _client_config(port: int) -> zenoh.Config:
@@ -265,7 +268,7 @@ def measure(
     workdir: Path,
     *,
     queries: int = 2000,
-    window: int = 16,
+    windows: tuple[int, ...] = WINDOWS,
     observations: int = 30_000,
     rounds: int = 5,
     synchronous: str = "FULL",
@@ -293,12 +296,10 @@ def measure(
             _wait_answering(to_service, localize_key, body, service)
             _wait_answering(to_echo, ECHO_KEY, body, echo)
             print(f"(service pid {service.pid}, echo pid {echo.pid})", flush=True)
-            cases = {
-                ("echo", 1): (to_echo, ECHO_KEY, 1, echo.pid),
-                ("localize", 1): (to_service, localize_key, 1, service.pid),
-                ("echo", window): (to_echo, ECHO_KEY, window, echo.pid),
-                ("localize", window): (to_service, localize_key, window, service.pid),
-            }
+            cases: dict[tuple[str, int], tuple[zenoh.Session, str, int, int]] = {}
+            for w in windows:
+                cases[("echo", w)] = (to_echo, ECHO_KEY, w, echo.pid)
+                cases[("localize", w)] = (to_service, localize_key, w, service.pid)
             rates = {case: Rates([], []) for case in cases}
             for _ in range(rounds):  # interleaved: echo, service, echo, service, ...
                 for case, (session, key, w, pid) in cases.items():
@@ -319,11 +320,8 @@ def measure(
                 n_estimates += 1
             received.undeclare()
     return ZenohBenchResult(
-        echo_serial=rates[("echo", 1)],
-        localize_serial=rates[("localize", 1)],
-        echo_window=rates[("echo", window)],
-        localize_window=rates[("localize", window)],
-        window=window,
+        echo={w: rates[("echo", w)] for w in windows},
+        localize={w: rates[("localize", w)] for w in windows},
         queries=queries,
         publish_rate=publish_rate,
         ingest_rate=ingest_rate,
@@ -349,13 +347,12 @@ def report(r: ZenohBenchResult) -> str:
             f"echo {echo.cpu_us_median:5.0f} us"
         )
 
-    rounds = len(r.echo_serial.rounds)
+    rounds = len(next(iter(r.echo.values())).rounds)
     return "\n".join(
         [
             "zenoh queries: bearloc/localize of `python -m service` vs a bare echo queryable process, same config;",
             f"  median of {rounds} interleaved rounds of {r.queries} gets each:",
-            line("1 in flight:", r.localize_serial, r.echo_serial),
-            line(f"{r.window} in flight:", r.localize_window, r.echo_window),
+            *(line(f"{w} in flight:", r.localize[w], r.echo[w]) for w in r.localize),
             f"zenoh ingest (reliable, CongestionControl.BLOCK, SQLite synchronous={r.synchronous}):",
             f"  sent {r.sent}, stored {r.stored}, lost {r.lost}; published {r.publish_rate:.0f}/s, "
             f"stored {r.ingest_rate:.0f}/s  [{mark[r.ingest_rate >= INGEST_TARGET and r.lost == 0]}, "
@@ -368,7 +365,7 @@ def report(r: ZenohBenchResult) -> str:
 def run(
     *,
     queries: int = 2000,
-    window: int = 16,
+    windows: tuple[int, ...] = WINDOWS,
     observations: int = 30_000,
     rounds: int = 5,
     synchronous: str = "FULL",
@@ -378,24 +375,24 @@ def run(
         result = measure(
             Path(tmp),
             queries=queries,
-            window=window,
+            windows=windows,
             observations=observations,
             rounds=rounds,
             synchronous=synchronous,
         )
     print(report(result))
-    return {
-        **asdict(result),
-        "ratio_serial": result.ratio_serial,
-        "ratio_window": result.ratio_window,
-        "ok": result.ok(),
-    }
+    return {**asdict(result), "ratios": result.ratios(), "ok": result.ok()}
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0] if __doc__ else None)
     parser.add_argument("--queries", type=int, default=2000, help="gets per case and round (default 2000)")
-    parser.add_argument("--window", type=int, default=16, help="outstanding gets in the windowed test (default 16)")
+    parser.add_argument(
+        "--windows",
+        type=_windows,
+        default=WINDOWS,
+        help=f"queries in flight, comma-separated (default {','.join(map(str, WINDOWS))})",
+    )
     parser.add_argument("--observations", type=int, default=30_000, help="observations published (default 30000)")
     parser.add_argument("--rounds", type=int, default=5, help="interleaved timing rounds (default 5)")
     parser.add_argument("--synchronous", choices=["FULL", "NORMAL"], default="FULL", help="SQLite synchronous")
@@ -403,7 +400,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     figures = run(
         queries=args.queries,
-        window=args.window,
+        windows=args.windows,
         observations=args.observations,
         rounds=args.rounds,
         synchronous=args.synchronous,
