@@ -415,9 +415,9 @@ class ZenohNode:
         """Answer localize queries; the ones already waiting in the channel are answered as a group.
 
         The worker takes up to :data:`LOCALIZE_COALESCE` waiting queries at once
-        and answers them in phases (parse all, compute all, reply to all, count,
-        finalise all), so each phase's code runs back to back while it is in the
-        CPU's caches.  When :data:`VECTORISE_FROM` or more of them are single
+        and answers them in phases (parse all, compute all, count all, then reply
+        to and finalise each), so each phase's code runs back to back while it is
+        in the CPU's caches.  When :data:`VECTORISE_FROM` or more of them are single
         ``LocalizeQuery`` bodies, those go through one ``engine.localize_batch``
         (one vectorised pass over the same snapshot); fewer are answered one by
         one through ``engine.localize_json``, the single-query path (the
@@ -483,33 +483,33 @@ class ZenohNode:
     def _send(
         self, queries: Sequence[zenoh.Query], answers: Sequence[bytes | wire.ErrorReply], key: str, started: float
     ) -> None:
-        """Reply to every query (``reply`` with bytes, ``reply_err`` with an ErrorReply), count, finalise. No raise.
+        """Count the answers, then reply to each query and finalise it at once. Never raises.
 
-        The answers are counted before the queries are finalised, so a caller
-        whose ``get()`` has ended already sees its query in the metrics.
+        Bytes go out with ``reply``, an ``ErrorReply`` with ``reply_err``.  The
+        answers are counted first (``ok`` = not ``reply_err``; the latency is the
+        time to compute them), so a caller whose ``get()`` has ended already sees
+        its query in the metrics; and each query's final message follows its reply
+        with nothing in between, so zenoh can send both in one batch.
         """
         try:
-            ok = 0
-            for query, answer in zip(queries, answers, strict=True):
-                try:
-                    if isinstance(answer, bytes):
-                        query.reply(query.key_expr, answer, encoding=_JSON)
-                        ok += 1
-                    else:
-                        query.reply_err(answer.model_dump_json(), encoding=_JSON)
-                except zenoh.ZError as e:
-                    log.debug("zenoh: reply on %s not sent: %s", query.key_expr, e)
+            ok = sum(1 for answer in answers if isinstance(answer, bytes))
+            seconds = time.perf_counter() - started
+            telemetry = self._engine.telemetry
+            if ok:
+                telemetry.observe_queries(key, True, seconds, ok)
+            if len(answers) > ok:
+                telemetry.observe_queries(key, False, seconds, len(answers) - ok)
+        except Exception:
+            log.exception("zenoh: telemetry for %s failed", key)
+        for query, answer in zip(queries, answers, strict=True):
             try:
-                seconds = time.perf_counter() - started
-                telemetry = self._engine.telemetry
-                if ok:
-                    telemetry.observe_queries(key, True, seconds, ok)
-                if len(answers) > ok:
-                    telemetry.observe_queries(key, False, seconds, len(answers) - ok)
-            except Exception:
-                log.exception("zenoh: telemetry for %s failed", key)
-        finally:
-            for query in queries:
+                if isinstance(answer, bytes):
+                    query.reply(query.key_expr, answer, encoding=_JSON)
+                else:
+                    query.reply_err(answer.model_dump_json(), encoding=_JSON)
+            except zenoh.ZError as e:
+                log.debug("zenoh: reply on %s not sent: %s", query.key_expr, e)
+            finally:
                 _quietly(query.drop)  # finalises the query: the caller's get() ends now
 
     # answers -------------------------------------------------------------------------
