@@ -55,11 +55,11 @@ log = logging.getLogger("bearloc.zenoh")
 
 #: telemetry ``source`` label of everything that arrives through this node
 SOURCE = "zenoh"
-#: most waiting localize queries answered by one vectorised ``engine.localize_batch``
+#: most waiting localize queries the worker answers as one group
 LOCALIZE_COALESCE = 64
-#: fewest waiting single localize queries worth one vectorised ``engine.localize_batch``; smaller groups are
-#: answered one by one through ``engine.localize_json`` (the vectorised pass has a fixed cost of a few single
-#: queries: ``python -m bench.service_zenoh`` with a window of 16 sees groups of every size from 1 to 16)
+#: fewest waiting single localize queries worth one vectorised ``engine.localize_batch_json``; smaller groups
+#: are answered one by one through ``engine.localize_json`` (the vectorised pass has a fixed cost of several
+#: single queries: with 16 in flight, ``python -m bench.service_zenoh`` sees groups of every size up to 16)
 VECTORISE_FROM = 12
 #: how long :meth:`ZenohNode.close` waits for each worker thread, seconds
 JOIN_TIMEOUT_S = 10.0
@@ -418,7 +418,7 @@ class ZenohNode:
         and answers them in phases (parse all, compute all, count all, then reply
         to and finalise each), so each phase's code runs back to back while it is
         in the CPU's caches.  When :data:`VECTORISE_FROM` or more of them are single
-        ``LocalizeQuery`` bodies, those go through one ``engine.localize_batch``
+        ``LocalizeQuery`` bodies, those go through one ``engine.localize_batch_json``
         (one vectorised pass over the same snapshot); fewer are answered one by
         one through ``engine.localize_json``, the single-query path (the
         serialised answer without building an ``Estimate``), which is cheaper
