@@ -903,5 +903,6 @@ def _by_metric(metrics: list[str]) -> list[tuple[str, list[int]]]:
 
 
 def _rows(X: NDArray[np.float64], idx: list[int]) -> NDArray[np.float64]:
-    """The rows ``idx`` of ``X``; ``X`` itself when they are all of them, in order (no copy)."""
+    """The rows ``idx`` (increasing, distinct, as :func:`_by_metric` gives them) of ``X``; ``X`` itself, no copy,
+    when that is every row."""
     return X if len(idx) == X.shape[0] else X[idx]
