@@ -40,7 +40,6 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from functools import lru_cache
 from typing import Any, Literal, Self
 
 import numpy as np
@@ -93,14 +92,13 @@ def check_query(X: ArrayLike, n_landmarks: int) -> tuple[NDArray[np.float64], bo
     return a, False
 
 
-@lru_cache(maxsize=16)
 def unknown_thresholds(level: float, n_landmarks: int) -> tuple[float, ...]:
     """Squared distance beyond which a vector seeing ``s`` landmarks is unknown, for ``s = 0..n_landmarks``.
 
     ``P(chi2_s >= d²) < level`` exactly when ``d² > chdtri(s, level)`` (the chi-square
     survival function falls strictly), so the test is one comparison against this
-    table, computed once per level: no special-function call per query.  Entry 0
-    (no landmark seen, never scored) is ``inf``.
+    table (:class:`CellClassifier` keeps one per level): no special-function call per
+    query.  Entry 0 (no landmark seen, never scored) is ``inf``.
     """
     return (math.inf, *(float(chdtri(s, level)) for s in range(1, n_landmarks + 1)))
 
@@ -240,6 +238,16 @@ class CellClassifier:
         self.priors: PriorRule = priors
         self.ddof = int(ddof)
         self._fitted: FittedCells | None = None
+        # unknown_thresholds per (level, n_landmarks_), made on first use
+        self._thresholds: dict[tuple[float, int], tuple[float, ...]] = {}
+
+    def _unknown_thresholds(self, level: float) -> tuple[float, ...]:
+        """:func:`unknown_thresholds` of ``level`` for this classifier's landmarks, computed once per level."""
+        key = (level, self.n_landmarks_)
+        table = self._thresholds.get(key)
+        if table is None:
+            table = self._thresholds[key] = unknown_thresholds(*key)
+        return table
 
     # -- learning -------------------------------------------------------------------
 
@@ -382,7 +390,7 @@ class CellClassifier:
         best = np.argmax(scorer.score(Xv, "joint", has_nan), axis=1)
         d2_best = d2[np.arange(d2.shape[0]), best]
         dof = np.sum(~np.isnan(Xv), axis=1)
-        return np.asarray(d2_best > np.asarray(unknown_thresholds(level, self.n_landmarks_))[dof], dtype=np.bool_)
+        return np.asarray(d2_best > np.asarray(self._unknown_thresholds(level))[dof], dtype=np.bool_)
 
     def predict_proba_distance(
         self, X: ArrayLike, metric: str
@@ -419,9 +427,9 @@ class CellClassifier:
         one = single_vector(X, self.n_landmarks_)
         if one is not None:  # plain floats throughout: see FusedScorer.score_one
             values, _, d2_one = fitted.fused[metric].score_one(one[0], "proba")
-            return np.array([values]), np.array([d2_one > unknown_thresholds(level, self.n_landmarks_)[one[1]]])
+            return np.array([values]), np.array([d2_one > self._unknown_thresholds(level)[one[1]]])
         proba, d2, dof = self.predict_proba_distance(X, metric)
-        return proba, np.asarray(d2 > np.asarray(unknown_thresholds(level, self.n_landmarks_))[dof], dtype=np.bool_)
+        return proba, np.asarray(d2 > np.asarray(self._unknown_thresholds(level))[dof], dtype=np.bool_)
 
     def predict_proba_unknown_one(self, x: list[float], metric: str, level: float = 1e-3) -> tuple[list[float], bool]:
         """:meth:`predict_proba_unknown` of ONE vector given as ``L`` plain floats (radians, NaN = unseen).
@@ -440,4 +448,4 @@ class CellClassifier:
             raise InvalidInputError(f"expected {self.n_landmarks_} bearings per vector, got {len(x)}", field="bearings")
         seen = count_seen(x)
         values, _, d2 = fitted.fused[metric].score_one(x, "proba")
-        return values, d2 > unknown_thresholds(level, self.n_landmarks_)[seen]
+        return values, d2 > self._unknown_thresholds(level)[seen]
