@@ -66,6 +66,7 @@ JOIN_TIMEOUT_S = 10.0
 _JSON = zenoh.Encoding.APPLICATION_JSON
 _ROBOT_ID = re.compile(wire.ROBOT_ID_PATTERN)
 _M = TypeVar("_M", bound=BaseModel)
+_T = TypeVar("_T")
 
 
 class RejectedInputError(Exception):
@@ -318,12 +319,7 @@ class ZenohNode:
         limit = self._settings.ingest_batch
         while True:
             try:
-                samples = [channel.recv()]
-                while len(samples) < limit:
-                    more = channel.try_recv()
-                    if more is None:
-                        break
-                    samples.append(more)
+                samples = _take_waiting(channel, limit)
             except zenoh.ZError:
                 return  # the subscriber was undeclared and its channel is drained
             try:
@@ -432,12 +428,7 @@ class ZenohNode:
         """
         while True:
             try:
-                queries = [channel.recv()]
-                while len(queries) < LOCALIZE_COALESCE:
-                    more = channel.try_recv()
-                    if more is None:
-                        break
-                    queries.append(more)
+                queries = _take_waiting(channel, LOCALIZE_COALESCE)
             except zenoh.ZError:
                 return
             try:
@@ -541,6 +532,20 @@ def read_localize(payload: bytes | None) -> wire.LocalizeQuery | wire.LocalizeBa
     if isinstance(doc, dict) and "queries" in doc:
         return _validate(wire.LocalizeBatch, doc)
     return _validate(wire.LocalizeQuery, doc)
+
+
+def _take_waiting(channel: zenoh.handlers.Handler[_T], limit: int) -> list[_T]:
+    """The next item (blocking), then whatever else is already waiting, up to ``limit`` items in all.
+
+    Raises ``zenoh.ZError`` once the channel is closed and drained (its entity was undeclared).
+    """
+    items = [channel.recv()]
+    while len(items) < limit:
+        more = channel.try_recv()
+        if more is None:
+            break
+        items.append(more)
+    return items
 
 
 def _payload(query: zenoh.Query) -> bytes | None:
