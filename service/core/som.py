@@ -172,9 +172,7 @@ class GeodesicSOM:
         self.sigma_start = float(sigma_start) if sigma_start is not None else default_start
         self.sigma_end = float(sigma_end)
         self._neighborhood = choose(NEIGHBORHOODS, neighborhood, "neighborhood")
-        if init not in GEODESIC_INITS:
-            raise InvalidInputError(f"unknown init {init!r}; choose one of {sorted(GEODESIC_INITS)}", field="init")
-        self._init = GEODESIC_INITS[init]
+        self._init = choose(GEODESIC_INITS, init, "init")
         self._rng = np.random.default_rng(random_seed)
         self.graph_: GeodesicGraph | None = None
         self.train_bearings_: NDArray[np.float64] | None = None
@@ -318,9 +316,7 @@ class EuclideanSOM:
         self.sigma_start = float(sigma_start) if sigma_start is not None else max(rows, cols) / 2.0
         self.sigma_end = float(sigma_end)
         self._neighborhood = choose(NEIGHBORHOODS, neighborhood, "neighborhood")
-        if init not in EUCLIDEAN_INITS:
-            raise InvalidInputError(f"unknown init {init!r}; choose one of {sorted(EUCLIDEAN_INITS)}", field="init")
-        self._init = EUCLIDEAN_INITS[init]
+        self._init = choose(EUCLIDEAN_INITS, init, "init")
         self._rng = np.random.default_rng(random_seed)
 
     def fit(self, X: ArrayLike) -> EuclideanSOM:

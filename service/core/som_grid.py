@@ -9,6 +9,7 @@ choices, as in MiniSom.
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -17,6 +18,7 @@ from scipy.sparse.linalg import eigsh
 from .errors import InvalidInputError
 
 Neighborhood = Callable[[NDArray[np.float64], float], NDArray[np.float64]]
+_Option = TypeVar("_Option")
 
 
 def _gaussian(grid_dist: NDArray[np.float64], sigma: float) -> NDArray[np.float64]:
@@ -31,8 +33,8 @@ def _bubble(grid_dist: NDArray[np.float64], sigma: float) -> NDArray[np.float64]
 NEIGHBORHOODS: dict[str, Neighborhood] = {"gaussian": _gaussian, "bubble": _bubble}
 
 
-def choose(options: dict[str, Neighborhood], name: str, what: str) -> Neighborhood:
-    """``options[name]`` or an :class:`InvalidInputError` listing the choices."""
+def choose(options: dict[str, _Option], name: str, what: str) -> _Option:
+    """``options[name]`` or an :class:`InvalidInputError` (field ``what``) listing the choices."""
     try:
         return options[name]
     except KeyError:
