@@ -249,6 +249,10 @@ class CellClassifier:
             table = self._thresholds[key] = unknown_thresholds(*key)
         return table
 
+    def _unknown_mask(self, d2: NDArray[np.float64], dof: NDArray[np.int64], level: float) -> NDArray[np.bool_]:
+        """Whether each of the squared distances ``d2`` ``(m,)`` over ``dof`` ``(m,)`` seen landmarks is unknown."""
+        return np.asarray(d2 > np.asarray(self._unknown_thresholds(level))[dof], dtype=np.bool_)
+
     # -- learning -------------------------------------------------------------------
 
     def fit(self, X: ArrayLike, cells: ArrayLike) -> Self:
@@ -390,7 +394,7 @@ class CellClassifier:
         best = np.argmax(scorer.score(Xv, "joint", has_nan), axis=1)
         d2_best = d2[np.arange(d2.shape[0]), best]
         dof = np.sum(~np.isnan(Xv), axis=1)
-        return np.asarray(d2_best > np.asarray(self._unknown_thresholds(level))[dof], dtype=np.bool_)
+        return self._unknown_mask(d2_best, dof, level)
 
     def predict_proba_distance(
         self, X: ArrayLike, metric: str
@@ -429,7 +433,7 @@ class CellClassifier:
             values, _, d2_one = fitted.fused[metric].score_one(one[0], "proba")
             return np.array([values]), np.array([d2_one > self._unknown_thresholds(level)[one[1]]])
         proba, d2, dof = self.predict_proba_distance(X, metric)
-        return proba, np.asarray(d2 > np.asarray(self._unknown_thresholds(level))[dof], dtype=np.bool_)
+        return proba, self._unknown_mask(d2, dof, level)
 
     def predict_proba_unknown_one(self, x: list[float], metric: str, level: float = 1e-3) -> tuple[list[float], bool]:
         """:meth:`predict_proba_unknown` of ONE vector given as ``L`` plain floats (radians, NaN = unseen).
