@@ -166,6 +166,12 @@ class ZenohSettings(_Group):
     ingest_batch: int = Field(
         default=512, ge=1, description="most observations a zenoh worker stores in one transaction"
     )
+    query_poll_us: int = Field(
+        default=300,
+        ge=0,
+        le=100_000,
+        description="how long a query worker polls its channel before it blocks, microseconds (0: block at once)",
+    )
 
     def to_zenoh_config_json5(self) -> str:
         """The zenoh configuration these settings describe, as JSON5 text for ``zenoh.Config.from_json5``."""

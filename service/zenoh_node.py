@@ -13,7 +13,10 @@ What the node declares (``P`` is ``settings.prefix``, default ``bearloc``):
 
 Threading: every entity is declared with a bounded ``FifoChannel``; zenoh's own
 threads only push into it (no work, no zenoh calls in callbacks).  Worker
-threads block on ``handler.recv()``, do the work and answer.  A full observation
+threads take from it, do the work and answer; query workers poll their channel
+for ``settings.query_poll_us`` before they block on ``handler.recv()``
+(:mod:`service.channel_poll`: a worker woken from sleep answers far slower on
+a VM), the ingest worker blocks at once.  A full observation
 channel blocks zenoh's receive path, which pushes back through reliable,
 ``CongestionControl.BLOCK`` publishers to the robots, so ingest never drops.
 Estimates are put with ``CongestionControl.DROP``: an estimate is only useful
@@ -42,6 +45,7 @@ import zenoh
 from pydantic import BaseModel, ValidationError
 
 from service import wire
+from service.channel_poll import PollingReceiver
 from service.core.errors import BearlocError
 from service.settings import ZenohSettings
 from service.zenoh_config import build_config, config_dict, redacted
@@ -66,7 +70,6 @@ JOIN_TIMEOUT_S = 10.0
 _JSON = zenoh.Encoding.APPLICATION_JSON
 _ROBOT_ID = re.compile(wire.ROBOT_ID_PATTERN)
 _M = TypeVar("_M", bound=BaseModel)
-_T = TypeVar("_T")
 
 
 class RejectedInputError(Exception):
@@ -317,9 +320,10 @@ class ZenohNode:
     def _ingest_loop(self, channel: zenoh.handlers.Handler[zenoh.Sample]) -> None:
         """Drain observations in batches of up to ``settings.ingest_batch``; one store transaction per batch."""
         limit = self._settings.ingest_batch
+        receiver = PollingReceiver(channel)  # no polling: ingest batches, and its worker shares the GIL
         while True:
             try:
-                samples = _take_waiting(channel, limit)
+                samples = receiver.take(limit)
             except zenoh.ZError:
                 return  # the subscriber was undeclared and its channel is drained
             try:
@@ -399,9 +403,10 @@ class ZenohNode:
         answer: Callable[[bytes | None], BaseModel],
     ) -> None:
         """Answer each query with ``answer(payload)`` as JSON, or ``reply_err`` with an ``ErrorReply``."""
+        receiver = self._query_receiver(channel)
         while True:
             try:
-                query = channel.recv()
+                (query,) = receiver.take(1)
             except zenoh.ZError:
                 return
             started = time.perf_counter()
@@ -426,15 +431,20 @@ class ZenohNode:
         back to one call each, so every caller gets its own answer or its own
         reason.
         """
+        receiver = self._query_receiver(channel)
         while True:
             try:
-                queries = _take_waiting(channel, LOCALIZE_COALESCE)
+                queries = receiver.take(LOCALIZE_COALESCE)
             except zenoh.ZError:
                 return
             try:
                 self._answer_localize_group(queries, key)
             except Exception:  # a bug must not stop the worker; unanswered queries end empty when dropped
                 log.exception("zenoh: localize group of %d queries failed", len(queries))
+
+    def _query_receiver(self, channel: zenoh.handlers.Handler[zenoh.Query]) -> PollingReceiver[zenoh.Query]:
+        """A query worker's receiver: it polls ``settings.query_poll_us`` before blocking (see channel_poll)."""
+        return PollingReceiver(channel, self._settings.query_poll_us / 1e6)
 
     def _answer_localize_group(self, queries: list[zenoh.Query], key: str) -> None:
         """Answer queries received together: parse all, compute all, then :meth:`_send`."""
@@ -532,20 +542,6 @@ def read_localize(payload: bytes | None) -> wire.LocalizeQuery | wire.LocalizeBa
     if isinstance(doc, dict) and "queries" in doc:
         return _validate(wire.LocalizeBatch, doc)
     return _validate(wire.LocalizeQuery, doc)
-
-
-def _take_waiting(channel: zenoh.handlers.Handler[_T], limit: int) -> list[_T]:
-    """The next item (blocking), then whatever else is already waiting, up to ``limit`` items in all.
-
-    Raises ``zenoh.ZError`` once the channel is closed and drained (its entity was undeclared).
-    """
-    items = [channel.recv()]
-    while len(items) < limit:
-        more = channel.try_recv()
-        if more is None:
-            break
-        items.append(more)
-    return items
 
 
 def _payload(query: zenoh.Query) -> bytes | None:

@@ -3,9 +3,13 @@
 from __future__ import annotations
 
 import json
+import re
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from pydantic import BaseModel, ValidationError
+from pydantic.fields import FieldInfo
 
 from service.settings import Settings
 
@@ -40,3 +44,53 @@ def test_environment_and_config_files(tmp_path: Path, monkeypatch: pytest.Monkey
 def test_unknown_fields_are_refused() -> None:
     with pytest.raises(ValueError, match="extra"):
         Settings(api={"prot": 1})  # type: ignore[arg-type]
+
+
+def test_query_poll_window_comes_from_the_environment_and_is_bounded(monkeypatch: pytest.MonkeyPatch) -> None:
+    assert Settings().zenoh.query_poll_us == 300
+    monkeypatch.setenv("BEARLOC_ZENOH__QUERY_POLL_US", "0")
+    assert Settings().zenoh.query_poll_us == 0
+    for bad in ("-1", "100001"):
+        monkeypatch.setenv("BEARLOC_ZENOH__QUERY_POLL_US", bad)
+        with pytest.raises(ValidationError, match="query_poll_us"):
+            Settings()
+
+
+def _leaf_fields(model: type[BaseModel], prefix: str = "") -> Iterator[tuple[str, FieldInfo]]:
+    """``(dotted name, field)`` of every setting that is not itself a group of settings."""
+    for name, field in model.model_fields.items():
+        if isinstance(field.annotation, type) and issubclass(field.annotation, BaseModel):
+            yield from _leaf_fields(field.annotation, f"{prefix}{name}.")
+        else:
+            yield prefix + name, field
+
+
+def _documented_default(cell: str, default: object) -> object:
+    """The README's rendering of a default (``null``, ``true``, JSON lists, plain text), as a comparable value."""
+    if cell == "null":
+        return None
+    if isinstance(default, bool):
+        return {"true": True, "false": False}[cell]
+    if isinstance(default, int | float):
+        return float(cell)
+    if isinstance(default, list):
+        return json.loads(cell)
+    if isinstance(default, Path):
+        return Path(cell)
+    return cell
+
+
+def test_the_readme_documents_every_setting_with_its_environment_variable_and_default() -> None:
+    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
+    rows = {
+        m[1]: (m[2], m[3])
+        for m in re.finditer(r"^\| `([a-z_.]+)` \| `(BEARLOC_[A-Z_]+)` \| `([^`]*)` \|", readme, re.M)
+    }
+    for name, field in _leaf_fields(Settings):
+        assert name in rows, f"README settings table lacks {name}"
+        env, cell = rows[name]
+        assert env == "BEARLOC_" + name.upper().replace(".", "__")
+        default = field.get_default(call_default_factory=True)
+        assert _documented_default(cell, default) == default, (
+            f"{name}: README says {cell!r}, the default is {default!r}"
+        )

@@ -73,6 +73,25 @@ def test_localize_refuses_bad_input_with_the_reason(
     assert needle in err.error
 
 
+@pytest.mark.parametrize("poll_us", [0, 100_000], ids=["blocking", "polling-100ms"])
+def test_query_workers_answer_whether_they_poll_or_block(tmp_path: Path, poll_us: int) -> None:
+    """``zenoh.query_poll_us`` 0 blocks at once; a long window polls through the gaps between these queries."""
+    svc = Service(make_settings(tmp_path / "bearloc.db", free_port(), query_poll_us=poll_us))
+    svc.train()
+    svc.node.start()
+    try:
+        with connect(svc.port) as session:
+            for bearings in ([-1.9, -1.0, 1.0, 1.9], [-1.8, -1.1, 0.9, 2.0]):
+                got = wire.Estimate.model_validate(
+                    ok_json(ask(session, wire.localize_key(), json.dumps({"bearings": bearings})))
+                )
+                assert got == svc.engine.localize(wire.LocalizeQuery(bearings=bearings))
+            listed = wire.ModelList.model_validate(ok_json(ask(session, wire.models_key())))
+            assert listed.active == svc.engine.list_models().active
+    finally:
+        svc.close()
+
+
 def test_localize_before_any_model_is_not_ready(service: Service) -> None:
     with connect(service.port) as session:
         err = err_json(ask(session, wire.localize_key(), json.dumps(GOOD)))
