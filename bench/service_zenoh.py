@@ -11,17 +11,23 @@ Three processes, as in ``bench/service_rest.py``:
 * the baseline, ``python -m bench.zenoh_echo``: a session built from the same
   ``ZenohSettings`` (peer, one loopback listen endpoint, multicast off, same
   channel size and worker-thread model) whose queryable answers every query
-  with its payload;
+  with its payload; its worker blocks on the channel (the bare echo the target
+  is measured against);
+* for context, a second echo whose worker polls its channel before blocking, as
+  the service's query workers do (``--poll-us``, the service's default
+  ``zenoh.query_poll_us``): it shows what polling alone gives a worker that does
+  nothing, so the service's gain from polling is not mistaken for cheap work;
 * this process, the load generator: one client session per server, each
   connected to that server's endpoint only.
 
 1. Queries/s: ``get`` on ``bearloc/localize`` versus ``get`` on the echo key,
    same single-query body, with each of ``--windows`` outstanding queries
    (default 1, 4, 16 and 64: one closed-loop caller up to a crowd of robots).
-   Rounds are interleaved (echo, service, echo, service, ...) so a change in the
-   machine's load lands on both; the median and the best round of each are
+   Rounds are interleaved (echo, polled echo, service, echo, ...) so a change in
+   the machine's load lands on all; the median and the best round of each are
    printed with their ratios.  Target: the service reaches at least 70 % of the
-   echo rate at every window.
+   bare echo's rate at every window (its ratio to the polled echo is printed
+   too).
 2. Ingest: ``--observations`` unlabelled observations published on
    ``bearloc/robot/bench/observation`` through a reliable publisher with
    ``CongestionControl.BLOCK``; the rate counts from the first put until the
@@ -70,6 +76,8 @@ from service.zenoh_config import build_config  # noqa: E402
 QUERY_TARGET = 0.70
 INGEST_TARGET = 5_000.0
 ECHO_KEY = "bench/echo"
+#: how long the polled echo polls, microseconds: the service's default ``zenoh.query_poll_us``
+ECHO_POLL_US = ZenohSettings().query_poll_us
 START_TIMEOUT_S = 60.0
 #: gets sent before each timed round (not timed)
 WARMUP = 50
@@ -112,10 +120,11 @@ class Rates:
 class ZenohBenchResult:
     """Every figure the benchmark prints (rates per second; ratios service / echo).
 
-    ``echo`` and ``localize`` map each window (queries in flight) to its rounds.
+    ``echo``, ``echo_polled`` and ``localize`` map each window (queries in flight) to its rounds.
     """
 
     echo: dict[int, Rates]
+    echo_polled: dict[int, Rates]
     localize: dict[int, Rates]
     queries: int
     publish_rate: float
@@ -127,8 +136,12 @@ class ZenohBenchResult:
     synchronous: str
 
     def ratios(self) -> dict[int, float]:
-        """Median localize rate over median echo rate, per window."""
+        """Median localize rate over median bare echo rate, per window (what the target is about)."""
         return {w: self.localize[w].median / self.echo[w].median for w in self.localize}
+
+    def ratios_to_polled(self) -> dict[int, float]:
+        """Median localize rate over median polled echo rate, per window (context)."""
+        return {w: self.localize[w].median / self.echo_polled[w].median for w in self.localize}
 
     def ok(self) -> bool:
         """Whether every target is met."""
@@ -275,7 +288,7 @@ def measure(
 ) -> ZenohBenchResult:
     """Start both servers, time the interleaved query rounds, then the ingest; see the module docstring."""
     db = workdir / "bench.db"
-    http_port, service_port, echo_port = free_port(), free_port(), free_port()
+    http_port, service_port, echo_port, polled_port = free_port(), free_port(), free_port(), free_port()
     env = {
         **os.environ,
         "PYTHONPATH": str(REPO),
@@ -286,26 +299,38 @@ def measure(
     }
     service_cmd = [sys.executable, "-m", "service", "--port", str(http_port), "--db", str(db)]
     service_cmd += ["--zenoh-listen", f"tcp/127.0.0.1:{service_port}"]
-    echo_cmd = [sys.executable, "-m", "bench.zenoh_echo", "--listen", f"tcp/127.0.0.1:{echo_port}", "--key", ECHO_KEY]
+    echo_cmd = [sys.executable, "-m", "bench.zenoh_echo", "--key", ECHO_KEY, "--listen"]
+    polled_cmd = [*echo_cmd, f"tcp/127.0.0.1:{polled_port}", "--poll-us", str(ECHO_POLL_US)]
+    echo_cmd.append(f"tcp/127.0.0.1:{echo_port}")
     body = json.dumps({"bearings": _survey(1, seed=1)[0]["bearings"]}).encode()
     localize_key = wire.localize_key()
-    with _process(service_cmd, env) as service, _process(echo_cmd, env) as echo:
+    with (
+        _process(service_cmd, env) as service,
+        _process(echo_cmd, env) as echo,
+        _process(polled_cmd, env) as polled,
+    ):
         wait_healthy(f"http://127.0.0.1:{http_port}", service, START_TIMEOUT_S)
         _train_over_rest(f"http://127.0.0.1:{http_port}")
-        with zenoh.open(_client_config(service_port)) as to_service, zenoh.open(_client_config(echo_port)) as to_echo:
-            _wait_answering(to_service, localize_key, body, service)
-            _wait_answering(to_echo, ECHO_KEY, body, echo)
-            print(f"(service pid {service.pid}, echo pid {echo.pid})", flush=True)
-            cases: dict[tuple[str, int], tuple[zenoh.Session, str, int, int]] = {}
-            for w in windows:
-                cases[("echo", w)] = (to_echo, ECHO_KEY, w, echo.pid)
-                cases[("localize", w)] = (to_service, localize_key, w, service.pid)
+        with (
+            zenoh.open(_client_config(service_port)) as to_service,
+            zenoh.open(_client_config(echo_port)) as to_echo,
+            zenoh.open(_client_config(polled_port)) as to_polled,
+        ):
+            servers = {
+                "echo": (to_echo, ECHO_KEY, echo),
+                "echo_polled": (to_polled, ECHO_KEY, polled),
+                "localize": (to_service, localize_key, service),
+            }
+            for session, key, proc in servers.values():
+                _wait_answering(session, key, body, proc)
+            print(f"(service pid {service.pid}, echo pid {echo.pid}, polled echo pid {polled.pid})", flush=True)
+            cases = {(name, w): server for w in windows for name, server in servers.items()}
             rates = {case: Rates([], []) for case in cases}
-            for _ in range(rounds):  # interleaved: echo, service, echo, service, ...
-                for case, (session, key, w, pid) in cases.items():
-                    cpu_before = _cpu_seconds(pid)
-                    rates[case].rounds.append(_queries_per_second(session, key, body, queries, w))
-                    cpu_after = _cpu_seconds(pid)
+            for _ in range(rounds):  # interleaved: every server at every window, then again
+                for case, (session, key, proc) in cases.items():
+                    cpu_before = _cpu_seconds(proc.pid)
+                    rates[case].rounds.append(_queries_per_second(session, key, body, queries, window=case[1]))
+                    cpu_after = _cpu_seconds(proc.pid)
                     if cpu_before is not None and cpu_after is not None:  # warm-up gets included: (queries + 50)
                         rates[case].cpu_us.append((cpu_after - cpu_before) / (queries + WARMUP) * 1e6)
 
@@ -321,6 +346,7 @@ def measure(
             received.undeclare()
     return ZenohBenchResult(
         echo={w: rates[("echo", w)] for w in windows},
+        echo_polled={w: rates[("echo_polled", w)] for w in windows},
         localize={w: rates[("localize", w)] for w in windows},
         queries=queries,
         publish_rate=publish_rate,
@@ -337,22 +363,26 @@ def report(r: ZenohBenchResult) -> str:
     """The printed summary: rates, ratios against the echo baseline, targets."""
     mark = {True: "ok", False: "BELOW TARGET"}
 
-    def line(label: str, svc: Rates, echo: Rates) -> str:
+    def line(label: str, svc: Rates, echo: Rates, polled: Rates) -> str:
         ratio = svc.median / echo.median
         return (
             f"  {label:13s} localize {svc.median:7.0f}/s (best {svc.best:7.0f})  "
             f"echo {echo.median:7.0f}/s (best {echo.best:7.0f})  ratio {ratio:.2f} (best/best "
             f"{svc.best / echo.best:.2f})  [{mark[ratio >= QUERY_TARGET]}, target >= {QUERY_TARGET:.2f}]\n"
+            f"  {'':13s} polled echo {polled.median:7.0f}/s (best {polled.best:7.0f}): "
+            f"localize / polled echo {svc.median / polled.median:.2f}\n"
             f"  {'':13s} server CPU per query (all threads, median): localize {svc.cpu_us_median:5.0f} us, "
-            f"echo {echo.cpu_us_median:5.0f} us"
+            f"echo {echo.cpu_us_median:5.0f} us, polled echo {polled.cpu_us_median:5.0f} us"
         )
 
     rounds = len(next(iter(r.echo.values())).rounds)
     return "\n".join(
         [
-            "zenoh queries: bearloc/localize of `python -m service` vs a bare echo queryable process, same config;",
+            "zenoh queries: bearloc/localize of `python -m service` vs a bare echo queryable process, same config",
+            f"  (the service's query workers poll {ECHO_POLL_US} us before blocking, as does the polled echo;",
+            "  the bare echo blocks at once);",
             f"  median of {rounds} interleaved rounds of {r.queries} gets each:",
-            *(line(f"{w} in flight:", r.localize[w], r.echo[w]) for w in r.localize),
+            *(line(f"{w} in flight:", r.localize[w], r.echo[w], r.echo_polled[w]) for w in r.localize),
             f"zenoh ingest (reliable, CongestionControl.BLOCK, SQLite synchronous={r.synchronous}):",
             f"  sent {r.sent}, stored {r.stored}, lost {r.lost}; published {r.publish_rate:.0f}/s, "
             f"stored {r.ingest_rate:.0f}/s  [{mark[r.ingest_rate >= INGEST_TARGET and r.lost == 0]}, "
@@ -381,7 +411,12 @@ def run(
             synchronous=synchronous,
         )
     print(report(result))
-    return {**asdict(result), "ratios": result.ratios(), "ok": result.ok()}
+    return {
+        **asdict(result),
+        "ratios": result.ratios(),
+        "ratios_to_polled": result.ratios_to_polled(),
+        "ok": result.ok(),
+    }
 
 
 def main(argv: list[str] | None = None) -> int:

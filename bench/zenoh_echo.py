@@ -8,7 +8,12 @@ model) and answers every query with its own payload, encoding
 ``application/json`` as the service does.  Nothing else: no parsing, no model,
 no telemetry.  It runs until SIGTERM or SIGINT.
 
-``python -m bench.zenoh_echo --listen tcp/127.0.0.1:PORT [--key bench/echo]``
+By default the worker blocks on the channel (the bare baseline); with
+``--poll-us N`` it polls first like the service's query workers
+(:class:`service.channel_poll.PollingReceiver`), so the benchmark can show what
+polling alone gives a worker that does nothing.
+
+``python -m bench.zenoh_echo --listen tcp/127.0.0.1:PORT [--key bench/echo] [--poll-us 0]``
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ from types import FrameType
 
 import zenoh
 
+from service.channel_poll import PollingReceiver
 from service.settings import ZenohSettings
 from service.zenoh_config import build_config
 
@@ -27,11 +33,12 @@ DEFAULT_KEY = "bench/echo"
 _JSON = zenoh.Encoding.APPLICATION_JSON
 
 
-def serve(channel: zenoh.handlers.Handler[zenoh.Query]) -> None:
-    """Answer each query with its payload until the queryable's channel is closed."""
+def serve(channel: zenoh.handlers.Handler[zenoh.Query], poll_s: float = 0.0) -> None:
+    """Answer each query with its payload until the queryable's channel is closed (polling ``poll_s`` first)."""
+    receiver = PollingReceiver(channel, poll_s)
     while True:
         try:
-            query = channel.recv()
+            (query,) = receiver.take(1)
         except zenoh.ZError:
             return
         with query:
@@ -44,6 +51,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0] if __doc__ else None)
     parser.add_argument("--listen", required=True, help="zenoh listen endpoint, tcp/127.0.0.1:PORT")
     parser.add_argument("--key", default=DEFAULT_KEY, help=f"key expression answered (default {DEFAULT_KEY})")
+    parser.add_argument("--poll-us", type=int, default=0, help="poll the channel this long before blocking (default 0)")
     args = parser.parse_args(argv)
     settings = ZenohSettings(listen=[args.listen], multicast_scouting=False)
     stop = threading.Event()
@@ -55,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
     signal.signal(signal.SIGINT, on_signal)
     with zenoh.open(build_config(settings)) as session:
         queryable = session.declare_queryable(args.key, zenoh.handlers.FifoChannel(settings.queue_size))
-        worker = threading.Thread(target=serve, args=(queryable.handler,), name="echo", daemon=True)
+        worker = threading.Thread(target=serve, args=(queryable.handler, args.poll_us / 1e6), name="echo", daemon=True)
         worker.start()
         while not stop.wait(0.2):
             pass
