@@ -62,9 +62,11 @@ SOURCE = "zenoh"
 #: most waiting localize queries the worker answers as one group
 LOCALIZE_COALESCE = 64
 #: fewest waiting single localize queries worth one vectorised ``engine.localize_batch_json``; smaller groups
-#: are answered one by one through ``engine.localize_json`` (the vectorised pass has a fixed cost of several
-#: single queries: with 16 in flight, ``python -m bench.service_zenoh`` sees groups of every size up to 16)
-VECTORISE_FROM = 12
+#: are answered one by one through ``engine.localize_json``.  The vectorised pass costs about 55 us plus 3 us
+#: per query warm, a single query about 16 us, so they break even near 4; with cold caches the vectorised pass
+#: costs relatively more.  6 measured best with polling workers (``python -m bench.service_zenoh`` sees groups
+#: of every size up to the window; 12, the choice before the workers polled, was slower at 16 and 64 in flight)
+VECTORISE_FROM = 6
 #: how long :meth:`ZenohNode.close` waits for each worker thread, seconds
 JOIN_TIMEOUT_S = 10.0
 _JSON = zenoh.Encoding.APPLICATION_JSON
