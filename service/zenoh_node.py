@@ -412,26 +412,27 @@ class ZenohNode:
             except zenoh.ZError:
                 return
             started = time.perf_counter()
-            self._send([query], [_compute(partial(answer, _payload(query)))], key, started)
+            ok = _send(query, _compute(partial(answer, _payload(query))))
+            self._count(key, int(ok), int(not ok), started)
 
     def _localize_loop(self, channel: zenoh.handlers.Handler[zenoh.Query], key: str) -> None:
         """Answer localize queries; the ones already waiting in the channel are answered as a group.
 
-        The worker takes up to :data:`LOCALIZE_COALESCE` waiting queries at once
-        and answers them in phases (parse all, compute all, count all, then reply
-        to and finalise each), so each phase's code runs back to back while it is
-        in the CPU's caches.  When :data:`VECTORISE_FROM` or more of them are single
-        ``LocalizeQuery`` bodies, those go through one ``engine.localize_batch_json``
-        (one vectorised pass over the same snapshot); fewer are answered one by
-        one through ``engine.localize_json``, the single-query path (the
-        serialised answer without building an ``Estimate``), which is cheaper
-        than a vectorised pass for a handful of vectors.  A caller with one
-        query in flight sees no difference; many concurrent callers get several
-        times the rate.  Vectorised answers equal the one-by-one ones up to
-        floating-point rounding (a vectorised pass may differ in the last bits),
-        and a query the batch refuses (wrong length...) makes the group fall
-        back to one call each, so every caller gets its own answer or its own
-        reason.
+        The worker takes up to :data:`LOCALIZE_COALESCE` waiting queries at once.
+        Fewer than :data:`VECTORISE_FROM` are answered one after the other, each
+        parsed, computed through ``engine.localize_json`` (the single-query path:
+        the serialised answer without building an ``Estimate``), replied to and
+        finalised before the next one starts, so the first caller is not kept
+        waiting for the others.  From :data:`VECTORISE_FROM` on, the group is
+        answered in phases: parse all, one ``engine.localize_batch_json`` for the
+        single ``LocalizeQuery`` bodies (one vectorised pass over the same
+        snapshot), then reply to each.  A caller with one query in flight sees
+        no difference; many concurrent callers get several times the rate.
+        Vectorised answers equal the one-by-one ones up to floating-point
+        rounding (a vectorised pass may differ in the last bits), and a query the
+        batch refuses (wrong length...) makes the group fall back to one call
+        each, so every caller gets its own answer or its own reason.  The group
+        is counted in the metrics once, after its last reply.
         """
         receiver = self._query_receiver(channel)
         while True:
@@ -439,18 +440,37 @@ class ZenohNode:
                 queries = receiver.take(LOCALIZE_COALESCE)
             except zenoh.ZError:
                 return
+            started = time.perf_counter()
             try:
-                self._answer_localize_group(queries, key)
+                if len(queries) < VECTORISE_FROM:
+                    ok = sum(_send(query, self._localize_one(_payload(query))) for query in queries)
+                else:
+                    ok = self._answer_vectorised(queries)
             except Exception:  # a bug must not stop the worker; unanswered queries end empty when dropped
                 log.exception("zenoh: localize group of %d queries failed", len(queries))
+                continue
+            self._count(key, ok, len(queries) - ok, started)
 
     def _query_receiver(self, channel: zenoh.handlers.Handler[zenoh.Query]) -> PollingReceiver[zenoh.Query]:
         """A query worker's receiver: it polls ``settings.query_poll_us`` before blocking (see channel_poll)."""
         return PollingReceiver(channel, self._settings.query_poll_us / 1e6)
 
-    def _answer_localize_group(self, queries: list[zenoh.Query], key: str) -> None:
-        """Answer queries received together: parse all, compute all, then :meth:`_send`."""
-        started = time.perf_counter()
+    def _localize_one(self, payload: bytes | None) -> bytes | wire.ErrorReply:
+        """The answer to one localize body: the serialised ``Estimate`` / ``EstimateBatch`` or the reason it failed."""
+        try:
+            request = read_localize(payload)
+        except RejectedInputError as r:
+            return r.reply()
+        if isinstance(request, wire.LocalizeBatch):
+            return _compute(partial(self._engine.localize_batch, request))
+        return _compute(partial(self._engine.localize_json, request))
+
+    def _answer_vectorised(self, queries: list[zenoh.Query]) -> int:
+        """Answer a large group: parse all, one vectorised pass for the single queries, reply to each; ``ok`` count.
+
+        When the vectorised call refuses (one bad query, no model) each single
+        query is answered alone, so each caller gets its own answer or its own reason.
+        """
         answers: list[bytes | wire.ErrorReply] = []
         singles: list[tuple[int, wire.LocalizeQuery]] = []
         for i, query in enumerate(queries):
@@ -465,55 +485,33 @@ class ZenohNode:
                 answers.append(b"")  # filled in below
                 singles.append((i, request))
         if singles:
-            for (i, _), answer in zip(singles, self._answer_singles([q for _, q in singles]), strict=True):
-                answers[i] = answer
-        self._send(queries, answers, key, started)
-
-    def _answer_singles(self, singles: list[wire.LocalizeQuery]) -> list[bytes | wire.ErrorReply]:
-        """Answers to single queries: one by one when few, else one vectorised call and one serialisation.
-
-        When the vectorised call refuses (one bad query, no model) each query is
-        answered alone, so each caller gets its own answer or its own reason.
-        """
-        if len(singles) >= VECTORISE_FROM:
+            requests = [q for _, q in singles]
             try:
-                return list(self._engine.localize_batch_json(wire.LocalizeBatch(queries=singles)))
+                bodies: list[bytes | wire.ErrorReply] = list(
+                    self._engine.localize_batch_json(wire.LocalizeBatch(queries=requests))
+                )
             except Exception:
-                pass  # one by one below
-        localize_json = self._engine.localize_json
-        return [_compute(partial(localize_json, q)) for q in singles]
+                localize_json = self._engine.localize_json
+                bodies = [_compute(partial(localize_json, q)) for q in requests]
+            for (i, _), body in zip(singles, bodies, strict=True):
+                answers[i] = body
+        return sum(_send(query, answer) for query, answer in zip(queries, answers, strict=True))
 
-    def _send(
-        self, queries: Sequence[zenoh.Query], answers: Sequence[bytes | wire.ErrorReply], key: str, started: float
-    ) -> None:
-        """Count the answers, then reply to each query and finalise it at once. Never raises.
+    def _count(self, key: str, ok: int, failed: int, started: float) -> None:
+        """Count ``ok`` answers and ``failed`` ones (``reply_err``) on ``key``, each taking the time since ``started``.
 
-        Bytes go out with ``reply``, an ``ErrorReply`` with ``reply_err``.  The
-        answers are counted first (``ok`` = not ``reply_err``; the latency is the
-        time to compute them), so a caller whose ``get()`` has ended already sees
-        its query in the metrics; and each query's final message follows its reply
-        with nothing in between, so zenoh can send both in one batch.
+        Never raises.  Called after the group's last reply: a scrape may see a
+        query's answer before its count.
         """
         try:
-            ok = sum(1 for answer in answers if isinstance(answer, bytes))
             seconds = time.perf_counter() - started
             telemetry = self._engine.telemetry
             if ok:
                 telemetry.observe_queries(key, True, seconds, ok)
-            if len(answers) > ok:
-                telemetry.observe_queries(key, False, seconds, len(answers) - ok)
+            if failed:
+                telemetry.observe_queries(key, False, seconds, failed)
         except Exception:
             log.exception("zenoh: telemetry for %s failed", key)
-        for query, answer in zip(queries, answers, strict=True):
-            try:
-                if isinstance(answer, bytes):
-                    query.reply(query.key_expr, answer, encoding=_JSON)
-                else:
-                    query.reply_err(answer.model_dump_json(), encoding=_JSON)
-            except zenoh.ZError as e:
-                log.debug("zenoh: reply on %s not sent: %s", query.key_expr, e)
-            finally:
-                _quietly(query.drop)  # finalises the query: the caller's get() ends now
 
     # answers -------------------------------------------------------------------------
 
@@ -544,6 +542,26 @@ def read_localize(payload: bytes | None) -> wire.LocalizeQuery | wire.LocalizeBa
     if isinstance(doc, dict) and "queries" in doc:
         return _validate(wire.LocalizeBatch, doc)
     return _validate(wire.LocalizeQuery, doc)
+
+
+def _send(query: zenoh.Query, answer: bytes | wire.ErrorReply) -> bool:
+    """Reply to ``query`` (bytes with ``reply``, an ``ErrorReply`` with ``reply_err``), then finalise it at once.
+
+    Whether the answer was not an error.  Never raises.  The final message follows
+    the reply with nothing in between, so zenoh can send both in one batch; the
+    caller's ``get()`` ends with it.
+    """
+    ok = isinstance(answer, bytes)
+    try:
+        if isinstance(answer, bytes):
+            query.reply(query.key_expr, answer, encoding=_JSON)
+        else:
+            query.reply_err(answer.model_dump_json(), encoding=_JSON)
+    except zenoh.ZError as e:
+        log.debug("zenoh: reply on %s not sent: %s", query.key_expr, e)
+    finally:
+        _quietly(query.drop)
+    return ok
 
 
 def _payload(query: zenoh.Query) -> bytes | None:

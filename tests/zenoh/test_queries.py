@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -24,6 +25,7 @@ from .conftest import (
     metric_value,
     ok_json,
     survey,
+    wait_for,
     walk,
 )
 
@@ -132,13 +134,23 @@ def test_distance_answers_once_a_graph_model_exists(tmp_path: Path) -> None:
         svc.close()
 
 
+def _wait_for_counts(engine: Engine, key: str, ok: int, failed: int) -> None:
+    """Until the metrics count ``ok`` and ``failed`` queries on ``key`` (a group is counted after its replies)."""
+
+    def counts() -> tuple[float, float]:
+        text = engine.telemetry.render().decode()
+        name = "bearloc_zenoh_queries_total"
+        return metric_value(text, name, key=key, ok="true"), metric_value(text, name, key=key, ok="false")
+
+    wait_for(lambda: counts() == (ok, failed), f"{key} counted {ok} ok and {failed} failed (got {counts()})")
+    time.sleep(0.05)
+    assert counts() == (ok, failed)  # and no more
+
+
 def test_queries_are_counted_in_telemetry(trained: Service, client: zenoh.Session) -> None:
     ask(client, wire.localize_key(), json.dumps(GOOD))
     ask(client, wire.localize_key(), b"[")
-    text = trained.engine.telemetry.render().decode()
-    key = wire.localize_key()
-    assert metric_value(text, "bearloc_zenoh_queries_total", key=key, ok="true") == 1
-    assert metric_value(text, "bearloc_zenoh_queries_total", key=key, ok="false") == 1
+    _wait_for_counts(trained.engine, wire.localize_key(), ok=1, failed=1)
 
 
 def _assert_same_estimate(got: wire.Estimate, expected: wire.Estimate) -> None:
@@ -227,10 +239,8 @@ def test_a_few_waiting_queries_are_answered_one_by_one_exactly(
             assert (err_json(reply).field, err_json(reply).status) == ("bearings", 422)
         else:  # the single-query path: the engine's own answer, bit for bit
             assert ok_json(reply) == trained.engine.localize(wire.LocalizeQuery.model_validate_json(body)).model_dump()
-    text = trained.engine.telemetry.render().decode()
-    key = wire.localize_key()
-    assert metric_value(text, "bearloc_zenoh_queries_total", key=key, ok="true") == len(bodies)  # first one included
-    assert metric_value(text, "bearloc_zenoh_queries_total", key=key, ok="false") == 1
+    # the held first query is included in the ok count
+    _wait_for_counts(trained.engine, wire.localize_key(), ok=len(bodies), failed=1)
 
 
 def test_an_engine_failure_answers_500_and_the_worker_goes_on(
