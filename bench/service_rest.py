@@ -36,7 +36,6 @@ from pathlib import Path
 from typing import Any
 
 import httpx
-import numpy as np
 
 from client.local import free_port, stop_process, wait_healthy
 
@@ -82,26 +81,18 @@ def serve_bare(port: int) -> None:
 def prepare_store(db: Path) -> None:
     """A store with a survey of the paper world and an active trained model (cells only: graph off)."""
     from service import wire
-    from service.core.world import noisy_bearings, paper_world
+    from service.core.world import paper_world
     from service.engine import Engine
     from service.settings import Settings
     from service.store import Store
+    from sim_robot.survey import survey_observations
 
     settings = Settings(store={"path": db}, zenoh={"enabled": False}, graph={"enabled": False})  # type: ignore[arg-type]
-    world = paper_world()
-    rng = np.random.default_rng(0)
-    pos, _ = world.random_positions(40, rng)
-    X = noisy_bearings(world, pos, 0.02, rng)
     store = Store(db)
     engine = Engine(store, settings)
     engine.start()
     try:
-        engine.observe_many(
-            [
-                wire.Observation(robot_id="survey", bearings=list(x), position=wire.Position(x=p[0], y=p[1]))
-                for x, p in zip(X, pos, strict=True)
-            ]
-        )
+        engine.observe_many(survey_observations(paper_world(), 40, noise_rad=0.02, seed=0, robot_id="survey"))
         engine.train(wire.TrainRequest())
     finally:
         engine.close()

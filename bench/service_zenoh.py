@@ -72,6 +72,7 @@ from service import wire  # noqa: E402
 from service.core.world import noisy_bearings, preset  # noqa: E402
 from service.settings import ZenohSettings  # noqa: E402
 from service.zenoh_config import build_config  # noqa: E402
+from sim_robot.survey import survey_observations  # noqa: E402
 
 QUERY_TARGET = 0.70
 INGEST_TARGET = 5_000.0
@@ -155,14 +156,8 @@ def _client_config(port: int) -> zenoh.Config:
 
 def _survey(n_per_cell: int, seed: int) -> list[dict[str, Any]]:
     """Labelled observation documents in every cell of the paper world (0.05 rad bearing noise)."""
-    world = preset("paper")
-    rng = np.random.default_rng(seed)
-    xy, _ = world.random_positions(n_per_cell, rng)
-    X = noisy_bearings(world, xy, 0.05, rng)
-    return [
-        {"robot_id": "survey", "bearings": b.tolist(), "position": {"x": float(p[0]), "y": float(p[1])}}
-        for b, p in zip(X, xy, strict=True)
-    ]
+    observations = survey_observations(preset("paper"), n_per_cell, noise_rad=0.05, seed=seed, robot_id="survey")
+    return [o.model_dump(mode="json", exclude_defaults=True) for o in observations]
 
 
 def _unlabelled_bodies(n: int, seed: int) -> list[bytes]:

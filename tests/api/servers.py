@@ -19,11 +19,11 @@ import numpy as np
 import uvicorn
 
 from client.local import free_port, stop_process, wait_healthy
-from service import wire
 from service.api.app import create_app
 from service.bootstrap import Runtime, build
 from service.core.world import World, noisy_bearings, paper_world
 from service.settings import Settings
+from sim_robot.survey import survey_observations
 
 DEADLINE_S = 30.0
 REPO = Path(__file__).resolve().parents[2]
@@ -114,16 +114,10 @@ def survey(
     n_per_cell: int, *, seed: int = 0, noise: float = 0.02, robot: str = "surveyor", world: World | None = None
 ) -> list[dict[str, Any]]:
     """Labelled observations (JSON dicts): ``n_per_cell`` noisy bearing vectors at random spots of every cell."""
-    w = world or paper_world()
-    rng = np.random.default_rng(seed)
-    pos, _ = w.random_positions(n_per_cell, rng)
-    X = noisy_bearings(w, pos, noise, rng)
-    return [
-        wire.Observation(
-            robot_id=robot, t=float(i), bearings=list(X[i]), position=wire.Position(x=pos[i, 0], y=pos[i, 1])
-        ).model_dump(mode="json", exclude_none=True)
-        for i in range(len(X))
-    ]
+    observations = survey_observations(
+        world or paper_world(), n_per_cell, noise_rad=noise, seed=seed, robot_id=robot, timed=True
+    )
+    return [o.model_dump(mode="json", exclude_none=True) for o in observations]
 
 
 def walk(

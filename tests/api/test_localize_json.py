@@ -19,10 +19,11 @@ from hypothesis import strategies as st
 
 from service import wire
 from service.core.errors import InvalidInputError
-from service.core.world import noisy_bearings, paper_world
+from service.core.world import paper_world
 from service.engine import Engine
 from service.settings import Settings
 from service.store import Store
+from sim_robot.survey import survey_observations
 
 N_LANDMARKS = paper_world().n_landmarks
 
@@ -32,19 +33,10 @@ def engine(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Engine]:
     """A started engine with a trained cells-only model (graph and SOM off)."""
     db: Path = tmp_path_factory.mktemp("fast") / "bearloc.db"
     cfg = Settings(store={"path": db}, zenoh={"enabled": False}, graph={"enabled": False})  # type: ignore[arg-type]
-    world = paper_world()
-    rng = np.random.default_rng(3)
-    pos, _ = world.random_positions(30, rng)
-    X = noisy_bearings(world, pos, 0.02, rng)
     store = Store(db)
     eng = Engine(store, cfg)
     eng.start()
-    eng.observe_many(
-        [
-            wire.Observation(robot_id="survey", bearings=list(x), position=wire.Position(x=p[0], y=p[1]))
-            for x, p in zip(X, pos, strict=True)
-        ]
-    )
+    eng.observe_many(survey_observations(paper_world(), 30, noise_rad=0.02, seed=3, robot_id="survey"))
     eng.train(wire.TrainRequest())
     try:
         yield eng

@@ -32,8 +32,9 @@ from client.local import free_port
 from service import wire
 from service.api.app import create_app
 from service.bootstrap import Runtime, build
-from service.core.world import noisy_bearings, paper_world
+from service.core.world import paper_world
 from service.settings import Settings
+from sim_robot import survey
 
 T = TypeVar("T")
 DEADLINE_S = 45.0
@@ -133,19 +134,9 @@ def stop_process(proc: subprocess.Popen[Any], sig: int = signal.SIGTERM, timeout
 
 def survey_observations(n_per_cell: int, seed: int = 0, robot_id: str = "surveyor") -> list[wire.Observation]:
     """Labelled paper-world observations: ``n_per_cell`` noisy (1 degree) vectors at random spots of each cell."""
-    world = paper_world()
-    rng = np.random.default_rng(seed)
-    pos, cells = world.random_positions(n_per_cell, rng)
-    X = noisy_bearings(world, pos, np.deg2rad(1.0), rng)
-    return [
-        wire.Observation(
-            robot_id=robot_id,
-            bearings=[float(v) for v in X[i]],
-            position=wire.Position(x=float(pos[i, 0]), y=float(pos[i, 1])),
-            cell=int(cells[i]),
-        )
-        for i in range(len(cells))
-    ]
+    return survey.survey_observations(
+        paper_world(), n_per_cell, noise_rad=float(np.deg2rad(1.0)), seed=seed, robot_id=robot_id, with_cell=True
+    )
 
 
 def router_session(port: int) -> zenoh.Session:

@@ -25,6 +25,7 @@ from service.engine import Engine
 from service.settings import GraphSettings, Settings, StoreSettings, ZenohSettings
 from service.store import Store
 from service.zenoh_node import ZenohNode
+from sim_robot.survey import survey_observations
 
 T = TypeVar("T")
 DEADLINE_S = 15.0
@@ -73,16 +74,7 @@ def make_settings(db: Path, port: int, *, graph: bool = False, **zenoh_fields: o
 
 def survey(n_per_cell: int, seed: int = 0, robot_id: str = "surveyor") -> list[wire.Observation]:
     """Labelled observations (true position known) in every cell of the paper world, bearings with 0.05 rad noise."""
-    world = preset("paper")
-    rng = np.random.default_rng(seed)
-    xy, _cells = world.random_positions(n_per_cell, rng)
-    bearings = noisy_bearings(world, xy, 0.05, rng)
-    return [
-        wire.Observation(
-            robot_id=robot_id, bearings=b.tolist(), position=wire.Position(x=float(p[0]), y=float(p[1])), t=float(i)
-        )
-        for i, (b, p) in enumerate(zip(bearings, xy, strict=True))
-    ]
+    return survey_observations(preset("paper"), n_per_cell, noise_rad=0.05, seed=seed, robot_id=robot_id, timed=True)
 
 
 def walk(n: int, seed: int = 0, robot_id: str = "walker") -> list[wire.Observation]:
