@@ -10,6 +10,7 @@ import signal
 import socket
 import subprocess
 import time
+from typing import Any
 
 import httpx
 
@@ -40,10 +41,13 @@ def wait_healthy(base_url: str, proc: subprocess.Popen[bytes] | None = None, dea
     raise TimeoutError(f"{base_url} never became healthy within {deadline_s:g} s")
 
 
-def stop_process(proc: subprocess.Popen[bytes], timeout_s: float = 30.0) -> int:
-    """SIGTERM ``proc`` and wait for its clean shutdown (SIGKILL after ``timeout_s``); returns the exit status."""
+def stop_process(proc: subprocess.Popen[Any], timeout_s: float = 30.0, *, sig: int = signal.SIGTERM) -> int:
+    """Send ``sig`` (SIGTERM) to ``proc`` and wait for its clean shutdown (SIGKILL after ``timeout_s``).
+
+    Returns the exit status.
+    """
     if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
+        proc.send_signal(sig)
         try:
             proc.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:

@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 import threading
 import time
@@ -118,18 +117,6 @@ def start_service_process(cmd: Sequence[str], url: str, env: dict[str, str], log
 
     wait_for(up, f"service at {url} healthy")
     return proc
-
-
-def stop_process(proc: subprocess.Popen[Any], sig: int = signal.SIGTERM, timeout: float = DEADLINE_S) -> int:
-    """Signal ``proc`` and wait for it (SIGKILL after ``timeout``); returns its exit status."""
-    if proc.poll() is None:
-        proc.send_signal(sig)
-        try:
-            proc.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-    return int(proc.returncode)
 
 
 def survey_observations(n_per_cell: int, seed: int = 0, robot_id: str = "surveyor") -> list[wire.Observation]:

@@ -23,9 +23,10 @@ import yaml
 import zenoh
 
 from client.http import HttpClient
+from client.local import stop_process
 from client.zenoh_client import ZenohClient
 from service.core.world import paper_world
-from tests.e2e.harness import REPO, child_env, free_port, start_service_process, stop_process, wait_for
+from tests.e2e.harness import DEADLINE_S, REPO, child_env, free_port, start_service_process, wait_for
 
 DOCKER = REPO / "docker"
 ROBOT_LINE = re.compile(
@@ -128,8 +129,8 @@ def test_estimates_flow_from_robots_through_the_router_to_the_service_and_back(t
             with ZenohClient([f"tcp/127.0.0.1:{ports['router']}"], mode="client") as zc, HttpClient(url) as http:
                 assert zc.localize(bearings) == http.localize(bearings)
         finally:
-            codes = [stop_process(p, sig=signal.SIGINT) for p in procs]
-            service_code = stop_process(service)  # type: ignore[arg-type]
+            codes = [stop_process(p, DEADLINE_S, sig=signal.SIGINT) for p in procs]
+            service_code = stop_process(service, DEADLINE_S)
     assert codes == [0, 0, 0], "\n".join(f"--- {n}\n" + "\n".join(o.lines[-20:]) for n, o in outputs.items())
     # uvicorn shuts down gracefully on SIGTERM, then re-raises the signal, so a clean stop reads -SIGTERM
     assert service_code in (0, -signal.SIGTERM)
