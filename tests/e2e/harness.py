@@ -12,7 +12,6 @@ never happens; nothing asserts on how long anything took.
 
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import threading
@@ -24,7 +23,6 @@ from typing import Any, TypeVar
 import httpx
 import numpy as np
 import uvicorn
-import zenoh
 from pydantic import SecretStr
 
 from client.local import free_port
@@ -124,13 +122,3 @@ def survey_observations(n_per_cell: int, seed: int = 0, robot_id: str = "surveyo
     return survey.survey_observations(
         paper_world(), n_per_cell, noise_rad=float(np.deg2rad(1.0)), seed=seed, robot_id=robot_id, with_cell=True
     )
-
-
-def router_session(port: int) -> zenoh.Session:
-    """A zenoh session in router mode on ``tcp/127.0.0.1:port`` (stands in for the router container)."""
-    cfg = {
-        "mode": "router",
-        "listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
-        "scouting": {"multicast": {"enabled": False}},
-    }
-    return zenoh.open(zenoh.Config.from_json5(json.dumps(cfg)))

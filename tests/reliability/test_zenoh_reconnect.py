@@ -15,7 +15,6 @@ one of them is answered: a wait with a generous deadline, not a timing claim.
 from __future__ import annotations
 
 import contextlib
-import json
 import time
 from collections.abc import Iterator
 
@@ -25,20 +24,10 @@ import zenoh
 from service import wire
 from service.settings import GraphSettings, Settings, StoreSettings, ZenohSettings
 from service.zenoh_node import ZenohNode
-from tests.zenoh.conftest import DEADLINE_S, Service, free_port, session_config, survey
+from tests.zenoh.conftest import DEADLINE_S, Service, free_port, router_session, session_config, survey
 
 BLOCK = zenoh.CongestionControl.BLOCK
 RESUME_DEADLINE_S = 4 * DEADLINE_S
-
-
-def router(port: int) -> zenoh.Session:
-    """A zenoh router on ``tcp/127.0.0.1:port``; multicast scouting off."""
-    cfg = {
-        "mode": "router",
-        "listen": {"endpoints": [f"tcp/127.0.0.1:{port}"]},
-        "scouting": {"multicast": {"enabled": False}},
-    }
-    return zenoh.open(zenoh.Config.from_json5(json.dumps(cfg)))
 
 
 class Robot:
@@ -88,7 +77,7 @@ def _settings(tmp: object, **zenoh_fields: object) -> Settings:
 @pytest.fixture
 def behind_router(tmp_path: object) -> Iterator[tuple[int, Service, zenoh.Session]]:
     rport = free_port()
-    first = router(rport)
+    first = router_session(rport)
     svc = Service(
         _settings(tmp_path, mode="client", listen=[f"tcp/127.0.0.1:{free_port()}"], connect=[f"tcp/127.0.0.1:{rport}"])
     )
@@ -106,7 +95,7 @@ def test_router_restart_service_and_robot_resume(behind_router: tuple[int, Servi
         before = robot.answered()
         stored = svc.store.count_observations()
         first.close()  # the router goes away: service and robot lose their only link
-        replacement = router(rport)
+        replacement = router_session(rport)
         try:
             robot.drain()
             after = robot.answered()

@@ -24,6 +24,7 @@ from service.core.world import noisy_bearings, preset
 from service.engine import Engine
 from service.settings import GraphSettings, Settings, StoreSettings, ZenohSettings
 from service.store import Store
+from service.zenoh_config import build_config
 from service.zenoh_node import ZenohNode
 from sim_robot.survey import survey_observations
 
@@ -44,6 +45,11 @@ def session_config(
     if user is not None:
         cfg["transport"] = {"auth": {"usrpwd": {"user": user, "password": password}}}
     return zenoh.Config.from_json5(json.dumps(cfg))
+
+
+def router_session(port: int) -> zenoh.Session:
+    """A zenoh router on ``tcp/127.0.0.1:port``, multicast scouting off, built like the service's own sessions."""
+    return zenoh.open(build_config(ZenohSettings(mode="router", listen=[f"tcp/127.0.0.1:{port}"])))
 
 
 def wait_for(probe: Callable[[], T | None], what: str, deadline_s: float = DEADLINE_S) -> T:

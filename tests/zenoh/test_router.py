@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -11,20 +10,14 @@ import zenoh
 
 from service import wire
 
-from .conftest import Service, ask, connect, free_port, make_settings, ok_json, recv, survey
+from .conftest import Service, ask, connect, free_port, make_settings, ok_json, recv, router_session, survey
 
 
 @pytest.fixture
 def routed(tmp_path: Path) -> Iterator[tuple[Service, int]]:
     """A zenoh router on a free port, and a trained service whose node is a client of it."""
     router_port = free_port()
-    router_config = {
-        "mode": "router",
-        "listen": {"endpoints": [f"tcp/127.0.0.1:{router_port}"]},
-        "connect": {"endpoints": []},
-        "scouting": {"multicast": {"enabled": False}},
-    }
-    with zenoh.open(zenoh.Config.from_json5(json.dumps(router_config))):
+    with router_session(router_port):
         settings = make_settings(tmp_path / "bearloc.db", free_port())
         settings.zenoh = settings.zenoh.model_copy(
             update={"mode": "client", "listen": [], "connect": [f"tcp/127.0.0.1:{router_port}"]}
