@@ -13,7 +13,7 @@ import subprocess
 import sys
 import threading
 from pathlib import Path
-from typing import Any
+from typing import Any, Self
 
 import numpy as np
 import uvicorn
@@ -45,9 +45,13 @@ def settings_for(db: Path, **overrides: Any) -> Settings:
 
 
 class ThreadServer:
-    """uvicorn serving ``create_app(build(settings))`` in a background thread of this process."""
+    """uvicorn serving ``create_app(build(settings))`` in a background thread of this process.
 
-    def __init__(self, settings: Settings) -> None:
+    ``join_s`` bounds the wait for the server thread to stop; ``healthy_s``, the
+    wait for ``/healthz`` on entry.
+    """
+
+    def __init__(self, settings: Settings, *, join_s: float = DEADLINE_S, healthy_s: float = 60.0) -> None:
         self.port = free_port()
         self.runtime: Runtime = build(settings)
         self.app = create_app(self.runtime)
@@ -55,15 +59,16 @@ class ThreadServer:
         self.server = uvicorn.Server(config)
         self.thread = threading.Thread(target=self.server.run, name="uvicorn-test", daemon=True)
         self.base_url = f"http://127.0.0.1:{self.port}"
+        self._join_s, self._healthy_s = join_s, healthy_s
 
-    def __enter__(self) -> ThreadServer:
+    def __enter__(self) -> Self:
         self.thread.start()
-        wait_healthy(self.base_url)
+        wait_healthy(self.base_url, deadline_s=self._healthy_s)
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.server.should_exit = True
-        self.thread.join(timeout=DEADLINE_S)
+        self.thread.join(timeout=self._join_s)
 
 
 class ProcessServer:

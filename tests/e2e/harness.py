@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import os
 import subprocess
-import threading
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -22,16 +21,14 @@ from typing import Any, TypeVar
 
 import httpx
 import numpy as np
-import uvicorn
 from pydantic import SecretStr
 
 from client.local import free_port
 from service import wire
-from service.api.app import create_app
-from service.bootstrap import Runtime, build
 from service.core.world import paper_world
 from service.settings import Settings
 from sim_robot import survey
+from tests.api.servers import ThreadServer
 
 T = TypeVar("T")
 DEADLINE_S = 45.0
@@ -71,31 +68,21 @@ def service_settings(db: Path, zenoh_port: int, **groups: dict[str, Any]) -> Set
     return Settings(**data)
 
 
-class ServiceThread:
-    """The service (REST + zenoh node) under uvicorn in a background thread; a context manager."""
+class ServiceThread(ThreadServer):
+    """The service (REST + zenoh node on its own free port) under uvicorn in a background thread."""
 
     def __init__(self, db: Path, *, api_key: str | None = None, **groups: dict[str, Any]) -> None:
-        self.port = free_port()
         self.zenoh_port = free_port()
         self.zenoh_endpoint = f"tcp/127.0.0.1:{self.zenoh_port}"
         settings = service_settings(db, self.zenoh_port, **groups)
         if api_key is not None:
             settings = settings.model_copy(update={"api_key": SecretStr(api_key)})
-        self.runtime: Runtime = build(settings)
-        self.app = create_app(self.runtime)
-        config = uvicorn.Config(self.app, host="127.0.0.1", port=self.port, log_level="warning", lifespan="on")
-        self.server = uvicorn.Server(config)
-        self.thread = threading.Thread(target=self.server.run, name="uvicorn-e2e", daemon=True)
-        self.url = f"http://127.0.0.1:{self.port}"
+        super().__init__(settings, join_s=DEADLINE_S, healthy_s=DEADLINE_S)
 
-    def __enter__(self) -> ServiceThread:
-        self.thread.start()
-        wait_for(lambda: healthy(self.url), f"{self.url} healthy")
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.server.should_exit = True
-        self.thread.join(timeout=DEADLINE_S)
+    @property
+    def url(self) -> str:
+        """The REST base URL, ``http://127.0.0.1:PORT``."""
+        return self.base_url
 
 
 def child_env(**extra: str) -> dict[str, str]:
