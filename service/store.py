@@ -387,11 +387,6 @@ class Store:
 
     # -- read-only mode -------------------------------------------------------------
 
-    @property
-    def read_only(self) -> str | None:
-        """Why the store refuses writes now (read-only file, folder or file system), or ``None`` when writable."""
-        return self._read_only
-
     def _enter_read_only(self, reason: str) -> None:
         """Refuse writes from now on (the file became unwritable while running; connections stay as they are)."""
         if self._read_only is None:
@@ -697,11 +692,6 @@ class Store:
             if activate:
                 self._set_active(conn, version)
         return version
-
-    def update_model_meta(self, version: int, meta: dict[str, Any]) -> None:
-        """Replace the JSON metadata of ``version`` (e.g. to record its own number)."""
-        with self._transaction() as conn:
-            conn.execute("UPDATE models SET meta = ? WHERE version = ?", (json.dumps(meta), version))
 
     def model_blob(self, version: int) -> bytes:
         """The npz bytes of ``version``; :class:`NotFoundError` when there is no such version."""
