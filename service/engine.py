@@ -27,7 +27,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -35,6 +35,7 @@ from pydantic import BaseModel
 from pydantic_core import to_json
 
 from service import wire
+from service.core.chart_kernel import weighted_centres
 from service.core.classifier import CellClassifier
 from service.core.errors import BearlocError, InvalidInputError, NotFoundError, NotReadyError
 from service.core.graph import GeodesicGraph, build_graph
@@ -228,7 +229,7 @@ class Engine:
         # one scoring pass for the posterior and the unknown-place test (the Mahalanobis best cell and d²)
         P, unknown = snap.classifier.predict_proba_unknown(X, metric, level)
         best = (np.argmax(P, axis=1) + 1).tolist()
-        pos = (P @ snap.centres).tolist()
+        pos = weighted_centres(P, snap.centres).tolist()  # row by row: a row's position never depends on the others
         probabilities = P.tolist()
         unknown_list = unknown.tolist()
         version = snap.version
@@ -249,38 +250,65 @@ class Engine:
             for i in range(X.shape[0])
         ]
 
-    def _estimate_fields(self, snap: Snapshot, q: wire.LocalizeQuery) -> dict[str, Any] | None:
-        """The fields of ``q``'s :class:`wire.Estimate` as plain Python values, in the model's field order.
+    def _fields_each(
+        self, snap: Snapshot, queries: Sequence[wire.LocalizeQuery]
+    ) -> list[dict[str, Any] | BearlocError]:
+        """The fields of each query's :class:`wire.Estimate` as plain values (model field order), or its own error.
 
-        The one-query path without a SOM part: bearings converted, scored and
-        tested as Python floats (:meth:`CellClassifier.predict_proba_unknown_one`),
-        with the same checks, errors and arithmetic as :meth:`_estimates` on one
-        row, so the values are equal bit for bit.  ``None`` when the snapshot has
-        a SOM part (its neuron fields come from the vectorised path).
+        The path of single queries (one REST request, or the few a zenoh worker
+        finds waiting) on a snapshot without a SOM part: bearings converted as
+        Python floats, the queries of each measure scored together by
+        :meth:`CellClassifier.predict_proba_unknown_rows` (compiled, one call per
+        missing pattern), positions by :func:`weighted_centres`.  A query's answer
+        does not depend on the others and equals, bit for bit, what
+        :meth:`_estimates` gives its row alone.  The checks and errors are those of
+        the vectorised path, each query getting its own; the caller checks that
+        the snapshot has no SOM part.
         """
-        if snap.som is not None:
-            return None
-        x = wire.to_radians_list(q.bearings, q.unit)
         n = snap.world.n_landmarks
-        if len(x) != n:
-            raise InvalidInputError(f"expected {n} bearings (one per landmark), got {len(x)}", field="bearings")
-        metric = self._resolve_metric(snap, q.metric)
-        probabilities, unknown = snap.classifier.predict_proba_unknown_one(x, metric, self.settings.model.unknown_level)
-        best = max(range(len(probabilities)), key=probabilities.__getitem__)  # the first maximum, as np.argmax
-        # the same (1, K) @ (K, 2) product as the vectorised path, so the position matches it to the last bit
-        x_pos, y_pos = (np.array([probabilities]) @ snap.centres)[0].tolist()
-        return {
-            "cell": best + 1,
-            "probabilities": probabilities,
-            "position": {"x": x_pos, "y": y_pos},
-            "unknown": unknown,
-            "metric": metric,
-            "model_version": snap.version,
-            "robot_id": q.robot_id,
-            "t": None,
-            "neuron": None,
-            "neuron_probabilities": None,
-        }
+        level = self.settings.model.unknown_level
+        out: list[dict[str, Any] | BearlocError] = []
+        rows: dict[str, tuple[list[int], list[list[float]]]] = {}
+        for i, q in enumerate(queries):
+            x = wire.to_radians_list(q.bearings, q.unit)
+            try:
+                if len(x) != n:
+                    raise InvalidInputError(f"expected {n} bearings (one per landmark), got {len(x)}", field="bearings")
+                metric = self._resolve_metric(snap, q.metric)
+            except BearlocError as e:
+                out.append(e)
+                continue
+            out.append({})  # filled in below
+            idx, xs = rows.setdefault(metric, ([], []))
+            idx.append(i)
+            xs.append(x)
+        for metric, (idx, xs) in rows.items():
+            try:
+                P, unknown = snap.classifier.predict_proba_unknown_rows(xs, metric, level)
+            except BearlocError as e:
+                if len(idx) == 1:
+                    out[idx[0]] = e
+                    continue
+                for i in idx:  # one query at fault: each answered alone, for its own answer or reason
+                    out[i] = self._fields_each(snap, [queries[i]])[0]
+                continue
+            best = (P.argmax(axis=1) + 1).tolist()
+            pos = weighted_centres(P, snap.centres).tolist()
+            probabilities = P.tolist()
+            for j, i in enumerate(idx):
+                out[i] = {
+                    "cell": best[j],
+                    "probabilities": probabilities[j],
+                    "position": {"x": pos[j][0], "y": pos[j][1]},
+                    "unknown": unknown[j],
+                    "metric": metric,
+                    "model_version": snap.version,
+                    "robot_id": queries[i].robot_id,
+                    "t": None,
+                    "neuron": None,
+                    "neuron_probabilities": None,
+                }
+        return out
 
     def _localize_one(self, snap: Snapshot, q: wire.LocalizeQuery) -> wire.Estimate:
         """:meth:`localize` through the vectorised path (any snapshot, SOM part included)."""
@@ -292,10 +320,9 @@ class Engine:
     def localize(self, q: wire.LocalizeQuery) -> wire.Estimate:
         """Where ``q.bearings`` were seen, with the active model; NotReadyError (409) before any model."""
         snap = self._require_snapshot()
-        fields = self._estimate_fields(snap, q)
-        if fields is None:
+        if snap.som is not None:
             return self._localize_one(snap, q)
-        return wire.Estimate.model_validate(fields)
+        return wire.Estimate.model_validate(_raise_error(self._fields_each(snap, [q])[0]))
 
     def localize_json(self, q: wire.LocalizeQuery) -> bytes:
         """:meth:`localize` serialised: the bytes of ``localize(q).model_dump_json()``, without the model object.
@@ -305,11 +332,31 @@ class Engine:
         infinities and NaN as ``null`` like the model's default), which saves
         building and validating an ``Estimate`` and its ``Position`` per request.
         """
+        return _raise_error(self.localize_each_json([q])[0])
+
+    def localize_each_json(self, queries: Sequence[wire.LocalizeQuery]) -> list[bytes | BearlocError]:
+        """Each query's :meth:`localize_json` bytes, or the error it alone raises, all from the same snapshot.
+
+        For the zenoh worker, which answers the queries it finds waiting in one
+        pass: one compiled scoring call for all of them instead of one each, and
+        every caller still gets exactly its own answer (bit for bit what
+        :meth:`localize_json` returns for it) or its own reason.  Raises only
+        NotReadyError (no model yet), which concerns every query alike.
+        """
         snap = self._require_snapshot()
-        fields = self._estimate_fields(snap, q)
-        if fields is None:
+        if snap.som is not None:  # the neuron fields come from the vectorised path
+            return [self._som_json_or_error(snap, q) for q in queries]
+        return [
+            fields if isinstance(fields, BearlocError) else to_json(fields, inf_nan_mode="null")
+            for fields in self._fields_each(snap, queries)
+        ]
+
+    def _som_json_or_error(self, snap: Snapshot, q: wire.LocalizeQuery) -> bytes | BearlocError:
+        """``q`` answered through the vectorised path, serialised, or the error it raised."""
+        try:
             return self._localize_one(snap, q).model_dump_json().encode()
-        return to_json(fields, inf_nan_mode="null")
+        except BearlocError as e:
+            return e
 
     def localize_batch(self, b: wire.LocalizeBatch) -> wire.EstimateBatch:
         """Answers to every query of ``b`` in order, all from the same snapshot (vectorised per measure)."""
@@ -321,28 +368,6 @@ class Engine:
             for i, est in zip(idx, self._estimates(snap, _rows(X, idx), metric, tags), strict=True):
                 out[i] = est
         return wire.EstimateBatch(estimates=[e for e in out if e is not None])
-
-    def localize_batch_json(self, b: wire.LocalizeBatch) -> list[bytes]:
-        """:meth:`localize_batch` serialised per query: ``[e.model_dump_json().encode() for e in ...estimates]``.
-
-        The rows' plain values go straight to pydantic-core's serialiser, as in
-        :meth:`localize_json`, without an ``Estimate`` object per query (the
-        zenoh node answers each query of a coalesced group with its own bytes).
-        """
-        snap = self._require_snapshot()
-        X, metrics = self._batch_rows(snap, b)
-        out: list[bytes] = [b""] * len(b.queries)
-        for metric, idx in _by_metric(metrics):
-            tags = [(b.queries[i].robot_id, None) for i in idx]
-            Xm = _rows(X, idx)
-            rows = self._estimate_rows(snap, Xm, metric, tags)
-            if rows is None:  # SOM-only snapshot: through the models
-                bodies = [e.model_dump_json().encode() for e in self._estimates(snap, Xm, metric, tags)]
-            else:
-                bodies = [to_json(row, inf_nan_mode="null") for row in rows]
-            for i, body in zip(idx, bodies, strict=True):
-                out[i] = body
-        return out
 
     def _batch_rows(self, snap: Snapshot, b: wire.LocalizeBatch) -> tuple[NDArray[np.float64], list[str]]:
         """``(X (m, n_landmarks) radians, the measure of each query)`` for a batch, checking every length."""
@@ -906,3 +931,13 @@ def _rows(X: NDArray[np.float64], idx: list[int]) -> NDArray[np.float64]:
     """The rows ``idx`` (increasing, distinct, as :func:`_by_metric` gives them) of ``X``; ``X`` itself, no copy,
     when that is every row."""
     return X if len(idx) == X.shape[0] else X[idx]
+
+
+_T = TypeVar("_T")
+
+
+def _raise_error(answer: _T | BearlocError) -> _T:
+    """``answer``, or raise it when it is an error (the single-query face of the per-query answers)."""
+    if isinstance(answer, BearlocError):
+        raise answer
+    return answer

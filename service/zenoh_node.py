@@ -59,14 +59,8 @@ log = logging.getLogger("bearloc.zenoh")
 
 #: telemetry ``source`` label of everything that arrives through this node
 SOURCE = "zenoh"
-#: most waiting localize queries the worker answers as one group
+#: most waiting localize queries the worker answers as one group (scored together: ``engine.localize_each_json``)
 LOCALIZE_COALESCE = 64
-#: fewest waiting single localize queries worth one vectorised ``engine.localize_batch_json``; smaller groups
-#: are answered one by one through ``engine.localize_json``.  The vectorised pass costs about 55 us plus 3 us
-#: per query warm, a single query about 16 us, so they break even near 4; with cold caches the vectorised pass
-#: costs relatively more.  6 measured best with polling workers (``python -m bench.service_zenoh`` sees groups
-#: of every size up to the window; 12, the choice before the workers polled, was slower at 16 and 64 in flight)
-VECTORISE_FROM = 6
 #: how long :meth:`ZenohNode.close` waits for each worker thread, seconds
 JOIN_TIMEOUT_S = 10.0
 _JSON = zenoh.Encoding.APPLICATION_JSON
@@ -418,21 +412,14 @@ class ZenohNode:
     def _localize_loop(self, channel: zenoh.handlers.Handler[zenoh.Query], key: str) -> None:
         """Answer localize queries; the ones already waiting in the channel are answered as a group.
 
-        The worker takes up to :data:`LOCALIZE_COALESCE` waiting queries at once.
-        Fewer than :data:`VECTORISE_FROM` are answered one after the other, each
-        parsed, computed through ``engine.localize_json`` (the single-query path:
-        the serialised answer without building an ``Estimate``), replied to and
-        finalised before the next one starts, so the first caller is not kept
-        waiting for the others.  From :data:`VECTORISE_FROM` on, the group is
-        answered in phases: parse all, one ``engine.localize_batch_json`` for the
-        single ``LocalizeQuery`` bodies (one vectorised pass over the same
-        snapshot), then reply to each.  A caller with one query in flight sees
-        no difference; many concurrent callers get several times the rate.
-        Vectorised answers equal the one-by-one ones up to floating-point
-        rounding (a vectorised pass may differ in the last bits), and a query the
-        batch refuses (wrong length...) makes the group fall back to one call
-        each, so every caller gets its own answer or its own reason.  The group
-        is counted in the metrics once, after its last reply.
+        The worker takes up to :data:`LOCALIZE_COALESCE` waiting queries at once
+        (one when it keeps up) and answers them in phases: parse all, score every
+        single ``LocalizeQuery`` body in one ``engine.localize_each_json`` call
+        (one compiled pass over the same snapshot), then reply to each.  Every
+        caller gets exactly its own answer, bit for bit what it would get alone,
+        or its own reason (``reply_err``); a ``LocalizeBatch`` body is answered by
+        ``engine.localize_batch``.  The group is counted in the metrics once,
+        after its last reply.
         """
         receiver = self._query_receiver(channel)
         while True:
@@ -442,10 +429,7 @@ class ZenohNode:
                 return
             started = time.perf_counter()
             try:
-                if len(queries) < VECTORISE_FROM:
-                    ok = sum(_send(query, self._localize_one(_payload(query))) for query in queries)
-                else:
-                    ok = self._answer_vectorised(queries)
+                ok = self._answer_localize(queries)
             except Exception:  # a bug must not stop the worker; unanswered queries end empty when dropped
                 log.exception("zenoh: localize group of %d queries failed", len(queries))
                 continue
@@ -455,22 +439,8 @@ class ZenohNode:
         """A query worker's receiver: it polls ``settings.query_poll_us`` before blocking (see channel_poll)."""
         return PollingReceiver(channel, self._settings.query_poll_us / 1e6)
 
-    def _localize_one(self, payload: bytes | None) -> bytes | wire.ErrorReply:
-        """The answer to one localize body: the serialised ``Estimate`` / ``EstimateBatch`` or the reason it failed."""
-        try:
-            request = read_localize(payload)
-        except RejectedInputError as r:
-            return r.reply()
-        if isinstance(request, wire.LocalizeBatch):
-            return _compute(partial(self._engine.localize_batch, request))
-        return _compute(partial(self._engine.localize_json, request))
-
-    def _answer_vectorised(self, queries: list[zenoh.Query]) -> int:
-        """Answer a large group: parse all, one vectorised pass for the single queries, reply to each; ``ok`` count.
-
-        When the vectorised call refuses (one bad query, no model) each single
-        query is answered alone, so each caller gets its own answer or its own reason.
-        """
+    def _answer_localize(self, queries: list[zenoh.Query]) -> int:
+        """Parse every query, score the single ones together, reply to each; the count of ok answers."""
         answers: list[bytes | wire.ErrorReply] = []
         singles: list[tuple[int, wire.LocalizeQuery]] = []
         for i, query in enumerate(queries):
@@ -485,16 +455,12 @@ class ZenohNode:
                 answers.append(b"")  # filled in below
                 singles.append((i, request))
         if singles:
-            requests = [q for _, q in singles]
             try:
-                bodies: list[bytes | wire.ErrorReply] = list(
-                    self._engine.localize_batch_json(wire.LocalizeBatch(queries=requests))
-                )
-            except Exception:
-                localize_json = self._engine.localize_json
-                bodies = [_compute(partial(localize_json, q)) for q in requests]
+                bodies: Sequence[bytes | BearlocError] = self._engine.localize_each_json([q for _, q in singles])
+            except BearlocError as e:  # no model yet: the same reason for every one
+                bodies = [e] * len(singles)
             for (i, _), body in zip(singles, bodies, strict=True):
-                answers[i] = body
+                answers[i] = body if isinstance(body, bytes) else _from_bearloc(body, "rejected").reply()
         return sum(_send(query, answer) for query, answer in zip(queries, answers, strict=True))
 
     def _count(self, key: str, ok: int, failed: int, started: float) -> None:

@@ -435,21 +435,28 @@ class CellClassifier:
         proba, d2, dof = self.predict_proba_distance(X, metric)
         return proba, self._unknown_mask(d2, dof, level)
 
-    def predict_proba_unknown_one(self, x: list[float], metric: str, level: float = 1e-3) -> tuple[list[float], bool]:
-        """:meth:`predict_proba_unknown` of ONE vector given as ``L`` plain floats (radians, NaN = unseen).
+    def predict_proba_unknown_rows(
+        self, rows: list[list[float]], metric: str, level: float = 1e-3
+    ) -> tuple[NDArray[np.float64], list[bool]]:
+        """:meth:`predict_proba_unknown` of a few vectors given as plain floats (radians, NaN = unseen).
 
-        Returns ``(n_cells probabilities, unknown)`` as Python values, equal bit for
-        bit to row 0 of :meth:`predict_proba_unknown` on ``np.array([x])`` (the same
-        :meth:`FusedScorer.score_one <service.core.metrics.FusedScorer.score_one>`
-        underneath), without wrapping the answer in arrays: a single query
-        (REST ``POST /localize``) then costs no numpy call but its one matrix product.
-        Raises what :meth:`predict_proba_unknown` raises, in the same order.
+        Returns ``(proba (m, n_cells), unknown per row)``.  The rows are scored by
+        :meth:`FusedScorer.score_rows <service.core.metrics.FusedScorer.score_rows>`
+        (one compiled call per missing pattern, no numpy scan of the batch), so a
+        row's answer does not depend on the other rows and equals
+        :meth:`predict_proba_unknown` of it alone bit for bit.  Raises what
+        :meth:`predict_proba_unknown` raises, in the same order, for the first row at fault.
         """
         if not (0.0 < level < 1.0):
             raise InvalidInputError(f"level must lie in (0, 1), got {level!r}", field="level")
         fitted = self._ready_model(metric)
-        if len(x) != self.n_landmarks_:
-            raise InvalidInputError(f"expected {self.n_landmarks_} bearings per vector, got {len(x)}", field="bearings")
-        seen = count_seen(x)
-        values, _, d2 = fitted.fused[metric].score_one(x, "proba")
-        return values, d2 > self._unknown_thresholds(level)[seen]
+        seen: list[int] = []
+        for x in rows:
+            if len(x) != self.n_landmarks_:
+                raise InvalidInputError(
+                    f"expected {self.n_landmarks_} bearings per vector, got {len(x)}", field="bearings"
+                )
+            seen.append(count_seen(x))
+        scores = fitted.fused[metric].score_rows(rows, "proba")
+        thresholds = self._unknown_thresholds(level)
+        return scores.scores, [d2 > thresholds[k] for d2, k in zip(scores.d2_best.tolist(), seen, strict=True)]

@@ -36,14 +36,16 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .angles import TWO_PI, circular_mean, wrap
+from .chart_kernel import EXP_FLOOR, MODES, score_rows
 
 LOG_2PI = math.log(2.0 * math.pi)
 
 #: rows scored per block: keeps the temporaries in cache
 BLOCK_ROWS = 2048
 
-#: log-probabilities are clipped here before exp(): below about -708 exp() is subnormal and slow
-EXP_FLOOR = -700.0
+#: pattern groups of at most this many rows are scored by the compiled kernel (one call, no numpy temporaries);
+#: larger ones by numpy's matrix products
+KERNEL_ROWS = 64
 
 _ONE = np.ones(1)
 
@@ -348,38 +350,20 @@ class _FusedMarginal:
     mahalanobis: _Marginal
     weights_t: NDArray[np.float64]  # (U, n_features) or (2U, n_features)
     maha_rows: slice  # rows of weights_t that belong to the Mahalanobis measure
-    # The same numbers as Python lists, for the single-vector path (plain floats beat numpy calls on 4-vectors)
-    centre_list: list[float] = field(init=False, repr=False)
-    bound_list: list[float] = field(init=False, repr=False)
-    pairs_list: list[tuple[int, int]] = field(init=False, repr=False)
-    maha_const_list: list[float] = field(init=False, repr=False)
-
-    def __post_init__(self) -> None:
-        m = self.measure
-        object.__setattr__(self, "centre_list", m.centre.tolist())
-        object.__setattr__(self, "bound_list", m.bound.tolist())
-        object.__setattr__(self, "pairs_list", list(zip(m.pairs[0].tolist(), m.pairs[1].tolist(), strict=True)))
-        object.__setattr__(self, "maha_const_list", self.mahalanobis.joint_const.tolist())
+    # the same rows for the direct path of the compiled kernel (chart_kernel.score_rows)
+    means: NDArray[np.float64]  # (R, s) cell means of the usable cells, rad
+    precisions: NDArray[np.float64]  # (R, s, s) rad⁻²
+    joint_const: NDArray[np.float64]  # (R,) log-normaliser plus log prior
 
     @property
     def shared(self) -> bool:
         """Whether the measure is the Mahalanobis one (one block of rows serves both)."""
         return self.maha_rows.start == 0
 
-    def chart(self, sub: list[float]) -> list[float] | None:
-        """Chart coordinates ``wrap(x - centre)`` of one fully seen sub-vector, or ``None`` if a residual may wrap.
-
-        The same operations as :func:`_chart_features`, on Python floats (``round``
-        rounds half to even, as ``np.rint``).
-        """
-        y: list[float] = []
-        for v, c, bound in zip(sub, self.centre_list, self.bound_list, strict=True):
-            d = v - c
-            d -= TWO_PI * round(d * (1.0 / TWO_PI))
-            if abs(d) >= bound:
-                return None
-            y.append(d)
-        return y
+    @property
+    def n_usable(self) -> int:
+        """Number ``U`` of usable cells (rows per measure)."""
+        return self.maha_rows.stop - self.maha_rows.start
 
 
 @dataclass(frozen=True)
@@ -418,13 +402,11 @@ class FusedScorer:
     measure: GaussianCells
     mahalanobis: GaussianCells
     _cache: dict[bytes, _FusedMarginal] = field(init=False, repr=False, default_factory=dict)
-    _cols_list: list[int] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         a, b = self.measure, self.mahalanobis
         if not (np.array_equal(a.cols, b.cols) and np.array_equal(a.centre, b.centre) and a.mean.shape == b.mean.shape):
             raise ValueError("fused scorers must share their cells and chart centre")
-        object.__setattr__(self, "_cols_list", a.cols.tolist())
 
     def _fused(self, seen: NDArray[np.bool_]) -> _FusedMarginal:
         """The stacked weights of the pattern ``seen`` ``(L,)``, cached per pattern."""
@@ -435,11 +417,18 @@ class FusedScorer:
         m = self.measure.marginal(seen)
         h = self.mahalanobis.marginal(seen)
         U = m.joint_weights_t.shape[0]
-        if self.measure is self.mahalanobis:
-            weights_t, rows = m.joint_weights_t, slice(0, U)
-        else:
-            weights_t, rows = np.ascontiguousarray(np.vstack((m.joint_weights_t, h.joint_weights_t))), slice(U, 2 * U)
-        found = _FusedMarginal(m, h, weights_t, rows)
+        cols = self.measure.cols
+        parts = [m] if self.measure is self.mahalanobis else [m, h]
+        weights_t = np.ascontiguousarray(np.vstack([p.joint_weights_t for p in parts]))
+        found = _FusedMarginal(
+            m,
+            h,
+            weights_t,
+            slice(0, U) if len(parts) == 1 else slice(U, 2 * U),
+            means=np.ascontiguousarray(np.vstack([p.mean[cols] for p in parts])),
+            precisions=np.ascontiguousarray(np.concatenate([p.precision[cols] for p in parts])),
+            joint_const=np.ascontiguousarray(np.concatenate([p.joint_const for p in parts])),
+        )
         self._cache[key] = found
         return found
 
@@ -471,6 +460,9 @@ class FusedScorer:
                 else:
                     target = rows[start:stop]
                     sub = X[np.ix_(rows[start:stop], marg.idx)]
+                if n <= KERNEL_ROWS:
+                    out[target], best[target], d2_best[target] = self._kernel_block(sub, fm, output)
+                    continue
                 z, zh = self._joint_block(sub, fm)
                 b = np.argmax(zh, axis=0)  # read zh before normalising z, which may be a view of the same rows
                 best[target] = cols[b]
@@ -502,61 +494,66 @@ class FusedScorer:
                 zh[:, unsafe] = self.mahalanobis._joint_direct(sub[unsafe], fm.mahalanobis)
         return z, zh
 
+    def _kernel_block(
+        self, sub: NDArray[np.float64], fm: _FusedMarginal, output: Output
+    ) -> tuple[NDArray[np.float64], NDArray[np.intp], NDArray[np.float64]]:
+        """``(scores (B, K), Mahalanobis best cell (B,), its d² (B,))`` of ``sub`` ``(B, s)``, compiled."""
+        B = sub.shape[0]
+        out = np.empty((B, self.measure.n_cells))
+        best = np.empty(B, dtype=np.intp)
+        d2 = np.empty(B)
+        m = fm.measure
+        score_rows(
+            np.ascontiguousarray(sub, dtype=np.float64), m.centre, m.bound, m.pairs[0], m.pairs[1], fm.weights_t,
+            fm.means, fm.precisions, fm.joint_const, fm.n_usable, fm.maha_rows.start, MODES[output],
+            self.measure.cols, 0.0 if output == "proba" else -math.inf, out, best, d2,
+        )  # fmt: skip
+        return out, best, d2
+
     def _score_one(self, x: NDArray[np.float64], output: Output) -> FusedScores:
-        """:meth:`score` of one vector ``x`` ``(L,)`` through :meth:`score_one`."""
-        values, best, d2 = self.score_one(x.tolist(), output)
-        return FusedScores(np.array([values]), np.array([best], dtype=np.intp), np.array([d2]))
+        """:meth:`score` of one vector ``x`` ``(L,)`` through :meth:`score_rows`."""
+        return self.score_rows([x.tolist()], output)
+
+    def score_rows(self, rows: list[list[float]], output: Output = "proba") -> FusedScores:
+        """:meth:`score` of a few vectors given as plain floats, every pattern group through the compiled kernel.
+
+        ``rows`` holds ``m`` vectors of ``L`` bearings (radians, NaN = unseen, each
+        seeing a landmark), for instance the queries of one network request or of a
+        few waiting ones.  The rows are grouped by missing pattern in Python (no
+        numpy scan) and each group is one kernel call, so a row's scores equal,
+        bit for bit, what it gets alone or in any other small group; they equal the
+        numpy path of :meth:`score` (groups over ``KERNEL_ROWS`` rows) up to rounding.
+        """
+        keys = [bytes([v == v for v in x]) for x in rows]  # the cache key of each missing pattern (bool_ bytes)
+        if keys.count(keys[0]) == len(rows):  # one pattern, the usual case: one call, no regrouping
+            groups = {keys[0]: list(range(len(rows)))}
+        else:
+            groups = {}
+            for i, key in enumerate(keys):
+                groups.setdefault(key, []).append(i)
+        parts = []
+        for key, idx in groups.items():
+            fm = self._cache.get(key)
+            if fm is None:
+                fm = self._fused(np.frombuffer(key, dtype=np.bool_).copy())
+            if fm.measure.all_seen:
+                sub = np.array(rows if len(groups) == 1 else [rows[i] for i in idx])
+            else:
+                sub = np.array([[v for v in rows[i] if v == v] for i in idx])
+            parts.append((idx, self._kernel_block(sub, fm, output)))
+        if len(parts) == 1:
+            return FusedScores(*parts[0][1])
+        out = np.empty((len(rows), self.measure.n_cells))
+        best = np.empty(len(rows), dtype=np.intp)
+        d2_best = np.empty(len(rows))
+        for idx, (values, b, d2) in parts:
+            out[idx], best[idx], d2_best[idx] = values, b, d2
+        return FusedScores(out, best, d2_best)
 
     def score_one(self, x: list[float], output: Output = "proba") -> tuple[list[float], int, float]:
-        """One vector, as plain floats: ``(K scores, Mahalanobis best cell (0-based), its d²)``.
+        """One vector ``x`` (``L`` plain floats): ``(K scores, Mahalanobis best cell (0-based), its d²)``.
 
-        ``x`` holds ``L`` bearings (radians, NaN = unseen, at least one seen).  Numpy
-        calls cost microseconds each on 4-element arrays (far more with cold caches,
-        as between network requests), so everything but the one matrix product is
-        done on Python floats with the same operations as :meth:`score`.
+        :meth:`score_rows` of ``[x]``.
         """
-        seen = bytes([v == v for v in x])  # the cache key of the missing pattern, as bool_ array bytes
-        fm = self._cache.get(seen)
-        if fm is None:
-            fm = self._fused(np.frombuffer(seen, dtype=np.bool_).copy())
-        marg = fm.measure
-        sub = x if marg.all_seen else [v for v in x if v == v]
-        y = fm.chart(sub)
-        z: list[float]
-        zh: list[float]
-        if y is None:  # some residual may wrap: the direct path
-            row = np.array([sub])
-            z = self.measure._joint_direct(row, marg)[:, 0].tolist()
-            zh = z if fm.shared else self.mahalanobis._joint_direct(row, fm.mahalanobis)[:, 0].tolist()
-        else:
-            feats = [y[j] * y[k] for j, k in fm.pairs_list]
-            feats += y
-            feats.append(1.0)
-            z_all: list[float] = (fm.weights_t @ np.array(feats)).tolist()
-            U = marg.joint_weights_t.shape[0]
-            z = z_all[:U]
-            zh = z if fm.shared else z_all[U:]
-        b = max(range(len(zh)), key=zh.__getitem__)  # the first maximum, as np.argmax
-        d2 = 2.0 * (fm.maha_const_list[b] - zh[b])
-        values = _normalise_list(z, output)
-        cols = self._cols_list
-        if len(cols) != self.measure.n_cells:
-            full = [0.0 if output == "proba" else -math.inf] * self.measure.n_cells
-            for c, v in zip(cols, values, strict=True):
-                full[c] = v
-            values = full
-        return values, cols[b], d2
-
-
-def _normalise_list(z: list[float], output: Output) -> list[float]:
-    """:func:`_normalise` of one vector's joint log-likelihoods as Python floats (a new list)."""
-    if output == "joint":
-        return z
-    top = max(z)
-    shifted = [v - top if v - top > EXP_FLOOR else EXP_FLOOR for v in z]
-    if output == "proba":
-        e = [math.exp(v) for v in shifted]
-        inv = 1.0 / sum(e)
-        return [v * inv for v in e]
-    log_total = math.log(sum([math.exp(v) for v in shifted]))
-    return [v - log_total for v in shifted]
+        scores = self.score_rows([x], output)
+        return scores.scores[0].tolist(), int(scores.best[0]), float(scores.d2_best[0])

@@ -1,9 +1,10 @@
-"""The serialised paths: ``Engine.localize_json`` / ``localize_batch_json`` bytes equal ``Estimate.model_dump_json``.
+"""The serialised paths: ``Engine.localize_json`` / ``localize_each_json`` bytes equal ``Estimate.model_dump_json``.
 
 An engine over a real SQLite store in a temporary folder, trained on a noisy
 survey of the paper's room (cells only: the fast path's case).  Hypothesis draws
 queries (units, unseen landmarks, out-of-room bearings, metrics, robot ids) and
-every answer must be byte-identical to the one the vectorised path serialises.
+every answer must be byte-identical to the one the vectorised path serialises,
+and a query answered among others byte-identical to its answer alone.
 """
 
 from __future__ import annotations
@@ -79,29 +80,28 @@ def test_localize_json_is_byte_identical_to_the_vectorised_estimate(engine: Engi
 
 @settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(batch=st.lists(queries(), min_size=1, max_size=12))
-def test_batch_json_is_byte_identical_to_each_serialised_estimate(
+def test_each_json_answers_every_query_as_if_alone_and_as_the_batch_does(
     engine: Engine, batch: list[wire.LocalizeQuery]
 ) -> None:
-    b = wire.LocalizeBatch(queries=batch)  # mixed measures, units, unseen landmarks and robot ids
-    assert engine.localize_batch_json(b) == [e.model_dump_json().encode() for e in engine.localize_batch(b).estimates]
+    got = engine.localize_each_json(batch)  # mixed measures, units, unseen landmarks and robot ids
+    assert got == [engine.localize_json(q) for q in batch]
+    b = wire.LocalizeBatch(queries=batch)
+    assert got == [e.model_dump_json().encode() for e in engine.localize_batch(b).estimates]
 
 
-def test_batch_json_refuses_a_wrong_length_as_the_batch_does(engine: Engine) -> None:
-    b = wire.LocalizeBatch(
-        queries=[wire.LocalizeQuery(bearings=[0.1] * N_LANDMARKS), wire.LocalizeQuery(bearings=[0.1])]
-    )
-    with pytest.raises(InvalidInputError) as fast:
-        engine.localize_batch_json(b)
-    with pytest.raises(InvalidInputError) as slow:
-        engine.localize_batch(b)
-    assert (
-        (fast.value.message, fast.value.field)
-        == (slow.value.message, slow.value.field)
-        == (
-            fast.value.message,
-            "queries.1.bearings",
-        )
-    )
+def test_each_json_gives_each_bad_query_its_own_error_and_answers_the_others(engine: Engine) -> None:
+    good = wire.LocalizeQuery(bearings=[0.1, 0.2, 0.3, 0.4])
+    short = wire.LocalizeQuery(bearings=[0.1])
+    # what the wire model refuses, slipped past its validation: the engine's own checks still apply
+    unseen = wire.LocalizeQuery(bearings=[0.1, 0.2, 0.3, 0.4])
+    unseen.__dict__["bearings"] = [None] * N_LANDMARKS
+    got = engine.localize_each_json([good, short, unseen, good])
+    assert got[0] == got[3] == engine.localize_json(good)
+    for answer, query in ((got[1], short), (got[2], unseen)):
+        assert isinstance(answer, InvalidInputError)
+        with pytest.raises(InvalidInputError) as alone:
+            engine.localize_json(query)
+        assert (answer.message, answer.field) == (alone.value.message, alone.value.field) and answer.field == "bearings"
 
 
 @settings(max_examples=200, deadline=None)

@@ -113,7 +113,7 @@ def test_unlabelled_walk_gets_a_som_model_and_rebuilds_in_the_background_while_q
         assert est.metric == "mahalanobis" and est.model_version == 1
         som_only = wire.LocalizeBatch(queries=[wire.LocalizeQuery(bearings=o.bearings) for o in obs[:5]])
         dumped = [e.model_dump_json().encode() for e in engine.localize_batch(som_only).estimates]
-        assert engine.localize_batch_json(som_only) == dumped  # the serialised path of a SOM-only model
+        assert engine.localize_each_json(som_only.queries) == dumped  # the serialised path of a SOM-only model
 
         # queries keep answering (from version 1) while version 2 is trained in the background
         answers: list[wire.Estimate] = []
@@ -224,7 +224,7 @@ def test_cell_model_answers_carry_the_neuron_too(tmp_path: Path) -> None:
             P, _ = snap.som.neuron_proba(np.asarray([q]), est.metric, settings.model.unknown_level)
             assert est.neuron_probabilities == P[0].tolist()  # the same measure as the cell estimate
             b = wire.LocalizeBatch(queries=[wire.LocalizeQuery(bearings=q, metric=metric)] * 3)  # type: ignore[arg-type]
-            assert engine.localize_batch_json(b) == [
+            assert engine.localize_each_json(b.queries) == [
                 e.model_dump_json().encode() for e in engine.localize_batch(b).estimates
             ]
         assert engine.som_info(trained.version).calibrated  # survey rows are labelled

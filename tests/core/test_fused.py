@@ -9,7 +9,7 @@ from numpy.typing import NDArray
 from service.core.angles import wrap
 from service.core.classifier import MEASURES, CellClassifier
 from service.core.errors import InvalidInputError
-from service.core.metrics import FusedScorer
+from service.core.metrics import KERNEL_ROWS, FusedScorer
 from service.core.world import World
 
 
@@ -66,8 +66,30 @@ def test_single_vector_path_equals_the_batch_path(paper: World, metric: str) -> 
         np.testing.assert_allclose(one_proba[0], proba[i], rtol=1e-9, atol=1e-12)
         np.testing.assert_allclose(one_d2[0], d2[i], rtol=1e-9)
         scores = fused.score(P[i : i + 1], "joint")
-        np.testing.assert_allclose(scores.scores[0], clf.joint_log_likelihood(P[i], metric)[0], rtol=1e-12)
+        # absolute slack too: a joint log-likelihood near 0 is a difference of terms of order 10
+        np.testing.assert_allclose(scores.scores[0], clf.joint_log_likelihood(P[i], metric)[0], rtol=1e-12, atol=1e-12)
         assert scores.best[0] == np.argmax(clf.joint_log_likelihood(P[i], "mahalanobis")[0])
+
+
+@pytest.mark.parametrize("metric", MEASURES)
+@pytest.mark.parametrize("output", ["joint", "log_proba", "proba"])
+def test_small_groups_take_the_compiled_kernel_equal_to_numpy_and_row_by_row(
+    paper: World, metric: str, output: str
+) -> None:
+    """Groups of at most KERNEL_ROWS rows (compiled) equal the numpy path up to rounding, and each row alone exactly."""
+    fused = _model(paper, cells_seen=12).fitted_.fused[metric]
+    P = _probes(paper)  # 170 rows: numpy products
+    big = fused.score(P, output)  # type: ignore[arg-type]
+    for start in range(0, P.shape[0], KERNEL_ROWS):  # groups by missing pattern, each small: the kernel
+        small = fused.score(P[start : start + KERNEL_ROWS], output)  # type: ignore[arg-type]
+        rows = slice(start, start + KERNEL_ROWS)
+        np.testing.assert_allclose(small.scores, big.scores[rows], rtol=1e-9, atol=1e-12)
+        np.testing.assert_array_equal(small.best, big.best[rows])
+        np.testing.assert_allclose(small.d2_best, big.d2_best[rows], rtol=1e-9, atol=1e-12)
+        for i in range(start, min(start + KERNEL_ROWS, P.shape[0])):
+            alone = fused.score(P[i : i + 1], output)  # type: ignore[arg-type]
+            assert alone.scores[0].tobytes() == small.scores[i - start].tobytes()
+            assert (alone.best[0], alone.d2_best[0]) == (small.best[i - start], small.d2_best[i - start])
 
 
 def test_fused_log_proba_output(paper: World) -> None:

@@ -11,8 +11,9 @@ import pytest
 import zenoh
 
 from service import wire
+from service.core.errors import BearlocError
 from service.engine import Engine
-from service.zenoh_node import VECTORISE_FROM
+from service.zenoh_node import LOCALIZE_COALESCE
 
 from .conftest import (
     DEADLINE_S,
@@ -153,94 +154,72 @@ def test_queries_are_counted_in_telemetry(trained: Service, client: zenoh.Sessio
     _wait_for_counts(trained.engine, wire.localize_key(), ok=1, failed=1)
 
 
-def _assert_same_estimate(got: wire.Estimate, expected: wire.Estimate) -> None:
-    """Equal, except that vectorised and one-row arithmetic may differ in the last bits of the floats."""
-    assert got.model_dump(exclude={"probabilities", "position"}) == expected.model_dump(
-        exclude={"probabilities", "position"}
-    )
-    assert got.probabilities == pytest.approx(expected.probabilities, rel=1e-9, abs=1e-15)
-    assert (got.position.x, got.position.y) == pytest.approx((expected.position.x, expected.position.y), rel=1e-9)
-
-
 BAD_IN_GROUP = {3: json.dumps({"bearings": [0.1]}), 5: "{"}
 
 
 def _hold_then_pile_up(
     engine: Engine, client: zenoh.Session, monkeypatch: pytest.MonkeyPatch, bodies: list[str]
 ) -> tuple[list[list[zenoh.Reply]], list[int]]:
-    """Hold the localize worker on a first query, queue ``bodies`` behind it, release; their replies and batch sizes.
+    """Hold the localize worker on a first query, queue ``bodies`` behind it, release; their replies and group sizes.
 
-    The first query's ``engine.localize_json`` waits on a gate, so every later
-    query piles up in the worker's channel; a ``bearloc/models`` query answered
-    afterwards proves they have all arrived (one link, in order).
+    The first query's ``engine.localize_each_json`` waits on a gate, so every
+    later query piles up in the worker's channel; a ``bearloc/models`` query
+    answered afterwards proves they have all arrived (one link, in order).
     """
     gate, first_in = threading.Event(), threading.Event()
-    real_json, real_batch = engine.localize_json, engine.localize_batch_json
-    batch_sizes: list[int] = []
+    real = engine.localize_each_json
+    group_sizes: list[int] = []
 
-    def held_json(q: wire.LocalizeQuery) -> bytes:
+    def held(queries: list[wire.LocalizeQuery]) -> list[bytes | BearlocError]:
         first_in.set()
         gate.wait(DEADLINE_S)  # hold the worker so the next queries pile up in its channel
-        return real_json(q)
+        return real(queries)
 
-    def spy_batch(b: wire.LocalizeBatch) -> list[bytes]:
-        batch_sizes.append(len(b.queries))
-        return real_batch(b)
+    def spy(queries: list[wire.LocalizeQuery]) -> list[bytes | BearlocError]:
+        group_sizes.append(len(queries))
+        return real(queries)
 
-    monkeypatch.setattr(engine, "localize_json", held_json)
-    monkeypatch.setattr(engine, "localize_batch_json", spy_batch)
+    monkeypatch.setattr(engine, "localize_each_json", held)
     first = client.get(wire.localize_key(), payload=json.dumps(GOOD), timeout=DEADLINE_S)
     assert first_in.wait(DEADLINE_S)
-    monkeypatch.setattr(engine, "localize_json", real_json)
+    monkeypatch.setattr(engine, "localize_each_json", spy)
     pending = [client.get(wire.localize_key(), payload=b, timeout=DEADLINE_S) for b in bodies]
     ask(client, wire.models_key())
     gate.set()
     assert len(list(first)) == 1
-    return [list(h) for h in pending], batch_sizes
+    return [list(h) for h in pending], group_sizes
 
 
 def _bodies(n: int) -> list[str]:
     return [json.dumps({"bearings": o.bearings, "robot_id": f"r{i}"}) for i, o in enumerate(survey(2, seed=8)[:n])]
 
 
-@pytest.mark.parametrize("with_bad", [False, True], ids=["all-valid", "two-bad"])
-def test_many_waiting_queries_are_answered_together_each_with_its_own_answer(
-    trained: Service, client: zenoh.Session, monkeypatch: pytest.MonkeyPatch, with_bad: bool
+BAD_IN_GROUP = {3: json.dumps({"bearings": [0.1]}), 5: "{", 7: json.dumps({"bearings": [0.1] * 5})}
+
+
+@pytest.mark.parametrize("with_bad", [False, True], ids=["all-valid", "three-bad"])
+@pytest.mark.parametrize("n", [8, LOCALIZE_COALESCE + 6], ids=["one-group", "two-groups"])
+def test_waiting_queries_are_scored_together_each_with_exactly_its_own_answer(
+    trained: Service, client: zenoh.Session, monkeypatch: pytest.MonkeyPatch, with_bad: bool, n: int
 ) -> None:
-    n = VECTORISE_FROM + 4
-    bodies = _bodies(n)
+    bodies = (_bodies(30) * 3)[:n]
     if with_bad:
         for i, body in BAD_IN_GROUP.items():
             bodies[i] = body
-    replies, batch_sizes = _hold_then_pile_up(trained.engine, client, monkeypatch, bodies)
+    replies, group_sizes = _hold_then_pile_up(trained.engine, client, monkeypatch, bodies)
     assert all(len(r) == 1 for r in replies)
     for i, (body, (reply,)) in enumerate(zip(bodies, replies, strict=True)):
-        if with_bad and i == 3:
+        if with_bad and i in (3, 7):  # wrong lengths: refused by the engine, each alone
             assert (err_json(reply).field, err_json(reply).status) == ("bearings", 422)
         elif with_bad and i == 5:
             assert "not JSON" in err_json(reply).error
-        else:
-            expected = trained.engine.localize(wire.LocalizeQuery.model_validate_json(body))
-            _assert_same_estimate(wire.Estimate.model_validate(ok_json(reply)), expected)
-    # one vectorised call for every parseable query (the unparseable one never reaches the engine)
-    assert batch_sizes == [n - 1 if with_bad else n]
-
-
-def test_a_few_waiting_queries_are_answered_one_by_one_exactly(
-    trained: Service, client: zenoh.Session, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    bodies = _bodies(VECTORISE_FROM - 1)
-    bodies[2] = json.dumps({"bearings": [0.1]})
-    replies, batch_sizes = _hold_then_pile_up(trained.engine, client, monkeypatch, bodies)
-    assert batch_sizes == []  # below VECTORISE_FROM: the single-query path for each
-    assert all(len(r) == 1 for r in replies)
-    for i, (body, (reply,)) in enumerate(zip(bodies, replies, strict=True)):
-        if i == 2:
-            assert (err_json(reply).field, err_json(reply).status) == ("bearings", 422)
-        else:  # the single-query path: the engine's own answer, bit for bit
+        else:  # scored among the others, yet bit for bit the engine's answer to it alone
             assert ok_json(reply) == trained.engine.localize(wire.LocalizeQuery.model_validate_json(body)).model_dump()
-    # the held first query is included in the ok count
-    _wait_for_counts(trained.engine, wire.localize_key(), ok=len(bodies), failed=1)
+    # one scoring call per group the worker took (at most LOCALIZE_COALESCE), holding every parseable query
+    assert sum(group_sizes) == n - int(with_bad) and max(group_sizes) <= LOCALIZE_COALESCE
+    assert len(group_sizes) == (1 if n <= LOCALIZE_COALESCE else 2)
+    failed = 3 if with_bad else 0
+    _wait_for_counts(trained.engine, wire.localize_key(), ok=1 + n - failed, failed=failed)
 
 
 def test_an_engine_failure_answers_500_and_the_worker_goes_on(

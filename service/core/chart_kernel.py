@@ -1,0 +1,205 @@
+"""Compiled scoring of a few bearing vectors under one missing pattern (numba).
+
+A localize query is one vector of a handful of bearings.  Scored with numpy it
+costs a dozen calls on 4-element arrays; on Python floats about 15 us warm and
+three times that with the cold caches a query meets between network requests.
+These kernels do the same arithmetic in one compiled call of about a
+microsecond per vector: :func:`score_rows` for what
+:class:`~service.core.metrics.FusedScorer` computes (the measure's scores, the
+Mahalanobis best cell and its squared distance) and :func:`weighted_rows` for
+the probability-weighted cell centres.
+
+The operations are those of the vectorised numpy path (``metrics._chart_features``,
+``metrics._normalise``, ``GaussianCells._joint_direct``): a row whose chart
+coordinates lie inside the safe band takes the quadratic-feature product, any
+other row wraps each residual; ``np.rint`` rounds half to even; log-likelihoods
+are clipped at :data:`EXP_FLOOR` before ``exp``.  Products and sums run in a
+fixed order per row, so a row's answer does not depend on the other rows of
+its call (a query answered in a group equals the same query answered alone, bit
+for bit), and equals the numpy path's up to floating-point rounding.
+
+Each kernel is compiled once, at import, for the one signature it is called
+with, and cached on disk (``__pycache__`` beside this file, or numba's user
+cache directory where that is not writable), so later processes load it in
+milliseconds.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, types
+from numpy.typing import NDArray
+
+#: ``output`` of the scorer -> the kernel's ``mode`` argument
+MODES = {"joint": 0, "log_proba": 1, "proba": 2}
+
+#: log-probabilities are clipped here before exp(): below about -708 exp() is subnormal and slow
+EXP_FLOOR = -700.0
+
+_TWO_PI = 2.0 * math.pi
+_F8_1D = "float64[::1]"
+_F8_2D = "float64[:, ::1]"
+_F8_3D = "float64[:, :, ::1]"
+_I8_1D = "intp[::1]"
+_SCORE_SIGNATURE = (
+    f"void({_F8_2D}, {_F8_1D}, {_F8_1D}, {_I8_1D}, {_I8_1D}, {_F8_2D}, {_F8_2D}, {_F8_3D}, {_F8_1D}, "
+    f"intp, intp, intp, {_I8_1D}, float64, {_F8_2D}, {_I8_1D}, {_F8_1D})"
+)
+
+
+@njit(cache=True, nogil=True)
+def _normalise_row(z: NDArray[np.float64], n: int, mode: int) -> None:  # pragma: no cover - compiled
+    """Turn the first ``n`` joint log-likelihoods of ``z`` into ``mode`` in place (see :func:`score_rows`)."""
+    if mode == 0:
+        return
+    top = z[0]
+    for r in range(1, n):
+        if z[r] > top:
+            top = z[r]
+    total = 0.0
+    for r in range(n):
+        v = z[r] - top
+        if not v > EXP_FLOOR:
+            v = EXP_FLOOR
+        if mode == 2:
+            v = math.exp(v)
+            total += v
+        else:
+            total += math.exp(v)
+        z[r] = v
+    if mode == 2:
+        inv = 1.0 / total
+        for r in range(n):
+            z[r] *= inv
+    else:
+        log_total = math.log(total)
+        for r in range(n):
+            z[r] -= log_total
+
+
+@njit(_SCORE_SIGNATURE, cache=True, nogil=True)
+def score_rows(
+    X: NDArray[np.float64],
+    centre: NDArray[np.float64],
+    bound: NDArray[np.float64],
+    pair_j: NDArray[np.intp],
+    pair_k: NDArray[np.intp],
+    weights_t: NDArray[np.float64],
+    means: NDArray[np.float64],
+    precisions: NDArray[np.float64],
+    joint_const: NDArray[np.float64],
+    n_usable: int,
+    maha_start: int,
+    mode: int,
+    cols: NDArray[np.intp],
+    fill: float,
+    out: NDArray[np.float64],
+    best: NDArray[np.intp],
+    d2: NDArray[np.float64],
+) -> None:  # pragma: no cover - compiled; exercised through FusedScorer
+    """Score ``B`` fully seen sub-vectors against the ``U`` usable cells of two stacked measures.
+
+    Rows ``0..U`` of the stacked arrays belong to the measure scored, rows
+    ``maha_start..maha_start + U`` to the Mahalanobis measure (the same rows when
+    ``maha_start`` is 0); ``R`` is ``U`` or ``2U``.
+
+    Args:
+        X: ``(B, s)`` bearings of the seen landmarks, rad.
+        centre, bound: ``(s,)`` the chart centre and the half-width of its safe band, rad.
+        pair_j, pair_k: ``(P,)`` the landmark pairs of the quadratic features.
+        weights_t: ``(R, P + s + 1)`` joint log-likelihood weights of the features.
+        means: ``(R, s)`` cell means, rad; ``precisions``: ``(R, s, s)``, rad⁻².
+        joint_const: ``(R,)`` log-normaliser plus log prior of each cell.
+        n_usable: ``U``; ``maha_start``: first Mahalanobis row.
+        mode: 0 joint log-likelihood, 1 log posterior, 2 posterior (see :data:`MODES`).
+        cols: ``(U,)`` the usable cells' indices among all ``K``; ``fill``: the score of the others.
+        out: ``(B, K)`` written with the measure's scores in ``mode``.
+        best: ``(B,)`` written with the first Mahalanobis best cell (0-based among all ``K``).
+        d2: ``(B,)`` written with its squared Mahalanobis distance.
+    """
+    n_rows_x, s = X.shape
+    n_pairs = pair_j.shape[0]
+    n_rows, n_feats = weights_t.shape
+    feats = np.empty(n_feats)
+    resid = np.empty(s)
+    z = np.empty(n_rows)
+    for i in range(n_rows_x):
+        on_chart = True
+        for j in range(s):
+            y = X[i, j] - centre[j]
+            y -= _TWO_PI * np.rint(y * (1.0 / _TWO_PI))
+            if abs(y) >= bound[j]:
+                on_chart = False
+                break
+            feats[n_pairs + j] = y
+        if on_chart:
+            for f in range(n_pairs):
+                feats[f] = feats[n_pairs + pair_j[f]] * feats[n_pairs + pair_k[f]]
+            feats[n_feats - 1] = 1.0
+            for r in range(n_rows):
+                acc = 0.0
+                for f in range(n_feats):
+                    acc += weights_t[r, f] * feats[f]
+                z[r] = acc
+        else:  # some residual may wrap: wrap each one, then the quadratic form
+            for r in range(n_rows):
+                for j in range(s):
+                    resid[j] = (X[i, j] - means[r, j] + math.pi) % _TWO_PI - math.pi
+                q = 0.0
+                for j in range(s):
+                    acc = 0.0
+                    for k in range(s):
+                        acc += precisions[r, j, k] * resid[k]
+                    q += resid[j] * acc
+                z[r] = joint_const[r] - 0.5 * q
+        b = 0
+        for r in range(1, n_usable):
+            if z[maha_start + r] > z[maha_start + b]:
+                b = r
+        best[i] = cols[b]
+        d2[i] = 2.0 * (joint_const[maha_start + b] - z[maha_start + b])
+        _normalise_row(z, n_usable, mode)
+        row = out[i]
+        if n_usable < row.shape[0]:
+            row[:] = fill
+        for r in range(n_usable):
+            row[cols[r]] = z[r]
+
+
+_F8_2D_ANY = [types.Array(types.float64, 2, "C", readonly=ro) for ro in (False, True)]
+
+
+# compiled for writable and read-only centres (a snapshot's arrays are read-only)
+@njit([types.void(_F8_2D_ANY[0], c, _F8_2D_ANY[0]) for c in _F8_2D_ANY], cache=True, nogil=True)
+def weighted_rows(
+    P: NDArray[np.float64], centres: NDArray[np.float64], out: NDArray[np.float64]
+) -> None:  # pragma: no cover - compiled
+    """``out = P @ centres`` row by row, each sum in cell order.
+
+    Args:
+        P: ``(m, K)`` weights (probabilities) per row.
+        centres: ``(K, d)`` points, e.g. cell centres in metres.
+        out: ``(m, d)`` written with the weighted sums.
+    """
+    m, K = P.shape
+    d = centres.shape[1]
+    for i in range(m):
+        for c in range(d):
+            acc = 0.0
+            for k in range(K):
+                acc += P[i, k] * centres[k, c]
+            out[i, c] = acc
+
+
+def weighted_centres(P: NDArray[np.float64], centres: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``P @ centres`` ``(m, d)`` through :func:`weighted_rows`: each row's sums in cell order, whatever ``m``.
+
+    Args:
+        P: ``(m, K)`` probabilities per row.
+        centres: ``(K, d)`` cell centres, metres.
+    """
+    out = np.empty((P.shape[0], centres.shape[1]))
+    weighted_rows(np.ascontiguousarray(P, dtype=np.float64), np.ascontiguousarray(centres, dtype=np.float64), out)
+    return out
