@@ -12,10 +12,14 @@ COPY pyproject.toml README.md ./
 COPY service ./service
 COPY client ./client
 COPY sim_robot ./sim_robot
+# numba compiles service/core/chart_kernel.py once, here, into a cache the service user owns (numba only
+# uses a cache folder it can write to); every container start then loads the kernels in milliseconds
+ENV NUMBA_CACHE_DIR=/var/cache/bearloc-numba
 RUN pip install . \
  && useradd --create-home --uid 10001 --shell /usr/sbin/nologin bearloc \
- && mkdir -p /data \
- && chown bearloc:bearloc /data
+ && mkdir -p /data "$NUMBA_CACHE_DIR" \
+ && python -c "import service.core.chart_kernel" \
+ && chown -R bearloc:bearloc /data "$NUMBA_CACHE_DIR"
 
 USER bearloc
 # The database lives on a volume; REST listens on every interface of the container.

@@ -8,8 +8,11 @@ so, when it is absent.
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 import yaml
@@ -69,3 +72,25 @@ def test_image_is_slim_non_root_and_health_checked() -> None:
     assert users and users[-1] not in ("root", "0")
     assert any(line.startswith("HEALTHCHECK") for line in lines)
     assert "/healthz" in (DOCKER / "Dockerfile").read_text()
+
+
+def test_the_image_build_compiles_the_kernels_into_the_cache_the_service_then_loads(tmp_path: Path) -> None:
+    """The Dockerfile's compile step, run here with its ``NUMBA_CACHE_DIR``; a second process loads, not compiles."""
+    text = (DOCKER / "Dockerfile").read_text().replace("\\\n", " ")
+    env_line = next(line for line in text.splitlines() if line.startswith("ENV NUMBA_CACHE_DIR="))
+    assert env_line.split("=", 1)[1].strip().startswith("/var/cache/")
+    compile_step = next(line for line in text.splitlines() if "import service.core.chart_kernel" in line)
+    code = compile_step.split('python -c "', 1)[1].split('"', 1)[0]
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path)}
+    subprocess.run([sys.executable, "-c", code], env=env, cwd=REPO, check=True, timeout=300)
+    assert any(tmp_path.rglob("*chart_kernel*.nbi")), "the build step wrote no numba cache"
+    probe = (
+        "from service.core import chart_kernel as k\n"
+        "for f in (k.score_rows, k.weighted_rows):\n"
+        "    print(sum(f.stats.cache_hits.values()), sum(f.stats.cache_misses.values()))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", probe], env=env, cwd=REPO, check=True, timeout=300, capture_output=True, text=True
+    )
+    hits_misses = [tuple(map(int, line.split())) for line in out.stdout.splitlines()]
+    assert hits_misses == [(1, 0), (2, 0)], out.stdout  # every signature loaded from the cache, none compiled
