@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -337,6 +337,12 @@ class GaussianCells:
         return d2, log_norm
 
 
+_F8 = NDArray[np.float64]
+_I8 = NDArray[np.intp]
+#: centre, bound, pair_j, pair_k, weights_t, means, precisions, joint_const, n_usable, maha_start
+_KernelArgs = tuple[_F8, _F8, _I8, _I8, _F8, _F8, _F8, _F8, int, int]
+
+
 @dataclass(frozen=True)
 class _FusedMarginal:
     """One missing pattern's weights for scoring a measure and the Mahalanobis measure with one product.
@@ -354,6 +360,13 @@ class _FusedMarginal:
     means: NDArray[np.float64]  # (R, s) cell means of the usable cells, rad
     precisions: NDArray[np.float64]  # (R, s, s) rad⁻²
     joint_const: NDArray[np.float64]  # (R,) log-normaliser plus log prior
+    # chart_kernel.score_rows's arguments after the rows, up to ``mode``: built once, passed on every query
+    kernel_args: _KernelArgs = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        m = self.measure
+        args = (m.centre, m.bound, m.pairs[0], m.pairs[1], self.weights_t, self.means, self.precisions)
+        object.__setattr__(self, "kernel_args", (*args, self.joint_const, self.n_usable, self.maha_rows.start))
 
     @property
     def shared(self) -> bool:
@@ -366,9 +379,11 @@ class _FusedMarginal:
         return self.maha_rows.stop - self.maha_rows.start
 
 
-@dataclass(frozen=True)
-class FusedScores:
+class FusedScores(NamedTuple):
     """Scores of ``m`` vectors under one measure plus their Mahalanobis best cell and distance.
+
+    A named tuple: built for every localize query, where a frozen dataclass's
+    ``__init__`` costs a microsecond.
 
     Attributes:
         scores: ``(m, K)`` the measure's output (joint, log posterior or posterior).
@@ -403,10 +418,13 @@ class FusedScorer:
     mahalanobis: GaussianCells
     _cache: dict[bytes, _FusedMarginal] = field(init=False, repr=False, default_factory=dict)
 
+    _all_seen_key: bytes = field(init=False, repr=False)
+
     def __post_init__(self) -> None:
         a, b = self.measure, self.mahalanobis
         if not (np.array_equal(a.cols, b.cols) and np.array_equal(a.centre, b.centre) and a.mean.shape == b.mean.shape):
             raise ValueError("fused scorers must share their cells and chart centre")
+        object.__setattr__(self, "_all_seen_key", a._all_seen_key)
 
     def _fused(self, seen: NDArray[np.bool_]) -> _FusedMarginal:
         """The stacked weights of the pattern ``seen`` ``(L,)``, cached per pattern."""
@@ -461,7 +479,8 @@ class FusedScorer:
                     target = rows[start:stop]
                     sub = X[np.ix_(rows[start:stop], marg.idx)]
                 if n <= KERNEL_ROWS:
-                    out[target], best[target], d2_best[target] = self._kernel_block(sub, fm, output)
+                    block = self._kernel_block(np.ascontiguousarray(sub), fm, output)
+                    out[target], best[target], d2_best[target] = block
                     continue
                 z, zh = self._joint_block(sub, fm)
                 b = np.argmax(zh, axis=0)  # read zh before normalising z, which may be a view of the same rows
@@ -497,17 +516,13 @@ class FusedScorer:
     def _kernel_block(
         self, sub: NDArray[np.float64], fm: _FusedMarginal, output: Output
     ) -> tuple[NDArray[np.float64], NDArray[np.intp], NDArray[np.float64]]:
-        """``(scores (B, K), Mahalanobis best cell (B,), its d² (B,))`` of ``sub`` ``(B, s)``, compiled."""
+        """``(scores (B, K), Mahalanobis best cell (B,), its d² (B,))`` of ``sub`` ``(B, s)`` (C order), compiled."""
         B = sub.shape[0]
         out = np.empty((B, self.measure.n_cells))
         best = np.empty(B, dtype=np.intp)
         d2 = np.empty(B)
-        m = fm.measure
-        score_rows(
-            np.ascontiguousarray(sub, dtype=np.float64), m.centre, m.bound, m.pairs[0], m.pairs[1], fm.weights_t,
-            fm.means, fm.precisions, fm.joint_const, fm.n_usable, fm.maha_rows.start, MODES[output],
-            self.measure.cols, 0.0 if output == "proba" else -math.inf, out, best, d2,
-        )  # fmt: skip
+        fill = 0.0 if output == "proba" else -math.inf
+        score_rows(sub, *fm.kernel_args, MODES[output], self.measure.cols, fill, out, best, d2)
         return out, best, d2
 
     def _score_one(self, x: NDArray[np.float64], output: Output) -> FusedScores:
@@ -524,7 +539,8 @@ class FusedScorer:
         bit for bit, what it gets alone or in any other small group; they equal the
         numpy path of :meth:`score` (groups over ``KERNEL_ROWS`` rows) up to rounding.
         """
-        keys = [bytes([v == v for v in x]) for x in rows]  # the cache key of each missing pattern (bool_ bytes)
+        # the cache key of each row's missing pattern (bool_ array bytes); a sum that is a number has no NaN
+        keys = [self._all_seen_key if (t := sum(x)) == t else bytes([v == v for v in x]) for x in rows]
         if keys.count(keys[0]) == len(rows):  # one pattern, the usual case: one call, no regrouping
             groups = {keys[0]: list(range(len(rows)))}
         else:
