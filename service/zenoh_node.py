@@ -61,6 +61,8 @@ log = logging.getLogger("bearloc.zenoh")
 SOURCE = "zenoh"
 #: most waiting localize queries the worker answers as one group (scored together: ``engine.localize_each_json``)
 LOCALIZE_COALESCE = 64
+#: the answer to a query that failed on a bug: no internals leak to the caller
+INTERNAL_ERROR = wire.ErrorReply(error="internal error", status=500)
 #: how long :meth:`ZenohNode.close` waits for each worker thread, seconds
 JOIN_TIMEOUT_S = 10.0
 _JSON = zenoh.Encoding.APPLICATION_JSON
@@ -455,13 +457,20 @@ class ZenohNode:
                 answers.append(b"")  # filled in below
                 singles.append((i, request))
         if singles:
-            try:
-                bodies: Sequence[bytes | BearlocError] = self._engine.localize_each_json([q for _, q in singles])
-            except BearlocError as e:  # no model yet: the same reason for every one
-                bodies = [e] * len(singles)
-            for (i, _), body in zip(singles, bodies, strict=True):
-                answers[i] = body if isinstance(body, bytes) else _from_bearloc(body, "rejected").reply()
+            for (i, _), body in zip(singles, self._localize_each([q for _, q in singles]), strict=True):
+                answers[i] = body
         return sum(_send(query, answer) for query, answer in zip(queries, answers, strict=True))
+
+    def _localize_each(self, requests: list[wire.LocalizeQuery]) -> list[bytes | wire.ErrorReply]:
+        """``engine.localize_each_json`` as reply bodies; never raises (a bug answers each query 500)."""
+        try:
+            bodies = self._engine.localize_each_json(requests)
+        except BearlocError as e:  # no model yet: the same reason for every one
+            return [_from_bearloc(e, "rejected").reply()] * len(requests)
+        except Exception:
+            log.exception("zenoh: localize of %d queries failed", len(requests))
+            return [INTERNAL_ERROR] * len(requests)
+        return [b if isinstance(b, bytes) else _from_bearloc(b, "rejected").reply() for b in bodies]
 
     def _count(self, key: str, ok: int, failed: int, started: float) -> None:
         """Count ``ok`` answers and ``failed`` ones (``reply_err``) on ``key``, each taking the time since ``started``.
@@ -550,7 +559,7 @@ def _compute(fn: Callable[[], BaseModel | bytes]) -> bytes | wire.ErrorReply:
         return _from_bearloc(e, "rejected").reply()
     except Exception:
         log.exception("zenoh: query failed")
-        return wire.ErrorReply(error="internal error", status=500)
+        return INTERNAL_ERROR
 
 
 def _from_bearloc(e: BearlocError, reason: str) -> RejectedInputError:

@@ -222,6 +222,23 @@ def test_waiting_queries_are_scored_together_each_with_exactly_its_own_answer(
     _wait_for_counts(trained.engine, wire.localize_key(), ok=1 + n - failed, failed=failed)
 
 
+def test_a_localize_failure_answers_500_and_the_worker_goes_on(
+    trained: Service, client: zenoh.Session, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    real = trained.engine.localize_each_json
+
+    def broken(queries: list[wire.LocalizeQuery]) -> list[bytes | BearlocError]:
+        raise RuntimeError("a bug")
+
+    monkeypatch.setattr(trained.engine, "localize_each_json", broken)
+    err = err_json(ask(client, wire.localize_key(), json.dumps(GOOD)))
+    assert (err.status, err.error) == (500, "internal error")  # no internals leak to the caller
+    monkeypatch.setattr(trained.engine, "localize_each_json", real)
+    assert ok_json(ask(client, wire.localize_key(), json.dumps(GOOD))) == json.loads(
+        trained.engine.localize_json(wire.LocalizeQuery(bearings=BEARINGS))
+    )
+
+
 def test_an_engine_failure_answers_500_and_the_worker_goes_on(
     trained: Service, client: zenoh.Session, monkeypatch: pytest.MonkeyPatch
 ) -> None:
