@@ -266,7 +266,6 @@ class Engine:
         the snapshot has no SOM part.
         """
         n = snap.world.n_landmarks
-        level = self.settings.model.unknown_level
         out: list[dict[str, Any] | BearlocError] = []
         rows: dict[str, tuple[list[int], list[list[float]]]] = {}
         for i, q in enumerate(queries):
@@ -279,12 +278,16 @@ class Engine:
                 out.append(e)
                 continue
             out.append({})  # filled in below
-            idx, xs = rows.setdefault(metric, ([], []))
-            idx.append(i)
-            xs.append(x)
+            group = rows.get(metric)
+            if group is None:
+                rows[metric] = ([i], [x])
+            else:
+                group[0].append(i)
+                group[1].append(x)
+        version = snap.version
         for metric, (idx, xs) in rows.items():
             try:
-                P, unknown = snap.classifier.predict_proba_unknown_rows(xs, metric, level)
+                P, unknown = snap.classifier.predict_proba_unknown_rows(xs, metric, self.settings.model.unknown_level)
             except BearlocError as e:
                 if len(idx) == 1:
                     out[idx[0]] = e
@@ -292,17 +295,15 @@ class Engine:
                 for i in idx:  # one query at fault: each answered alone, for its own answer or reason
                     out[i] = self._fields_each(snap, [queries[i]])[0]
                 continue
-            best = (P.argmax(axis=1) + 1).tolist()
             pos = weighted_centres(P, snap.centres).tolist()
-            probabilities = P.tolist()
-            for j, i in enumerate(idx):
+            for i, p, b, u, (px, py) in zip(idx, P.tolist(), P.argmax(axis=1).tolist(), unknown, pos, strict=True):
                 out[i] = {
-                    "cell": best[j],
-                    "probabilities": probabilities[j],
-                    "position": {"x": pos[j][0], "y": pos[j][1]},
-                    "unknown": unknown[j],
+                    "cell": b + 1,
+                    "probabilities": p,
+                    "position": {"x": px, "y": py},
+                    "unknown": u,
                     "metric": metric,
-                    "model_version": snap.version,
+                    "model_version": version,
                     "robot_id": queries[i].robot_id,
                     "t": None,
                     "neuron": None,
@@ -332,7 +333,10 @@ class Engine:
         infinities and NaN as ``null`` like the model's default), which saves
         building and validating an ``Estimate`` and its ``Position`` per request.
         """
-        return _raise_error(self.localize_each_json([q])[0])
+        snap = self._require_snapshot()
+        if snap.som is not None:
+            return self._localize_one(snap, q).model_dump_json().encode()
+        return to_json(_raise_error(self._fields_each(snap, [q])[0]), inf_nan_mode="null")
 
     def localize_each_json(self, queries: Sequence[wire.LocalizeQuery]) -> list[bytes | BearlocError]:
         """Each query's :meth:`localize_json` bytes, or the error it alone raises, all from the same snapshot.

@@ -450,13 +450,13 @@ class CellClassifier:
         if not (0.0 < level < 1.0):
             raise InvalidInputError(f"level must lie in (0, 1), got {level!r}", field="level")
         fitted = self._ready_model(metric)
+        n = self.n_landmarks_
         seen: list[int] = []
         for x in rows:
-            if len(x) != self.n_landmarks_:
-                raise InvalidInputError(
-                    f"expected {self.n_landmarks_} bearings per vector, got {len(x)}", field="bearings"
-                )
-            seen.append(count_seen(x))
+            if len(x) != n:
+                raise InvalidInputError(f"expected {n} bearings per vector, got {len(x)}", field="bearings")
+            t = sum(x)
+            seen.append(n if t - t == 0.0 else count_seen(x))  # a finite sum: nothing unseen, nothing infinite
         scores = fitted.fused[metric].score_rows(rows, "proba")
         thresholds = self._unknown_thresholds(level)
         return scores.scores, [d2 > thresholds[k] for d2, k in zip(scores.d2_best.tolist(), seen, strict=True)]

@@ -539,14 +539,15 @@ class FusedScorer:
         bit for bit, what it gets alone or in any other small group; they equal the
         numpy path of :meth:`score` (groups over ``KERNEL_ROWS`` rows) up to rounding.
         """
-        # the cache key of each row's missing pattern (bool_ array bytes); a sum that is a number has no NaN
-        keys = [self._all_seen_key if (t := sum(x)) == t else bytes([v == v for v in x]) for x in rows]
-        if keys.count(keys[0]) == len(rows):  # one pattern, the usual case: one call, no regrouping
-            groups = {keys[0]: list(range(len(rows)))}
-        else:
-            groups = {}
-            for i, key in enumerate(keys):
-                groups.setdefault(key, []).append(i)
+        total = sum([sum(x) for x in rows])
+        if total == total:  # a sum that is a number: no NaN, every landmark seen (the usual case): one call
+            fm = self._cache.get(self._all_seen_key)
+            if fm is None:
+                fm = self._fused(np.ones(len(rows[0]), dtype=np.bool_))
+            return FusedScores(*self._kernel_block(np.array(rows), fm, output))
+        groups: dict[bytes, list[int]] = {}
+        for i, x in enumerate(rows):  # the cache key of each row's missing pattern (bool_ array bytes)
+            groups.setdefault(bytes([v == v for v in x]), []).append(i)
         parts = []
         for key, idx in groups.items():
             fm = self._cache.get(key)
