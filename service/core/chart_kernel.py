@@ -18,10 +18,13 @@ fixed order per row, so a row's answer does not depend on the other rows of
 its call (a query answered in a group equals the same query answered alone, bit
 for bit), and equals the numpy path's up to floating-point rounding.
 
-Each kernel is compiled once, at import, for the one signature it is called
-with, and cached on disk (``__pycache__`` beside this file, or numba's user
-cache directory where that is not writable), so later processes load it in
-milliseconds.
+Each kernel is compiled once, at import, for the signatures it is called
+with, and cached on disk (``$NUMBA_CACHE_DIR`` when set, else ``__pycache__``
+beside this file, else numba's user cache directory: the first of them numba
+may write to), so later processes load it in a tenth of a second instead of
+compiling for a second and a half.  The kernels release the GIL while they run,
+as the numpy calls they replace did, so a flood of queries still lets the ingest
+and training threads in.
 """
 
 from __future__ import annotations
