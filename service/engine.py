@@ -228,27 +228,10 @@ class Engine:
         neurons = neuron_fields(snap.som, X, metric, level)
         # one scoring pass for the posterior and the unknown-place test (the Mahalanobis best cell and d²)
         P, unknown = snap.classifier.predict_proba_unknown(X, metric, level)
-        best = (np.argmax(P, axis=1) + 1).tolist()
-        pos = weighted_centres(P, snap.centres).tolist()  # row by row: a row's position never depends on the others
-        probabilities = P.tolist()
-        unknown_list = unknown.tolist()
-        version = snap.version
-        return [
-            {
-                "cell": best[i],
-                "probabilities": probabilities[i],
-                "position": {"x": pos[i][0], "y": pos[i][1]},
-                "unknown": unknown_list[i],
-                "metric": metric,
-                "model_version": version,
-                "robot_id": tags[i][0],
-                "t": tags[i][1],
-                "neuron": None,
-                "neuron_probabilities": None,
-                **neurons[i],
-            }
-            for i in range(X.shape[0])
-        ]
+        rows = _cell_rows(snap, metric, P, unknown.tolist(), tags)
+        for row, neuron in zip(rows, neurons, strict=True):
+            row.update(neuron)  # the SOM part's fields, in place (the key order stays the model's)
+        return rows
 
     def _fields_each(
         self, snap: Snapshot, queries: Sequence[wire.LocalizeQuery]
@@ -284,7 +267,6 @@ class Engine:
             else:
                 group[0].append(i)
                 group[1].append(x)
-        version = snap.version
         for metric, (idx, xs) in rows.items():
             try:
                 P, unknown = snap.classifier.predict_proba_unknown_rows(xs, metric, self.settings.model.unknown_level)
@@ -295,20 +277,9 @@ class Engine:
                 for i in idx:  # one query at fault: each answered alone, for its own answer or reason
                     out[i] = self._fields_each(snap, [queries[i]])[0]
                 continue
-            pos = weighted_centres(P, snap.centres).tolist()
-            for i, p, b, u, (px, py) in zip(idx, P.tolist(), P.argmax(axis=1).tolist(), unknown, pos, strict=True):
-                out[i] = {
-                    "cell": b + 1,
-                    "probabilities": p,
-                    "position": {"x": px, "y": py},
-                    "unknown": u,
-                    "metric": metric,
-                    "model_version": version,
-                    "robot_id": queries[i].robot_id,
-                    "t": None,
-                    "neuron": None,
-                    "neuron_probabilities": None,
-                }
+            tags = [(queries[i].robot_id, None) for i in idx]
+            for i, row in zip(idx, _cell_rows(snap, metric, P, unknown, tags), strict=True):
+                out[i] = row
         return out
 
     def _localize_one(self, snap: Snapshot, q: wire.LocalizeQuery) -> wire.Estimate:
@@ -935,6 +906,38 @@ def _rows(X: NDArray[np.float64], idx: list[int]) -> NDArray[np.float64]:
     """The rows ``idx`` (increasing, distinct, as :func:`_by_metric` gives them) of ``X``; ``X`` itself, no copy,
     when that is every row."""
     return X if len(idx) == X.shape[0] else X[idx]
+
+
+def _cell_rows(
+    snap: Snapshot,
+    metric: str,
+    P: NDArray[np.float64],
+    unknown: Sequence[bool],
+    tags: Sequence[tuple[str | None, float | None]],
+) -> list[dict[str, Any]]:
+    """The fields of each row's :class:`wire.Estimate` (model field order) from its posterior ``P`` ``(m, K)``.
+
+    The most probable cell, the probability-weighted cell centre (row by row, so a
+    row's position never depends on the others), the unknown flag and the tags
+    ``(robot_id, t)``; the SOM fields are ``None`` (the caller fills them in).
+    """
+    pos = weighted_centres(P, snap.centres).tolist()
+    best = P.argmax(axis=1).tolist()
+    return [
+        {
+            "cell": b + 1,
+            "probabilities": p,
+            "position": {"x": px, "y": py},
+            "unknown": u,
+            "metric": metric,
+            "model_version": snap.version,
+            "robot_id": robot_id,
+            "t": t,
+            "neuron": None,
+            "neuron_probabilities": None,
+        }
+        for p, b, u, (px, py), (robot_id, t) in zip(P.tolist(), best, unknown, pos, tags, strict=True)
+    ]
 
 
 _T = TypeVar("_T")

@@ -408,9 +408,9 @@ class CellClassifier:
         """
         fitted = self._ready_model(metric)
         one = single_vector(X, self.n_landmarks_)
-        if one is not None:
-            values, _, d2_one = fitted.fused[metric].score_one(one[0], "proba")
-            return np.array([values]), np.array([d2_one]), np.array([one[1]], dtype=np.int64)
+        if one is not None:  # no numpy scan of one vector: see FusedScorer.score_rows
+            scores = fitted.fused[metric].score_rows([one[0]], "proba")
+            return scores.scores, scores.d2_best, np.array([one[1]], dtype=np.int64)
         Xv, has_nan = check_query(X, self.n_landmarks_)
         fused = fitted.fused[metric].score(Xv, "proba", has_nan)
         n = Xv.shape[1]
@@ -429,9 +429,9 @@ class CellClassifier:
             raise InvalidInputError(f"level must lie in (0, 1), got {level!r}", field="level")
         fitted = self._ready_model(metric)
         one = single_vector(X, self.n_landmarks_)
-        if one is not None:  # plain floats throughout: see FusedScorer.score_one
-            values, _, d2_one = fitted.fused[metric].score_one(one[0], "proba")
-            return np.array([values]), np.array([d2_one > self._unknown_thresholds(level)[one[1]]])
+        if one is not None:  # no numpy scan of one vector: see FusedScorer.score_rows
+            scores = fitted.fused[metric].score_rows([one[0]], "proba")
+            return scores.scores, np.array([scores.d2_best[0] > self._unknown_thresholds(level)[one[1]]])
         proba, d2, dof = self.predict_proba_distance(X, metric)
         return proba, self._unknown_mask(d2, dof, level)
 

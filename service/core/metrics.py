@@ -554,7 +554,7 @@ class FusedScorer:
             if fm is None:
                 fm = self._fused(np.frombuffer(key, dtype=np.bool_).copy())
             if fm.measure.all_seen:
-                sub = np.array(rows if len(groups) == 1 else [rows[i] for i in idx])
+                sub = np.array([rows[i] for i in idx])
             else:
                 sub = np.array([[v for v in rows[i] if v == v] for i in idx])
             parts.append((idx, self._kernel_block(sub, fm, output)))
@@ -566,11 +566,3 @@ class FusedScorer:
         for idx, (values, b, d2) in parts:
             out[idx], best[idx], d2_best[idx] = values, b, d2
         return FusedScores(out, best, d2_best)
-
-    def score_one(self, x: list[float], output: Output = "proba") -> tuple[list[float], int, float]:
-        """One vector ``x`` (``L`` plain floats): ``(K scores, Mahalanobis best cell (0-based), its d²)``.
-
-        :meth:`score_rows` of ``[x]``.
-        """
-        scores = self.score_rows([x], output)
-        return scores.scores[0].tolist(), int(scores.best[0]), float(scores.d2_best[0])
