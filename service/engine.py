@@ -241,8 +241,8 @@ class Engine:
         The path of single queries (one REST request, or the few a zenoh worker
         finds waiting) on a snapshot without a SOM part: bearings converted as
         Python floats, the queries of each measure scored together by
-        :meth:`CellClassifier.predict_proba_unknown_rows` (compiled, one call per
-        missing pattern), positions by :func:`weighted_centres`.  A query's answer
+        :meth:`CellClassifier.locate_rows` (compiled, one call per missing
+        pattern, best cells and weighted cell centres included).  A query's answer
         does not depend on the others and equals, bit for bit, what
         :meth:`_estimates` gives its row alone.  The checks and errors are those of
         the vectorised path, each query getting its own; the caller checks that
@@ -269,7 +269,9 @@ class Engine:
                 group[1].append(x)
         for metric, (idx, xs) in rows.items():
             try:
-                P, unknown = snap.classifier.predict_proba_unknown_rows(xs, metric, self.settings.model.unknown_level)
+                located, unknown = snap.classifier.locate_rows(
+                    xs, metric, self.settings.model.unknown_level, snap.centres
+                )
             except BearlocError as e:
                 if len(idx) == 1:
                     out[idx[0]] = e
@@ -278,7 +280,7 @@ class Engine:
                     out[i] = self._fields_each(snap, [queries[i]])[0]
                 continue
             tags = [(queries[i].robot_id, None) for i in idx]
-            for i, row in zip(idx, _cell_rows(snap, metric, P, unknown, tags), strict=True):
+            for i, row in zip(idx, _fields(snap, metric, *located[:3], unknown, tags), strict=True):
                 out[i] = row
         return out
 
@@ -917,12 +919,28 @@ def _cell_rows(
 ) -> list[dict[str, Any]]:
     """The fields of each row's :class:`wire.Estimate` (model field order) from its posterior ``P`` ``(m, K)``.
 
-    The most probable cell, the probability-weighted cell centre (row by row, so a
-    row's position never depends on the others), the unknown flag and the tags
-    ``(robot_id, t)``; the SOM fields are ``None`` (the caller fills them in).
+    The most probable cell and the probability-weighted cell centre (row by row,
+    so a row's position never depends on the others) come from ``P``; see :func:`_fields`.
     """
-    pos = weighted_centres(P, snap.centres).tolist()
-    best = P.argmax(axis=1).tolist()
+    return _fields(snap, metric, P, P.argmax(axis=1), weighted_centres(P, snap.centres), unknown, tags)
+
+
+def _fields(
+    snap: Snapshot,
+    metric: str,
+    P: NDArray[np.float64],
+    cell: NDArray[np.intp],
+    position: NDArray[np.float64],
+    unknown: Sequence[bool],
+    tags: Sequence[tuple[str | None, float | None]],
+) -> list[dict[str, Any]]:
+    """The fields of each row's :class:`wire.Estimate` (model field order) as plain values.
+
+    From the posterior ``P`` ``(m, K)``, the 0-based most probable cell ``cell``
+    ``(m,)``, the weighted cell centre ``position`` ``(m, 2)`` metres, the
+    unknown flags and the tags ``(robot_id, t)``; the SOM fields are ``None``
+    (the caller fills them in).
+    """
     return [
         {
             "cell": b + 1,
@@ -936,7 +954,9 @@ def _cell_rows(
             "neuron": None,
             "neuron_probabilities": None,
         }
-        for p, b, u, (px, py), (robot_id, t) in zip(P.tolist(), best, unknown, pos, tags, strict=True)
+        for p, b, u, (px, py), (robot_id, t) in zip(
+            P.tolist(), cell.tolist(), unknown, position.tolist(), tags, strict=True
+        )
     ]
 
 

@@ -6,8 +6,12 @@ three times that with the cold caches a query meets between network requests.
 These kernels do the same arithmetic in one compiled call of about a
 microsecond per vector: :func:`score_rows` for what
 :class:`~service.core.metrics.FusedScorer` computes (the measure's scores, the
-Mahalanobis best cell and its squared distance) and :func:`weighted_rows` for
-the probability-weighted cell centres.
+Mahalanobis best cell and its squared distance), :func:`weighted_rows` for
+the probability-weighted cell centres, and :func:`locate_rows` for everything a
+localize answer needs in one call (the posterior, its best cell, its weighted
+centre and the distance for the unknown-place test).  Each call from Python
+costs a few microseconds of argument checks before the compiled code runs, and
+three times that with cold caches, so the localize path makes one call, not three.
 
 The operations are those of the vectorised numpy path (``metrics._chart_features``,
 ``metrics._normalise``, ``GaussianCells._joint_direct``): a row whose chart
@@ -50,6 +54,13 @@ _SCORE_SIGNATURE = (
     f"void({_F8_2D}, {_F8_1D}, {_F8_1D}, {_I8_1D}, {_I8_1D}, {_F8_2D}, {_F8_2D}, {_F8_3D}, {_F8_1D}, "
     f"intp, intp, intp, {_I8_1D}, float64, {_F8_2D}, {_I8_1D}, {_F8_1D})"
 )
+# the centres are read-only (a snapshot's arrays are); numba passes writable arrays to a read-only argument
+_LOCATE_SIGNATURE = types.void(
+    *(types.Array(types.float64, 2, "C"), types.float64[::1], types.float64[::1], types.intp[::1], types.intp[::1]),
+    *(types.float64[:, ::1], types.float64[:, ::1], types.float64[:, :, ::1], types.float64[::1]),
+    *(types.intp, types.intp, types.intp[::1], types.Array(types.float64, 2, "C", readonly=True)),
+    *(types.float64[:, ::1], types.intp[::1], types.float64[:, ::1], types.float64[::1]),
+)
 
 
 @njit(cache=True, nogil=True)
@@ -80,6 +91,82 @@ def _normalise_row(z: NDArray[np.float64], n: int, mode: int) -> None:  # pragma
         log_total = math.log(total)
         for r in range(n):
             z[r] -= log_total
+
+
+@njit(cache=True, nogil=True)
+def _joint_row(
+    x: NDArray[np.float64],
+    centre: NDArray[np.float64],
+    bound: NDArray[np.float64],
+    pair_j: NDArray[np.intp],
+    pair_k: NDArray[np.intp],
+    weights_t: NDArray[np.float64],
+    means: NDArray[np.float64],
+    precisions: NDArray[np.float64],
+    joint_const: NDArray[np.float64],
+    feats: NDArray[np.float64],
+    resid: NDArray[np.float64],
+    z: NDArray[np.float64],
+) -> None:  # pragma: no cover - compiled
+    """Write into ``z`` ``(R,)`` the joint log-likelihoods of one fully seen sub-vector ``x`` ``(s,)``, rad.
+
+    The arrays are those of :func:`score_rows`; ``feats`` ``(P + s + 1,)`` and
+    ``resid`` ``(s,)`` are scratch space.
+    """
+    s = x.shape[0]
+    n_pairs = pair_j.shape[0]
+    n_rows, n_feats = weights_t.shape
+    on_chart = True
+    for j in range(s):
+        y = x[j] - centre[j]
+        y -= _TWO_PI * np.rint(y * (1.0 / _TWO_PI))
+        if abs(y) >= bound[j]:
+            on_chart = False
+            break
+        feats[n_pairs + j] = y
+    if on_chart:
+        for f in range(n_pairs):
+            feats[f] = feats[n_pairs + pair_j[f]] * feats[n_pairs + pair_k[f]]
+        feats[n_feats - 1] = 1.0
+        for r in range(n_rows):
+            acc = 0.0
+            for f in range(n_feats):
+                acc += weights_t[r, f] * feats[f]
+            z[r] = acc
+    else:  # some residual may wrap: wrap each one, then the quadratic form
+        for r in range(n_rows):
+            for j in range(s):
+                resid[j] = (x[j] - means[r, j] + math.pi) % _TWO_PI - math.pi
+            q = 0.0
+            for j in range(s):
+                acc = 0.0
+                for k in range(s):
+                    acc += precisions[r, j, k] * resid[k]
+                q += resid[j] * acc
+            z[r] = joint_const[r] - 0.5 * q
+
+
+@njit(cache=True, nogil=True)
+def _mahalanobis_best(
+    z: NDArray[np.float64], n_usable: int, maha_start: int, joint_const: NDArray[np.float64]
+) -> tuple[int, float]:  # pragma: no cover - compiled
+    """``(first best usable cell among the U, its squared Mahalanobis distance)`` from the joints ``z``."""
+    b = 0
+    for r in range(1, n_usable):
+        if z[maha_start + r] > z[maha_start + b]:
+            b = r
+    return b, 2.0 * (joint_const[maha_start + b] - z[maha_start + b])
+
+
+@njit(cache=True, nogil=True)
+def _write_row(
+    z: NDArray[np.float64], n_usable: int, cols: NDArray[np.intp], fill: float, row: NDArray[np.float64]
+) -> None:  # pragma: no cover - compiled
+    """Spread the ``U`` usable cells' scores ``z[:U]`` over the ``K`` cells of ``row``, ``fill`` elsewhere."""
+    if n_usable < row.shape[0]:
+        row[:] = fill
+    for r in range(n_usable):
+        row[cols[r]] = z[r]
 
 
 @njit(_SCORE_SIGNATURE, cache=True, nogil=True)
@@ -122,53 +209,77 @@ def score_rows(
         best: ``(B,)`` written with the first Mahalanobis best cell (0-based among all ``K``).
         d2: ``(B,)`` written with its squared Mahalanobis distance.
     """
-    n_rows_x, s = X.shape
-    n_pairs = pair_j.shape[0]
-    n_rows, n_feats = weights_t.shape
-    feats = np.empty(n_feats)
+    s = X.shape[1]
+    feats = np.empty(weights_t.shape[1])
     resid = np.empty(s)
-    z = np.empty(n_rows)
-    for i in range(n_rows_x):
-        on_chart = True
-        for j in range(s):
-            y = X[i, j] - centre[j]
-            y -= _TWO_PI * np.rint(y * (1.0 / _TWO_PI))
-            if abs(y) >= bound[j]:
-                on_chart = False
-                break
-            feats[n_pairs + j] = y
-        if on_chart:
-            for f in range(n_pairs):
-                feats[f] = feats[n_pairs + pair_j[f]] * feats[n_pairs + pair_k[f]]
-            feats[n_feats - 1] = 1.0
-            for r in range(n_rows):
-                acc = 0.0
-                for f in range(n_feats):
-                    acc += weights_t[r, f] * feats[f]
-                z[r] = acc
-        else:  # some residual may wrap: wrap each one, then the quadratic form
-            for r in range(n_rows):
-                for j in range(s):
-                    resid[j] = (X[i, j] - means[r, j] + math.pi) % _TWO_PI - math.pi
-                q = 0.0
-                for j in range(s):
-                    acc = 0.0
-                    for k in range(s):
-                        acc += precisions[r, j, k] * resid[k]
-                    q += resid[j] * acc
-                z[r] = joint_const[r] - 0.5 * q
-        b = 0
-        for r in range(1, n_usable):
-            if z[maha_start + r] > z[maha_start + b]:
-                b = r
+    z = np.empty(weights_t.shape[0])
+    for i in range(X.shape[0]):
+        _joint_row(X[i], centre, bound, pair_j, pair_k, weights_t, means, precisions, joint_const, feats, resid, z)
+        b, d2[i] = _mahalanobis_best(z, n_usable, maha_start, joint_const)
         best[i] = cols[b]
-        d2[i] = 2.0 * (joint_const[maha_start + b] - z[maha_start + b])
         _normalise_row(z, n_usable, mode)
-        row = out[i]
-        if n_usable < row.shape[0]:
-            row[:] = fill
-        for r in range(n_usable):
-            row[cols[r]] = z[r]
+        _write_row(z, n_usable, cols, fill, out[i])
+
+
+@njit(_LOCATE_SIGNATURE, cache=True, nogil=True)
+def locate_rows(
+    X: NDArray[np.float64],
+    centre: NDArray[np.float64],
+    bound: NDArray[np.float64],
+    pair_j: NDArray[np.intp],
+    pair_k: NDArray[np.intp],
+    weights_t: NDArray[np.float64],
+    means: NDArray[np.float64],
+    precisions: NDArray[np.float64],
+    joint_const: NDArray[np.float64],
+    n_usable: int,
+    maha_start: int,
+    cols: NDArray[np.intp],
+    centres: NDArray[np.float64],
+    proba: NDArray[np.float64],
+    cell: NDArray[np.intp],
+    position: NDArray[np.float64],
+    d2: NDArray[np.float64],
+) -> None:  # pragma: no cover - compiled; exercised through FusedScorer.locate_rows
+    """What a localize answer needs of ``B`` fully seen sub-vectors, in one call.
+
+    :func:`score_rows` in ``proba`` mode (fill 0), then for each row the most
+    probable cell (the first maximum, as ``numpy.argmax``) and the
+    probability-weighted cell centre (as :func:`weighted_rows`): bit for bit
+    what those three give, one dispatch instead of three.
+
+    Args:
+        X ... cols: as for :func:`score_rows`.
+        centres: ``(K, d)`` cell centres, metres.
+        proba: ``(B, K)`` written with the posterior of each row.
+        cell: ``(B,)`` written with the most probable cell, 0-based.
+        position: ``(B, d)`` written with ``proba @ centres``, each sum in cell order.
+        d2: ``(B,)`` written with the squared Mahalanobis distance to the Mahalanobis best cell.
+    """
+    s = X.shape[1]
+    K, d = centres.shape
+    feats = np.empty(weights_t.shape[1])
+    resid = np.empty(s)
+    z = np.empty(weights_t.shape[0])
+    for i in range(X.shape[0]):
+        _joint_row(X[i], centre, bound, pair_j, pair_k, weights_t, means, precisions, joint_const, feats, resid, z)
+        _, d2[i] = _mahalanobis_best(z, n_usable, maha_start, joint_const)
+        _normalise_row(z, n_usable, 2)
+        row = proba[i]
+        _write_row(z, n_usable, cols, 0.0, row)
+        top = 0
+        for k in range(K):
+            if row[k] != row[k]:  # numpy.argmax returns the first NaN
+                top = k
+                break
+            if row[k] > row[top]:
+                top = k
+        cell[i] = top
+        for c in range(d):
+            acc = 0.0
+            for k in range(K):
+                acc += row[k] * centres[k, c]
+            position[i, c] = acc
 
 
 _F8_2D_ANY = [types.Array(types.float64, 2, "C", readonly=ro) for ro in (False, True)]

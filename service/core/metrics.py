@@ -36,7 +36,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .angles import TWO_PI, circular_mean, wrap
-from .chart_kernel import EXP_FLOOR, MODES, score_rows
+from .chart_kernel import EXP_FLOOR, MODES, locate_rows, score_rows
 
 LOG_2PI = math.log(2.0 * math.pi)
 
@@ -396,6 +396,26 @@ class FusedScores(NamedTuple):
     d2_best: NDArray[np.float64]
 
 
+#: rows of one missing pattern: (their indices, or None for every row; the pattern's weights; their seen bearings)
+_RowGroup = tuple[list[int] | None, _FusedMarginal, NDArray[np.float64]]
+
+
+class FusedLocation(NamedTuple):
+    """What a localize answer needs of ``m`` vectors: see :meth:`FusedScorer.locate_rows`.
+
+    Attributes:
+        proba: ``(m, K)`` posterior under the measure.
+        cell: ``(m,)`` 0-based most probable cell (first maximum of ``proba``).
+        position: ``(m, d)`` ``proba @ centres``, in the centres' unit.
+        d2_best: ``(m,)`` squared Mahalanobis distance to the Mahalanobis best cell (over the seen landmarks).
+    """
+
+    proba: NDArray[np.float64]
+    cell: NDArray[np.intp]
+    position: NDArray[np.float64]
+    d2_best: NDArray[np.float64]
+
+
 @dataclass(frozen=True)
 class FusedScorer:
     """Score with ``measure`` and find the Mahalanobis best cell and distance in one pass.
@@ -529,6 +549,33 @@ class FusedScorer:
         """:meth:`score` of one vector ``x`` ``(L,)`` through :meth:`score_rows`."""
         return self.score_rows([x.tolist()], output)
 
+    def _row_groups(self, rows: list[list[float]]) -> list[_RowGroup]:
+        """``rows`` grouped by missing pattern: ``(their indices, or None for all, the pattern's weights, (B, s))``.
+
+        The sub-vectors hold each group's seen bearings, C order.  No numpy scan:
+        a finite total means every row sees every landmark (the usual case, one group).
+        """
+        total = sum([sum(x) for x in rows])
+        if total == total:  # a sum that is a number: no NaN, every landmark seen
+            fm = self._cache.get(self._all_seen_key)
+            if fm is None:
+                fm = self._fused(np.ones(len(rows[0]), dtype=np.bool_))
+            return [(None, fm, np.array(rows))]
+        patterns: dict[bytes, list[int]] = {}
+        for i, x in enumerate(rows):  # the cache key of each row's missing pattern (bool_ array bytes)
+            patterns.setdefault(bytes([v == v for v in x]), []).append(i)
+        groups: list[_RowGroup] = []
+        for key, idx in patterns.items():
+            fm = self._cache.get(key)
+            if fm is None:
+                fm = self._fused(np.frombuffer(key, dtype=np.bool_).copy())
+            if fm.measure.all_seen:
+                sub = np.array([rows[i] for i in idx])
+            else:
+                sub = np.array([[v for v in rows[i] if v == v] for i in idx])
+            groups.append((idx if len(patterns) > 1 else None, fm, sub))
+        return groups
+
     def score_rows(self, rows: list[list[float]], output: Output = "proba") -> FusedScores:
         """:meth:`score` of a few vectors given as plain floats, every pattern group through the compiled kernel.
 
@@ -539,30 +586,41 @@ class FusedScorer:
         bit for bit, what it gets alone or in any other small group; they equal the
         numpy path of :meth:`score` (groups over ``KERNEL_ROWS`` rows) up to rounding.
         """
-        total = sum([sum(x) for x in rows])
-        if total == total:  # a sum that is a number: no NaN, every landmark seen (the usual case): one call
-            fm = self._cache.get(self._all_seen_key)
-            if fm is None:
-                fm = self._fused(np.ones(len(rows[0]), dtype=np.bool_))
-            return FusedScores(*self._kernel_block(np.array(rows), fm, output))
-        groups: dict[bytes, list[int]] = {}
-        for i, x in enumerate(rows):  # the cache key of each row's missing pattern (bool_ array bytes)
-            groups.setdefault(bytes([v == v for v in x]), []).append(i)
-        parts = []
-        for key, idx in groups.items():
-            fm = self._cache.get(key)
-            if fm is None:
-                fm = self._fused(np.frombuffer(key, dtype=np.bool_).copy())
-            if fm.measure.all_seen:
-                sub = np.array([rows[i] for i in idx])
-            else:
-                sub = np.array([[v for v in rows[i] if v == v] for i in idx])
-            parts.append((idx, self._kernel_block(sub, fm, output)))
-        if len(parts) == 1:
-            return FusedScores(*parts[0][1])
+        groups = self._row_groups(rows)
+        if len(groups) == 1:
+            return FusedScores(*self._kernel_block(groups[0][2], groups[0][1], output))
         out = np.empty((len(rows), self.measure.n_cells))
         best = np.empty(len(rows), dtype=np.intp)
         d2_best = np.empty(len(rows))
-        for idx, (values, b, d2) in parts:
-            out[idx], best[idx], d2_best[idx] = values, b, d2
+        for idx, fm, sub in groups:
+            out[idx], best[idx], d2_best[idx] = self._kernel_block(sub, fm, output)
         return FusedScores(out, best, d2_best)
+
+    def locate_rows(self, rows: list[list[float]], centres: NDArray[np.float64]) -> FusedLocation:
+        """:meth:`score_rows` in ``proba`` mode plus each row's most probable cell and weighted centre.
+
+        One compiled call per missing pattern (:func:`~service.core.chart_kernel.locate_rows`)
+        gives what a localize answer needs, bit for bit equal to ``score_rows(rows,
+        "proba")``, ``numpy.argmax`` of its posterior and
+        :func:`~service.core.chart_kernel.weighted_centres` of it; a row's answer
+        does not depend on the others.
+
+        Args:
+            rows: ``m`` vectors of ``L`` bearings (radians, NaN = unseen, each seeing a landmark).
+            centres: ``(K, d)`` C-ordered float centres of the cells (metres).
+        """
+        m, K = len(rows), self.measure.n_cells
+        proba = np.empty((m, K))
+        cell = np.empty(m, dtype=np.intp)
+        position = np.empty((m, centres.shape[1]))
+        d2 = np.empty(m)
+        cols = self.measure.cols
+        for idx, fm, sub in self._row_groups(rows):
+            if idx is None:
+                locate_rows(sub, *fm.kernel_args, cols, centres, proba, cell, position, d2)
+                break
+            B = len(idx)
+            p, c, pos, d = np.empty((B, K)), np.empty(B, dtype=np.intp), np.empty((B, centres.shape[1])), np.empty(B)
+            locate_rows(sub, *fm.kernel_args, cols, centres, p, c, pos, d)
+            proba[idx], cell[idx], position[idx], d2[idx] = p, c, pos, d
+        return FusedLocation(proba, cell, position, d2)

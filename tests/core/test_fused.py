@@ -7,6 +7,7 @@ import pytest
 from numpy.typing import NDArray
 
 from service.core.angles import wrap
+from service.core.chart_kernel import weighted_centres
 from service.core.classifier import MEASURES, CellClassifier
 from service.core.errors import InvalidInputError
 from service.core.metrics import KERNEL_ROWS, FusedScorer
@@ -90,6 +91,39 @@ def test_small_groups_take_the_compiled_kernel_equal_to_numpy_and_row_by_row(
             alone = fused.score(P[i : i + 1], output)  # type: ignore[arg-type]
             assert alone.scores[0].tobytes() == small.scores[i - start].tobytes()
             assert (alone.best[0], alone.d2_best[0]) == (small.best[i - start], small.d2_best[i - start])
+
+
+@pytest.mark.parametrize("metric", MEASURES)
+@pytest.mark.parametrize("cells_seen", [None, 9])
+def test_locate_rows_equals_scores_argmax_and_weighted_centres_bit_for_bit(
+    paper: World, metric: str, cells_seen: int | None
+) -> None:
+    """One compiled call per pattern gives exactly what score_rows, numpy.argmax and weighted_centres give.
+
+    Over groups mixing every missing pattern, probes that wrap or lie far outside
+    the room, and (``cells_seen=9``) cells without data, whose probability is 0.
+    """
+    clf = _model(paper, cells_seen=cells_seen)
+    fused = clf.fitted_.fused[metric]
+    centres = paper.cell_centres()
+    centres.setflags(write=False)  # as a snapshot holds them
+    P = _probes(paper)
+    for start in range(0, P.shape[0], 13):
+        rows = P[start : start + 13].tolist()
+        located = fused.locate_rows(rows, centres)
+        scores = fused.score_rows(rows, "proba")
+        assert located.proba.tobytes() == scores.scores.tobytes()
+        assert located.d2_best.tobytes() == scores.d2_best.tobytes()
+        np.testing.assert_array_equal(located.cell, scores.scores.argmax(axis=1))
+        assert located.position.tobytes() == weighted_centres(scores.scores, centres).tobytes()
+        alone = fused.locate_rows(rows[:1], centres)
+        assert [a[0].tobytes() for a in alone] == [a[0].tobytes() for a in located]
+    if cells_seen is not None:
+        assert (located.proba[:, cells_seen:] == 0.0).all()
+    probes = P.tolist()
+    location, unknown = clf.locate_rows(probes, metric, 1e-3, centres)
+    np.testing.assert_array_equal(unknown, clf.unknown(P, 1e-3))
+    assert location.proba.tobytes() == clf.predict_proba_unknown_rows(probes, metric, 1e-3)[0].tobytes()
 
 
 def test_fused_log_proba_output(paper: World) -> None:

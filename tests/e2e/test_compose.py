@@ -86,11 +86,11 @@ def test_the_image_build_compiles_the_kernels_into_the_cache_the_service_then_lo
     assert any(tmp_path.rglob("*chart_kernel*.nbi")), "the build step wrote no numba cache"
     probe = (
         "from service.core import chart_kernel as k\n"
-        "for f in (k.score_rows, k.weighted_rows):\n"
+        "for f in (k.score_rows, k.locate_rows, k.weighted_rows):\n"
         "    print(sum(f.stats.cache_hits.values()), sum(f.stats.cache_misses.values()))"
     )
     out = subprocess.run(
         [sys.executable, "-c", probe], env=env, cwd=REPO, check=True, timeout=300, capture_output=True, text=True
     )
     hits_misses = [tuple(map(int, line.split())) for line in out.stdout.splitlines()]
-    assert hits_misses == [(1, 0), (2, 0)], out.stdout  # every signature loaded from the cache, none compiled
+    assert hits_misses == [(1, 0), (1, 0), (2, 0)], out.stdout  # every signature loaded from the cache, none compiled
