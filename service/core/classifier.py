@@ -435,40 +435,22 @@ class CellClassifier:
         proba, d2, dof = self.predict_proba_distance(X, metric)
         return proba, self._unknown_mask(d2, dof, level)
 
-    def predict_proba_unknown_rows(
-        self, rows: list[list[float]], metric: str, level: float = 1e-3
-    ) -> tuple[NDArray[np.float64], list[bool]]:
-        """:meth:`predict_proba_unknown` of a few vectors given as plain floats (radians, NaN = unseen).
-
-        Returns ``(proba (m, n_cells), unknown per row)``.  The rows are scored by
-        :meth:`FusedScorer.score_rows <service.core.metrics.FusedScorer.score_rows>`
-        (one compiled call per missing pattern, no numpy scan of the batch), so a
-        row's answer does not depend on the other rows and equals
-        :meth:`predict_proba_unknown` of it alone bit for bit.  Raises what
-        :meth:`predict_proba_unknown` raises, in the same order, for the first row at fault.
-        """
-        fused, seen = self._fused_rows(rows, metric, level)
-        scores = fused.score_rows(rows, "proba")
-        return scores.scores, self._unknown_rows(scores.d2_best, seen, level)
-
     def locate_rows(
         self, rows: list[list[float]], metric: str, level: float, centres: NDArray[np.float64]
     ) -> tuple[FusedLocation, list[bool]]:
-        """:meth:`predict_proba_unknown_rows` plus each row's most probable cell and weighted centre, in one pass.
+        """:meth:`predict_proba_unknown` of a few vectors given as plain floats, with each one's cell and position.
 
-        Returns ``(location, unknown per row)``: ``location`` as
-        :meth:`FusedScorer.locate_rows <service.core.metrics.FusedScorer.locate_rows>`
-        gives it (posterior, 0-based best cell, ``posterior @ centres``), bit for
-        bit what :meth:`predict_proba_unknown_rows`, ``argmax`` and the weighted
-        centre of its posterior give.  ``centres`` is ``(n_cells, d)``, C-ordered
-        (metres).  Raises as :meth:`predict_proba_unknown_rows`.
+        ``rows`` holds ``m`` vectors (radians, NaN = unseen); ``centres`` is
+        ``(n_cells, d)``, C-ordered (metres).  Returns ``(location, unknown per
+        row)``, ``location`` as :meth:`FusedScorer.locate_rows
+        <service.core.metrics.FusedScorer.locate_rows>` gives it: the posterior,
+        the 0-based most probable cell and ``posterior @ centres``.  One compiled
+        call per missing pattern and no numpy scan of the batch, so a row's
+        answer does not depend on the other rows and equals what it gets alone
+        bit for bit (and :meth:`predict_proba_unknown` up to rounding).  Raises
+        what :meth:`predict_proba_unknown` raises, in the same order, for the
+        first row at fault.
         """
-        fused, seen = self._fused_rows(rows, metric, level)
-        location = fused.locate_rows(rows, centres)
-        return location, self._unknown_rows(location.d2_best, seen, level)
-
-    def _fused_rows(self, rows: list[list[float]], metric: str, level: float) -> tuple[FusedScorer, list[int]]:
-        """The fused scorer of ``metric`` and the count of seen landmarks of each row, after the checks."""
         if not (0.0 < level < 1.0):
             raise InvalidInputError(f"level must lie in (0, 1), got {level!r}", field="level")
         fitted = self._ready_model(metric)
@@ -479,9 +461,6 @@ class CellClassifier:
                 raise InvalidInputError(f"expected {n} bearings per vector, got {len(x)}", field="bearings")
             t = sum(x)
             seen.append(n if t - t == 0.0 else count_seen(x))  # a finite sum: nothing unseen, nothing infinite
-        return fitted.fused[metric], seen
-
-    def _unknown_rows(self, d2_best: NDArray[np.float64], seen: list[int], level: float) -> list[bool]:
-        """Whether each row is unknown: its squared distance ``d2_best`` over the threshold of its seen count."""
+        location = fitted.fused[metric].locate_rows(rows, centres)
         thresholds = self._unknown_thresholds(level)
-        return [d2 > thresholds[k] for d2, k in zip(d2_best.tolist(), seen, strict=True)]
+        return location, [d2 > thresholds[k] for d2, k in zip(location.d2_best.tolist(), seen, strict=True)]
