@@ -46,21 +46,19 @@ MODES = {"joint": 0, "log_proba": 1, "proba": 2}
 EXP_FLOOR = -700.0
 
 _TWO_PI = 2.0 * math.pi
-_F8_1D = "float64[::1]"
-_F8_2D = "float64[:, ::1]"
-_F8_3D = "float64[:, :, ::1]"
-_I8_1D = "intp[::1]"
-_SCORE_SIGNATURE = (
-    f"void({_F8_2D}, {_F8_1D}, {_F8_1D}, {_I8_1D}, {_I8_1D}, {_F8_2D}, {_F8_2D}, {_F8_3D}, {_F8_1D}, "
-    f"intp, intp, intp, {_I8_1D}, float64, {_F8_2D}, {_I8_1D}, {_F8_1D})"
+_F8_1D = types.float64[::1]
+_F8_2D = types.float64[:, ::1]
+_I8_1D = types.intp[::1]
+#: a read-only C-ordered float matrix: numba passes writable arrays to such an argument too
+_F8_2D_RO = types.Array(types.float64, 2, "C", readonly=True)
+#: the arguments of one missing pattern's weights, from the rows ``X`` to ``maha_start`` (see :func:`score_rows`)
+_PATTERN_ARGS = (
+    *(_F8_2D, _F8_1D, _F8_1D, _I8_1D, _I8_1D, _F8_2D, _F8_2D, types.float64[:, :, ::1], _F8_1D),
+    *(types.intp, types.intp),
 )
-# the centres are read-only (a snapshot's arrays are); numba passes writable arrays to a read-only argument
-_LOCATE_SIGNATURE = types.void(
-    *(types.Array(types.float64, 2, "C"), types.float64[::1], types.float64[::1], types.intp[::1], types.intp[::1]),
-    *(types.float64[:, ::1], types.float64[:, ::1], types.float64[:, :, ::1], types.float64[::1]),
-    *(types.intp, types.intp, types.intp[::1], types.Array(types.float64, 2, "C", readonly=True)),
-    *(types.float64[:, ::1], types.intp[::1], types.float64[:, ::1], types.float64[::1]),
-)
+_SCORE_SIGNATURE = types.void(*_PATTERN_ARGS, types.intp, _I8_1D, types.float64, _F8_2D, _I8_1D, _F8_1D)
+# the centres are read-only (a snapshot's arrays are)
+_LOCATE_SIGNATURE = types.void(*_PATTERN_ARGS, _I8_1D, _F8_2D_RO, _F8_2D, _I8_1D, _F8_2D, _F8_1D)
 
 
 @njit(cache=True, nogil=True)
@@ -169,6 +167,18 @@ def _write_row(
         row[cols[r]] = z[r]
 
 
+@njit(cache=True, nogil=True)
+def _weighted_row(
+    p: NDArray[np.float64], centres: NDArray[np.float64], out: NDArray[np.float64]
+) -> None:  # pragma: no cover - compiled
+    """``out = p @ centres`` for one row ``p`` ``(K,)`` of weights, ``out`` ``(d,)``, each sum in cell order."""
+    for c in range(centres.shape[1]):
+        acc = 0.0
+        for k in range(centres.shape[0]):
+            acc += p[k] * centres[k, c]
+        out[c] = acc
+
+
 @njit(_SCORE_SIGNATURE, cache=True, nogil=True)
 def score_rows(
     X: NDArray[np.float64],
@@ -257,7 +267,7 @@ def locate_rows(
         d2: ``(B,)`` written with the squared Mahalanobis distance to the Mahalanobis best cell.
     """
     s = X.shape[1]
-    K, d = centres.shape
+    K = centres.shape[0]
     feats = np.empty(weights_t.shape[1])
     resid = np.empty(s)
     z = np.empty(weights_t.shape[0])
@@ -275,18 +285,11 @@ def locate_rows(
             if row[k] > row[top]:
                 top = k
         cell[i] = top
-        for c in range(d):
-            acc = 0.0
-            for k in range(K):
-                acc += row[k] * centres[k, c]
-            position[i, c] = acc
+        _weighted_row(row, centres, position[i])
 
 
-_F8_2D_ANY = [types.Array(types.float64, 2, "C", readonly=ro) for ro in (False, True)]
-
-
-# compiled for writable and read-only centres (a snapshot's arrays are read-only)
-@njit([types.void(_F8_2D_ANY[0], c, _F8_2D_ANY[0]) for c in _F8_2D_ANY], cache=True, nogil=True)
+# the centres are read-only (a snapshot's arrays are)
+@njit(types.void(_F8_2D, _F8_2D_RO, _F8_2D), cache=True, nogil=True)
 def weighted_rows(
     P: NDArray[np.float64], centres: NDArray[np.float64], out: NDArray[np.float64]
 ) -> None:  # pragma: no cover - compiled
@@ -297,14 +300,8 @@ def weighted_rows(
         centres: ``(K, d)`` points, e.g. cell centres in metres.
         out: ``(m, d)`` written with the weighted sums.
     """
-    m, K = P.shape
-    d = centres.shape[1]
-    for i in range(m):
-        for c in range(d):
-            acc = 0.0
-            for k in range(K):
-                acc += P[i, k] * centres[k, c]
-            out[i, c] = acc
+    for i in range(P.shape[0]):
+        _weighted_row(P[i], centres, out[i])
 
 
 def weighted_centres(P: NDArray[np.float64], centres: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -93,4 +93,4 @@ def test_the_image_build_compiles_the_kernels_into_the_cache_the_service_then_lo
         [sys.executable, "-c", probe], env=env, cwd=REPO, check=True, timeout=300, capture_output=True, text=True
     )
     hits_misses = [tuple(map(int, line.split())) for line in out.stdout.splitlines()]
-    assert hits_misses == [(1, 0), (1, 0), (2, 0)], out.stdout  # every signature loaded from the cache, none compiled
+    assert hits_misses == [(1, 0), (1, 0), (1, 0)], out.stdout  # every signature loaded from the cache, none compiled
