@@ -228,7 +228,7 @@ class Engine:
         neurons = neuron_fields(snap.som, X, metric, level)
         # one scoring pass for the posterior and the unknown-place test (the Mahalanobis best cell and d²)
         P, unknown = snap.classifier.predict_proba_unknown(X, metric, level)
-        rows = _cell_rows(snap, metric, P, unknown.tolist(), tags)
+        rows = _cell_rows(snap, metric, P, unknown, tags)
         for row, neuron in zip(rows, neurons, strict=True):
             row.update(neuron)  # the SOM part's fields, in place (the key order stays the model's)
         return rows
@@ -239,39 +239,41 @@ class Engine:
         """The fields of each query's :class:`wire.Estimate` as plain values (model field order), or its own error.
 
         The path of single queries (one REST request, or the few a zenoh worker
-        finds waiting) on a snapshot without a SOM part: bearings converted as
-        Python floats, the queries of each measure scored together by
-        :meth:`CellClassifier.locate_rows` (compiled, one call per missing
-        pattern, best cells and weighted cell centres included).  A query's answer
-        does not depend on the others and equals, bit for bit, what
-        :meth:`_estimates` gives its row alone.  The checks and errors are those of
-        the vectorised path, each query getting its own; the caller checks that
-        the snapshot has no SOM part.
+        finds waiting) on a snapshot without a SOM part: the queries of each
+        measure go as they arrived (bearings in their units) to
+        :meth:`CellClassifier.locate_rows`, one compiled call that converts them to
+        radians and gives every answer field (one call per missing pattern when a
+        landmark is unseen).  A query's answer does not depend on the others and
+        equals, bit for bit, what :meth:`_estimates` gives its row alone.  The checks
+        and errors are those of the vectorised path, each query getting its own; the
+        caller checks that the snapshot has no SOM part.
         """
         n = snap.world.n_landmarks
         out: list[dict[str, Any] | BearlocError] = []
-        rows: dict[str, tuple[list[int], list[list[float]]]] = {}
+        groups: dict[str, list[int]] = {}
         for i, q in enumerate(queries):
-            x = wire.to_radians_list(q.bearings, q.unit)
             try:
-                if len(x) != n:
-                    raise InvalidInputError(f"expected {n} bearings (one per landmark), got {len(x)}", field="bearings")
+                if len(q.bearings) != n:
+                    raise InvalidInputError(
+                        f"expected {n} bearings (one per landmark), got {len(q.bearings)}", field="bearings"
+                    )
                 metric = self._resolve_metric(snap, q.metric)
             except BearlocError as e:
                 out.append(e)
                 continue
             out.append({})  # filled in below
-            group = rows.get(metric)
+            group = groups.get(metric)
             if group is None:
-                rows[metric] = ([i], [x])
+                groups[metric] = [i]
             else:
-                group[0].append(i)
-                group[1].append(x)
-        for metric, (idx, xs) in rows.items():
+                group.append(i)
+        level = self.settings.model.unknown_level
+        for metric, idx in groups.items():
+            group_queries = [queries[i] for i in idx]
+            raw = np.array([q.bearings for q in group_queries], dtype=np.float64)  # None (unseen) -> NaN
+            deg = np.array([q.unit == "deg" for q in group_queries], dtype=np.bool_)
             try:
-                located, unknown = snap.classifier.locate_rows(
-                    xs, metric, self.settings.model.unknown_level, snap.centres
-                )
+                located = snap.classifier.locate_rows(raw, deg, metric, level, snap.centres)
             except BearlocError as e:
                 if len(idx) == 1:
                     out[idx[0]] = e
@@ -279,8 +281,8 @@ class Engine:
                 for i in idx:  # one query at fault: each answered alone, for its own answer or reason
                     out[i] = self._fields_each(snap, [queries[i]])[0]
                 continue
-            tags = [(queries[i].robot_id, None) for i in idx]
-            for i, row in zip(idx, _fields(snap, metric, *located[:3], unknown, tags), strict=True):
+            tags = [(q.robot_id, None) for q in group_queries]
+            for i, row in zip(idx, _fields(snap, metric, located, tags), strict=True):
                 out[i] = row
         return out
 
@@ -914,7 +916,7 @@ def _cell_rows(
     snap: Snapshot,
     metric: str,
     P: NDArray[np.float64],
-    unknown: Sequence[bool],
+    unknown: NDArray[np.bool_],
     tags: Sequence[tuple[str | None, float | None]],
 ) -> list[dict[str, Any]]:
     """The fields of each row's :class:`wire.Estimate` (model field order) from its posterior ``P`` ``(m, K)``.
@@ -922,31 +924,30 @@ def _cell_rows(
     The most probable cell and the probability-weighted cell centre (row by row,
     so a row's position never depends on the others) come from ``P``; see :func:`_fields`.
     """
-    return _fields(snap, metric, P, P.argmax(axis=1), weighted_centres(P, snap.centres), unknown, tags)
+    located = np.column_stack([P, weighted_centres(P, snap.centres), P.argmax(axis=1), unknown])
+    return _fields(snap, metric, located, tags)
 
 
 def _fields(
     snap: Snapshot,
     metric: str,
-    P: NDArray[np.float64],
-    cell: NDArray[np.intp],
-    position: NDArray[np.float64],
-    unknown: Sequence[bool],
+    located: NDArray[np.float64],
     tags: Sequence[tuple[str | None, float | None]],
 ) -> list[dict[str, Any]]:
     """The fields of each row's :class:`wire.Estimate` (model field order) as plain values.
 
-    From the posterior ``P`` ``(m, K)``, the 0-based most probable cell ``cell``
-    ``(m,)``, the weighted cell centre ``position`` ``(m, 2)`` metres, the
-    unknown flags and the tags ``(robot_id, t)``; the SOM fields are ``None``
-    (the caller fills them in).
+    From ``located`` ``(m, K + 4)`` as :meth:`CellClassifier.locate_rows` gives it
+    (per row the posterior, the weighted cell centre in metres, the 0-based most
+    probable cell and the unknown flag) and the tags ``(robot_id, t)``; the SOM
+    fields are ``None`` (the caller fills them in).
     """
+    K = snap.centres.shape[0]
     return [
         {
-            "cell": b + 1,
-            "probabilities": p,
-            "position": {"x": px, "y": py},
-            "unknown": u,
+            "cell": int(row[K + 2]) + 1,
+            "probabilities": row[:K],
+            "position": {"x": row[K], "y": row[K + 1]},
+            "unknown": row[K + 3] > 0.0,
             "metric": metric,
             "model_version": snap.version,
             "robot_id": robot_id,
@@ -954,9 +955,7 @@ def _fields(
             "neuron": None,
             "neuron_probabilities": None,
         }
-        for p, b, u, (px, py), (robot_id, t) in zip(
-            P.tolist(), cell.tolist(), unknown, position.tolist(), tags, strict=True
-        )
+        for row, (robot_id, t) in zip(located.tolist(), tags, strict=True)
     ]
 
 

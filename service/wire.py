@@ -23,11 +23,11 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Annotated, Literal, cast
+from typing import Annotated, Literal
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from pydantic_core import InitErrorDetails, PydanticCustomError
 
 MAX_LANDMARKS = 64
@@ -56,31 +56,38 @@ class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
-def _range_error(bearings: list[float | None], unit: str) -> str | None:
-    """Why ``bearings`` are out of range for ``unit``, or ``None`` when they are fine."""
-    limit = 360.0 if unit == "deg" else 2.0 * math.pi
-    # no copy in the common case of every landmark seen
-    seen = [b for b in bearings if b is not None] if None in bearings else cast("list[float]", bearings)
-    if not seen or (max(seen) <= limit and min(seen) >= -limit):  # the common case: one C-level pass each
-        return None
+#: the largest bearing magnitude accepted in each unit (anything larger is almost always degrees sent as radians)
+_LIMITS = {"rad": 2.0 * math.pi, "deg": 360.0}
+
+
+def _bearing_error(bearings: list[float | None], unit: str, need_seen: bool) -> tuple[str, str] | None:
+    """``(error type, why)`` when ``bearings`` are refused (out of range for ``unit``, or none seen when
+    ``need_seen``), else ``None``."""
+    limit = _LIMITS[unit]
+    if bearings.count(None) == len(bearings):
+        return ("bearings_unseen", " must see at least one landmark (all bearings are null)") if need_seen else None
     for i, b in enumerate(bearings):
         if b is not None and abs(b) > limit:
-            return f"[{i}] = {b} is outside [-{limit:g}, {limit:g}] {unit}"
+            return "bearing_range", f"[{i}] = {b} is outside [-{limit:g}, {limit:g}] {unit}"
     return None
 
 
-def _raise_range_errors(model: BaseModel, unit: str, names: tuple[str, ...]) -> None:
-    """Raise a pydantic ValidationError located at each bearing field of ``model`` that is out of range."""
+def _raise_bearing_errors(model: BaseModel, unit: str, names: tuple[str, ...], *, need_seen: bool = False) -> None:
+    """Raise a pydantic ValidationError located at each bearing field of ``model`` that is refused.
+
+    Called after validation: a field whose every value is seen and within range
+    (the common case) costs one C-level pass each for ``None``, ``max`` and ``min``.
+    """
+    limit = _LIMITS[unit]
     errors: list[InitErrorDetails] = []
     for name in names:
         value = getattr(model, name)
-        reason = _range_error(value, unit)
-        if reason is not None:
-            errors.append(
-                InitErrorDetails(
-                    type=PydanticCustomError("bearing_range", name + reason), loc=(name,), input=list(value)
-                )
-            )
+        if None not in value and max(value) <= limit and min(value) >= -limit:
+            continue
+        refused = _bearing_error(value, unit, need_seen)
+        if refused is not None:
+            kind, why = refused
+            errors.append(InitErrorDetails(type=PydanticCustomError(kind, name + why), loc=(name,), input=list(value)))
     if errors:
         raise ValidationError.from_exception_data(type(model).__name__, errors)
 
@@ -91,30 +98,6 @@ def to_radians(bearings: list[float | None], unit: str) -> NDArray[np.float64]:
     if unit == "deg":
         a = np.deg2rad(a)
     return np.mod(a + np.pi, 2 * np.pi) - np.pi
-
-
-_DEG_TO_RAD = math.pi / 180.0  # the factor numpy's deg2rad multiplies by
-_TWO_PI = 2.0 * math.pi
-
-
-def to_radians_list(bearings: list[float | None], unit: str) -> list[float]:
-    """:func:`to_radians` as plain Python floats, equal bit for bit (NaN where unseen); length ``n``.
-
-    One query's vector is a handful of numbers, where each numpy call costs more
-    than the arithmetic: the single-query localize path uses this instead.
-    The operations are those of :func:`to_radians` in the same order
-    (``x * pi/180``, then ``(x + pi) mod 2pi - pi`` with Python's floor modulo,
-    which numpy's ``mod`` equals for floats).
-    """
-    deg = unit == "deg"
-    out: list[float] = []
-    for b in bearings:
-        if b is None:
-            out.append(math.nan)
-            continue
-        v = float(b) * _DEG_TO_RAD if deg else float(b)
-        out.append((v + math.pi) % _TWO_PI - math.pi)
-    return out
 
 
 def rows_to_radians(rows: Sequence[Sequence[float | None]], units: Sequence[str]) -> NDArray[np.float64]:
@@ -143,15 +126,9 @@ class _Bearings(_Model):
     bearings: BearingList
     unit: Unit = "rad"
 
-    @field_validator("bearings")
-    @classmethod
-    def _not_all_unseen(cls, v: list[float | None]) -> list[float | None]:
-        if v.count(None) == len(v):
-            raise ValueError("at least one landmark must be seen (all bearings are null)")
-        return v
-
     def model_post_init(self, __context: object) -> None:
-        _raise_range_errors(self, self.unit, ("bearings",))
+        # one Python call per message for both checks (a field validator would be a second one)
+        _raise_bearing_errors(self, self.unit, ("bearings",), need_seen=True)
 
     def radians(self) -> NDArray[np.float64]:
         """Bearings in radians wrapped to ``[-pi, pi)``, NaN where unseen; shape ``(n_landmarks,)``."""
@@ -238,7 +215,7 @@ class DistanceQuery(_Model):
     unit: Unit = "rad"
 
     def model_post_init(self, __context: object) -> None:
-        _raise_range_errors(self, self.unit, ("a", "b"))
+        _raise_bearing_errors(self, self.unit, ("a", "b"))
 
     def radians(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """``(a, b)`` in radians, wrapped, NaN where unseen; each ``(n_landmarks,)``."""

@@ -8,19 +8,23 @@ microsecond per vector: :func:`score_rows` for what
 :class:`~service.core.metrics.FusedScorer` computes (the measure's scores, the
 Mahalanobis best cell and its squared distance), :func:`weighted_rows` for
 the probability-weighted cell centres, and :func:`locate_rows` for everything a
-localize answer needs in one call (the posterior, its best cell, its weighted
-centre and the distance for the unknown-place test).  Each call from Python
-costs a few microseconds of argument checks before the compiled code runs, and
-three times that with cold caches, so the localize path makes one call, not three.
+localize answer needs in one call, from the bearings as they were sent (the
+conversion to radians, the posterior, its best cell, its weighted centre and
+the unknown-place test).  Each call from Python costs numba's dispatcher a type
+check per argument (about 0.3 us, three times that with cold caches), so a
+pattern's dozen weight arrays travel packed in two flat arrays
+(:func:`pack_pattern`, read back as views by :func:`_unpack`), and the
+localize path makes one call, not five.
 
-The operations are those of the vectorised numpy path (``metrics._chart_features``,
-``metrics._normalise``, ``GaussianCells._joint_direct``): a row whose chart
-coordinates lie inside the safe band takes the quadratic-feature product, any
-other row wraps each residual; ``np.rint`` rounds half to even; log-likelihoods
-are clipped at :data:`EXP_FLOOR` before ``exp``.  Products and sums run in a
-fixed order per row, so a row's answer does not depend on the other rows of
-its call (a query answered in a group equals the same query answered alone, bit
-for bit), and equals the numpy path's up to floating-point rounding.
+The operations are those of the vectorised numpy path (``wire.to_radians``,
+``metrics._chart_features``, ``metrics._normalise``,
+``GaussianCells._joint_direct``): a row whose chart coordinates lie inside the
+safe band takes the quadratic-feature product, any other row wraps each
+residual; ``np.rint`` rounds half to even; log-likelihoods are clipped at
+:data:`EXP_FLOOR` before ``exp``.  Products and sums run in a fixed order per
+row, so a row's answer does not depend on the other rows of its call (a query
+answered in a group equals the same query answered alone, bit for bit), and
+equals the numpy path's up to floating-point rounding.
 
 Each kernel is compiled once, at import, for the signatures it is called
 with, and cached on disk (``$NUMBA_CACHE_DIR`` when set, else ``__pycache__``
@@ -34,6 +38,7 @@ and training threads in.
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import numpy as np
 from numba import njit, types
@@ -46,19 +51,88 @@ MODES = {"joint": 0, "log_proba": 1, "proba": 2}
 EXP_FLOOR = -700.0
 
 _TWO_PI = 2.0 * math.pi
+#: the factor numpy's ``deg2rad`` multiplies by (so degrees convert bit for bit as :func:`service.wire.to_radians`)
+_DEG_TO_RAD = math.pi / 180.0
 _F8_1D = types.float64[::1]
 _F8_2D = types.float64[:, ::1]
 _I8_1D = types.intp[::1]
-#: a read-only C-ordered float matrix: numba passes writable arrays to such an argument too
+_B1_1D = types.boolean[::1]
+#: read-only C-ordered float arrays: numba passes writable arrays to such an argument too
+_F8_1D_RO = types.Array(types.float64, 1, "C", readonly=True)
 _F8_2D_RO = types.Array(types.float64, 2, "C", readonly=True)
-#: the arguments of one missing pattern's weights, from the rows ``X`` to ``maha_start`` (see :func:`score_rows`)
-_PATTERN_ARGS = (
-    *(_F8_2D, _F8_1D, _F8_1D, _I8_1D, _I8_1D, _F8_2D, _F8_2D, types.float64[:, :, ::1], _F8_1D),
-    *(types.intp, types.intp),
-)
-_SCORE_SIGNATURE = types.void(*_PATTERN_ARGS, types.intp, _I8_1D, types.float64, _F8_2D, _I8_1D, _F8_1D)
-# the centres are read-only (a snapshot's arrays are)
-_LOCATE_SIGNATURE = types.void(*_PATTERN_ARGS, _I8_1D, _F8_2D_RO, _F8_2D, _I8_1D, _F8_2D, _F8_1D)
+_I8_1D_RO = types.Array(types.intp, 1, "C", readonly=True)
+#: a missing pattern's weights, packed by :func:`pack_pattern` (two arguments instead of a dozen: each
+#: argument costs numba's dispatcher a type check on every call)
+_PATTERN_ARGS = (_F8_1D_RO, _I8_1D_RO)
+_SCORE_SIGNATURE = types.void(_F8_2D, *_PATTERN_ARGS, types.intp, types.float64, _F8_2D, _I8_1D, _F8_1D)
+_LOCATE_SIGNATURE = types.intp(_F8_2D, _B1_1D, *_PATTERN_ARGS, _F8_2D_RO, _F8_1D_RO, _F8_2D)
+#: the header of a pattern's integer block: s, P, R, F, U, maha_start, K (then idx, pair_j, pair_k, cols)
+_HEADER = 7
+
+
+def pack_pattern(
+    idx: NDArray[np.intp],
+    centre: NDArray[np.float64],
+    bound: NDArray[np.float64],
+    pairs: tuple[NDArray[np.intp], NDArray[np.intp]],
+    weights_t: NDArray[np.float64],
+    means: NDArray[np.float64],
+    precisions: NDArray[np.float64],
+    joint_const: NDArray[np.float64],
+    maha_start: int,
+    cols: NDArray[np.intp],
+    n_cells: int,
+) -> tuple[NDArray[np.float64], NDArray[np.intp]]:
+    """One missing pattern's weights as the two flat, read-only arrays the kernels take.
+
+    Args (``s`` seen landmarks, ``P`` landmark pairs, ``U`` usable cells of each of the
+    ``R`` = ``U`` or ``2U`` stacked rows, ``F = P + s + 1`` features, ``K`` cells):
+        idx: ``(s,)`` the seen landmarks.
+        centre, bound: ``(s,)`` the chart centre and the half-width of its safe band, rad.
+        pairs: ``(P,)`` twice, the landmark pairs (among the seen ones) of the quadratic features.
+        weights_t: ``(R, F)`` joint log-likelihood weights of the features.
+        means: ``(R, s)`` cell means, rad; ``precisions``: ``(R, s, s)``, rad⁻².
+        joint_const: ``(R,)`` log-normaliser plus log prior of each row.
+        maha_start: first row of the Mahalanobis measure (0: the measure is the Mahalanobis one).
+        cols: ``(U,)`` the usable cells' indices among the ``K``.
+        n_cells: ``K``.
+
+    Returns ``(floats, ints)``: ``centre, bound, weights_t, means, precisions,
+    joint_const`` flattened in that order, and ``s, P, R, F, U, maha_start, K, idx,
+    pair_j, pair_k, cols``; :func:`_unpack` reads them back as views.
+    """
+    R, F = weights_t.shape
+    s, P, U = idx.size, pairs[0].size, cols.size
+    header = np.array([s, P, R, F, U, maha_start, n_cells], dtype=np.intp)
+    ints = np.concatenate([header, idx, pairs[0], pairs[1], cols]).astype(np.intp)
+    floats = np.concatenate([a.ravel() for a in (centre, bound, weights_t, means, precisions, joint_const)])
+    floats = np.ascontiguousarray(floats, dtype=np.float64)
+    ints.flags.writeable = False
+    floats.flags.writeable = False
+    return floats, ints
+
+
+@njit(cache=True, nogil=True)
+def _unpack(f: NDArray[np.float64], i: NDArray[np.intp]) -> tuple[Any, ...]:  # pragma: no cover - compiled
+    """The arrays :func:`pack_pattern` packed, as views: ``(s, U, maha_start, K, idx, centre, bound, pair_j,
+    pair_k, weights_t, means, precisions, joint_const, cols)``."""
+    s, P, R, F, U, maha_start, K = i[0], i[1], i[2], i[3], i[4], i[5], i[6]
+    o = _HEADER
+    idx = i[o : o + s]
+    pair_j = i[o + s : o + s + P]
+    pair_k = i[o + s + P : o + s + 2 * P]
+    cols = i[o + s + 2 * P : o + s + 2 * P + U]
+    centre = f[0:s]
+    bound = f[s : 2 * s]
+    o = 2 * s
+    weights_t = f[o : o + R * F].reshape((R, F))
+    o += R * F
+    means = f[o : o + R * s].reshape((R, s))
+    o += R * s
+    precisions = f[o : o + R * s * s].reshape((R, s, s))
+    o += R * s * s
+    joint_const = f[o : o + R]
+    return s, U, maha_start, K, idx, centre, bound, pair_j, pair_k, weights_t, means, precisions, joint_const, cols
 
 
 @njit(cache=True, nogil=True)
@@ -182,18 +256,9 @@ def _weighted_row(
 @njit(_SCORE_SIGNATURE, cache=True, nogil=True)
 def score_rows(
     X: NDArray[np.float64],
-    centre: NDArray[np.float64],
-    bound: NDArray[np.float64],
-    pair_j: NDArray[np.intp],
-    pair_k: NDArray[np.intp],
-    weights_t: NDArray[np.float64],
-    means: NDArray[np.float64],
-    precisions: NDArray[np.float64],
-    joint_const: NDArray[np.float64],
-    n_usable: int,
-    maha_start: int,
+    floats: NDArray[np.float64],
+    ints: NDArray[np.intp],
     mode: int,
-    cols: NDArray[np.intp],
     fill: float,
     out: NDArray[np.float64],
     best: NDArray[np.intp],
@@ -201,91 +266,118 @@ def score_rows(
 ) -> None:  # pragma: no cover - compiled; exercised through FusedScorer
     """Score ``B`` fully seen sub-vectors against the ``U`` usable cells of two stacked measures.
 
-    Rows ``0..U`` of the stacked arrays belong to the measure scored, rows
+    Rows ``0..U`` of the stacked weights belong to the measure scored, rows
     ``maha_start..maha_start + U`` to the Mahalanobis measure (the same rows when
-    ``maha_start`` is 0); ``R`` is ``U`` or ``2U``.
+    ``maha_start`` is 0).
 
     Args:
-        X: ``(B, s)`` bearings of the seen landmarks, rad.
-        centre, bound: ``(s,)`` the chart centre and the half-width of its safe band, rad.
-        pair_j, pair_k: ``(P,)`` the landmark pairs of the quadratic features.
-        weights_t: ``(R, P + s + 1)`` joint log-likelihood weights of the features.
-        means: ``(R, s)`` cell means, rad; ``precisions``: ``(R, s, s)``, rad⁻².
-        joint_const: ``(R,)`` log-normaliser plus log prior of each cell.
-        n_usable: ``U``; ``maha_start``: first Mahalanobis row.
+        X: ``(B, s)`` bearings of the pattern's seen landmarks, rad.
+        floats, ints: the pattern's weights (:func:`pack_pattern`).
         mode: 0 joint log-likelihood, 1 log posterior, 2 posterior (see :data:`MODES`).
-        cols: ``(U,)`` the usable cells' indices among all ``K``; ``fill``: the score of the others.
+        fill: the score of the cells that are not usable.
         out: ``(B, K)`` written with the measure's scores in ``mode``.
         best: ``(B,)`` written with the first Mahalanobis best cell (0-based among all ``K``).
         d2: ``(B,)`` written with its squared Mahalanobis distance.
     """
-    s = X.shape[1]
+    s, U, maha_start, _, _, centre, bound, pair_j, pair_k, weights_t, means, precisions, joint_const, cols = _unpack(
+        floats, ints
+    )
     feats = np.empty(weights_t.shape[1])
     resid = np.empty(s)
     z = np.empty(weights_t.shape[0])
     for i in range(X.shape[0]):
         _joint_row(X[i], centre, bound, pair_j, pair_k, weights_t, means, precisions, joint_const, feats, resid, z)
-        b, d2[i] = _mahalanobis_best(z, n_usable, maha_start, joint_const)
+        b, d2[i] = _mahalanobis_best(z, U, maha_start, joint_const)
         best[i] = cols[b]
-        _normalise_row(z, n_usable, mode)
-        _write_row(z, n_usable, cols, fill, out[i])
+        _normalise_row(z, U, mode)
+        _write_row(z, U, cols, fill, out[i])
+
+
+@njit(cache=True, nogil=True)
+def _seen_radians(
+    raw: NDArray[np.float64], deg: bool, idx: NDArray[np.intp], x: NDArray[np.float64]
+) -> bool:  # pragma: no cover - compiled
+    """Write into ``x`` ``(s,)`` the bearings ``raw[idx]`` in radians wrapped to ``[-pi, pi)``; whether all are seen.
+
+    The operations of :func:`service.wire.to_radians` (``b * pi/180`` for degrees,
+    then ``(b + pi) mod 2pi - pi`` with a floor modulo), so the radians are its own,
+    bit for bit.  ``False`` when one of them is NaN (a landmark the pattern sees is
+    not seen in this row) or infinite.
+    """
+    for j in range(idx.shape[0]):
+        v = raw[idx[j]]
+        if v - v != 0.0:  # NaN or an infinity (NaN compares unequal to everything)
+            return False
+        if deg:
+            v = v * _DEG_TO_RAD
+        x[j] = (v + math.pi) % _TWO_PI - math.pi
+    return True
 
 
 @njit(_LOCATE_SIGNATURE, cache=True, nogil=True)
 def locate_rows(
-    X: NDArray[np.float64],
-    centre: NDArray[np.float64],
-    bound: NDArray[np.float64],
-    pair_j: NDArray[np.intp],
-    pair_k: NDArray[np.intp],
-    weights_t: NDArray[np.float64],
-    means: NDArray[np.float64],
-    precisions: NDArray[np.float64],
-    joint_const: NDArray[np.float64],
-    n_usable: int,
-    maha_start: int,
-    cols: NDArray[np.intp],
+    raw: NDArray[np.float64],
+    deg: NDArray[np.bool_],
+    floats: NDArray[np.float64],
+    ints: NDArray[np.intp],
     centres: NDArray[np.float64],
-    proba: NDArray[np.float64],
-    cell: NDArray[np.intp],
-    position: NDArray[np.float64],
-    d2: NDArray[np.float64],
-) -> None:  # pragma: no cover - compiled; exercised through FusedScorer.locate_rows
-    """What a localize answer needs of ``B`` fully seen sub-vectors, in one call.
+    thresholds: NDArray[np.float64],
+    out: NDArray[np.float64],
+) -> int:  # pragma: no cover - compiled; exercised through FusedScorer.locate_rows
+    """Everything a localize answer needs of ``B`` bearing vectors as they arrived, in one call.
 
-    :func:`score_rows` in ``proba`` mode (fill 0), then for each row the most
-    probable cell (the first maximum, as ``numpy.argmax``) and the
-    probability-weighted cell centre (as :func:`weighted_rows`): bit for bit
-    what those three give, one dispatch instead of three.
+    Each row's bearings of the pattern's seen landmarks go to radians (as
+    :func:`service.wire.to_radians`), then :func:`score_rows` in ``proba`` mode
+    (fill 0), the most probable cell (the first maximum, as ``numpy.argmax``), the
+    probability-weighted cell centre (as :func:`weighted_rows`) and the unknown-place
+    test (the squared Mahalanobis distance to the Mahalanobis best cell above
+    ``thresholds[s]``): bit for bit what those give, one dispatch instead of five.
 
     Args:
-        X ... cols: as for :func:`score_rows`.
+        raw: ``(B, L)`` bearings as sent (radians or degrees, NaN = unseen).
+        deg: ``(B,)`` whether each row is in degrees.
+        floats, ints: the pattern's weights (:func:`pack_pattern`).
         centres: ``(K, d)`` cell centres, metres.
-        proba: ``(B, K)`` written with the posterior of each row.
-        cell: ``(B,)`` written with the most probable cell, 0-based.
-        position: ``(B, d)`` written with ``proba @ centres``, each sum in cell order.
-        d2: ``(B,)`` written with the squared Mahalanobis distance to the Mahalanobis best cell.
+        thresholds: ``(L + 1,)`` the squared distance beyond which a vector seeing ``s`` landmarks is unknown.
+        out: ``(B, K + d + 2)`` written per row with the posterior ``[:K]``, the weighted
+            centre ``[K:K + d]``, the 0-based most probable cell ``[K + d]`` and the
+            unknown flag (1.0 or 0.0) ``[K + d + 1]``.  A row in which a landmark of the
+            pattern is not seen (or is infinite) gets cell ``-1`` and nothing else.
+
+    Returns the number of rows that got cell ``-1``.
     """
-    s = X.shape[1]
-    K = centres.shape[0]
+    s, U, maha_start, K, idx, centre, bound, pair_j, pair_k, weights_t, means, precisions, joint_const, cols = _unpack(
+        floats, ints
+    )
+    d = centres.shape[1]
+    threshold = thresholds[s]
+    x = np.empty(s)
     feats = np.empty(weights_t.shape[1])
     resid = np.empty(s)
     z = np.empty(weights_t.shape[0])
-    for i in range(X.shape[0]):
-        _joint_row(X[i], centre, bound, pair_j, pair_k, weights_t, means, precisions, joint_const, feats, resid, z)
-        _, d2[i] = _mahalanobis_best(z, n_usable, maha_start, joint_const)
-        _normalise_row(z, n_usable, 2)
-        row = proba[i]
-        _write_row(z, n_usable, cols, 0.0, row)
+    missed = 0
+    for i in range(raw.shape[0]):
+        row = out[i]
+        if not _seen_radians(raw[i], deg[i], idx, x):
+            row[K + d] = -1.0
+            missed += 1
+            continue
+        _joint_row(x, centre, bound, pair_j, pair_k, weights_t, means, precisions, joint_const, feats, resid, z)
+        _, d2 = _mahalanobis_best(z, U, maha_start, joint_const)
+        _normalise_row(z, U, 2)
+        proba = row[:K]
+        _write_row(z, U, cols, 0.0, proba)
         top = 0
         for k in range(K):
-            if row[k] != row[k]:  # numpy.argmax returns the first NaN
+            if proba[k] != proba[k]:  # numpy.argmax returns the first NaN
                 top = k
                 break
-            if row[k] > row[top]:
+            if proba[k] > proba[top]:
                 top = k
-        cell[i] = top
-        _weighted_row(row, centres, position[i])
+        _weighted_row(proba, centres, row[K : K + d])
+        row[K + d] = top
+        row[K + d + 1] = 1.0 if d2 > threshold else 0.0
+    return missed
 
 
 # the centres are read-only (a snapshot's arrays are)

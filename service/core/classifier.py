@@ -47,7 +47,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.special import chdtri
 
 from .errors import InvalidInputError, NotReadyError
-from .metrics import FusedLocation, FusedScorer, GaussianCells
+from .metrics import FusedScorer, GaussianCells
 from .stats import CellStats, validate_bearings
 
 MEASURES: tuple[str, ...] = ("euclidean", "naive_bayes", "mahalanobis")
@@ -239,19 +239,22 @@ class CellClassifier:
         self.ddof = int(ddof)
         self._fitted: FittedCells | None = None
         # unknown_thresholds per (level, n_landmarks_), made on first use
-        self._thresholds: dict[tuple[float, int], tuple[float, ...]] = {}
+        self._thresholds: dict[tuple[float, int], NDArray[np.float64]] = {}
 
-    def _unknown_thresholds(self, level: float) -> tuple[float, ...]:
-        """:func:`unknown_thresholds` of ``level`` for this classifier's landmarks, computed once per level."""
+    def _unknown_thresholds(self, level: float) -> NDArray[np.float64]:
+        """:func:`unknown_thresholds` of ``level`` for this classifier's landmarks ``(L + 1,)``, computed once per
+        level (read-only)."""
         key = (level, self.n_landmarks_)
         table = self._thresholds.get(key)
         if table is None:
-            table = self._thresholds[key] = unknown_thresholds(*key)
+            table = np.array(unknown_thresholds(*key), dtype=np.float64)
+            table.flags.writeable = False
+            self._thresholds[key] = table
         return table
 
     def _unknown_mask(self, d2: NDArray[np.float64], dof: NDArray[np.int64], level: float) -> NDArray[np.bool_]:
         """Whether each of the squared distances ``d2`` ``(m,)`` over ``dof`` ``(m,)`` seen landmarks is unknown."""
-        return np.asarray(d2 > np.asarray(self._unknown_thresholds(level))[dof], dtype=np.bool_)
+        return np.asarray(d2 > self._unknown_thresholds(level)[dof], dtype=np.bool_)
 
     # -- learning -------------------------------------------------------------------
 
@@ -436,31 +439,41 @@ class CellClassifier:
         return proba, self._unknown_mask(d2, dof, level)
 
     def locate_rows(
-        self, rows: list[list[float]], metric: str, level: float, centres: NDArray[np.float64]
-    ) -> tuple[FusedLocation, list[bool]]:
-        """:meth:`predict_proba_unknown` of a few vectors given as plain floats, with each one's cell and position.
+        self,
+        raw: NDArray[np.float64],
+        deg: NDArray[np.bool_],
+        metric: str,
+        level: float,
+        centres: NDArray[np.float64],
+    ) -> NDArray[np.float64]:
+        """:meth:`predict_proba_unknown` of a few vectors as they arrived, with each one's cell and position.
 
-        ``rows`` holds ``m`` vectors (radians, NaN = unseen); ``centres`` is
-        ``(n_cells, d)``, C-ordered (metres).  Returns ``(location, unknown per
-        row)``, ``location`` as :meth:`FusedScorer.locate_rows
-        <service.core.metrics.FusedScorer.locate_rows>` gives it: the posterior,
-        the 0-based most probable cell and ``posterior @ centres``.  One compiled
-        call per missing pattern and no numpy scan of the batch, so a row's
-        answer does not depend on the other rows and equals what it gets alone
-        bit for bit (and :meth:`predict_proba_unknown` up to rounding).  Raises
-        what :meth:`predict_proba_unknown` raises, in the same order, for the
-        first row at fault.
+        Args:
+            raw: ``(m, n_landmarks)`` C-ordered float bearings as sent, NaN = unseen.
+            deg: ``(m,)`` whether each row is in degrees (else radians); both are wrapped as
+                :func:`service.wire.to_radians` does.
+            metric, level: as for :meth:`predict_proba_unknown`.
+            centres: ``(n_cells, d)`` C-ordered cell centres (metres).
+
+        Returns ``(m, n_cells + d + 2)``: per row the posterior, ``posterior @ centres``,
+        the 0-based most probable cell and the unknown flag (1.0 / 0.0); see
+        :meth:`FusedScorer.locate_all_seen <service.core.metrics.FusedScorer.locate_all_seen>`.
+        One compiled call when every row sees every landmark (one per missing pattern
+        otherwise) and no numpy scan of the batch, so a row's answer does not depend
+        on the other rows and equals what it gets alone bit for bit (and
+        :meth:`predict_proba_unknown` of its radians up to rounding).  Raises what
+        :meth:`predict_proba_unknown` raises for the first row at fault.
         """
         if not (0.0 < level < 1.0):
             raise InvalidInputError(f"level must lie in (0, 1), got {level!r}", field="level")
-        fitted = self._ready_model(metric)
+        fused = self._ready_model(metric).fused[metric]
         n = self.n_landmarks_
-        seen: list[int] = []
-        for x in rows:
-            if len(x) != n:
-                raise InvalidInputError(f"expected {n} bearings per vector, got {len(x)}", field="bearings")
-            t = sum(x)
-            seen.append(n if t - t == 0.0 else count_seen(x))  # a finite sum: nothing unseen, nothing infinite
-        location = fitted.fused[metric].locate_rows(rows, centres)
+        if raw.ndim != 2 or raw.shape[1] != n:
+            raise InvalidInputError(f"expected {n} bearings per vector, got {raw.shape[-1]}", field="bearings")
         thresholds = self._unknown_thresholds(level)
-        return location, [d2 > thresholds[k] for d2, k in zip(location.d2_best.tolist(), seen, strict=True)]
+        out = np.empty((raw.shape[0], centres.shape[0] + centres.shape[1] + 2))
+        if fused.locate_all_seen(raw, deg, centres, thresholds, out):
+            rows = np.flatnonzero(out[:, -2] < 0)
+            check_query(raw[rows], n)  # an infinity, or a row seeing nothing: the error predict_proba gives
+            fused.locate_pattern_rows(raw, deg, rows, centres, thresholds, out)
+        return out

@@ -36,7 +36,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .angles import TWO_PI, circular_mean, wrap
-from .chart_kernel import EXP_FLOOR, MODES, locate_rows, score_rows
+from .chart_kernel import EXP_FLOOR, MODES, locate_rows, pack_pattern, score_rows
 
 LOG_2PI = math.log(2.0 * math.pi)
 
@@ -337,12 +337,6 @@ class GaussianCells:
         return d2, log_norm
 
 
-_F8 = NDArray[np.float64]
-_I8 = NDArray[np.intp]
-#: centre, bound, pair_j, pair_k, weights_t, means, precisions, joint_const, n_usable, maha_start
-_KernelArgs = tuple[_F8, _F8, _I8, _I8, _F8, _F8, _F8, _F8, int, int]
-
-
 @dataclass(frozen=True)
 class _FusedMarginal:
     """One missing pattern's weights for scoring a measure and the Mahalanobis measure with one product.
@@ -360,13 +354,27 @@ class _FusedMarginal:
     means: NDArray[np.float64]  # (R, s) cell means of the usable cells, rad
     precisions: NDArray[np.float64]  # (R, s, s) rad⁻²
     joint_const: NDArray[np.float64]  # (R,) log-normaliser plus log prior
-    # chart_kernel.score_rows's arguments after the rows, up to ``mode``: built once, passed on every query
-    kernel_args: _KernelArgs = field(init=False, repr=False)
+    cols: NDArray[np.intp]  # (U,) the usable cells among all K
+    n_cells: int  # K
+    # all of it packed for the compiled kernels (chart_kernel.pack_pattern): built once, passed on every query
+    packed: tuple[NDArray[np.float64], NDArray[np.intp]] = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         m = self.measure
-        args = (m.centre, m.bound, m.pairs[0], m.pairs[1], self.weights_t, self.means, self.precisions)
-        object.__setattr__(self, "kernel_args", (*args, self.joint_const, self.n_usable, self.maha_rows.start))
+        packed = pack_pattern(
+            m.idx,
+            m.centre,
+            m.bound,
+            m.pairs,
+            self.weights_t,
+            self.means,
+            self.precisions,
+            self.joint_const,
+            self.maha_rows.start,
+            self.cols,
+            self.n_cells,
+        )
+        object.__setattr__(self, "packed", packed)
 
     @property
     def shared(self) -> bool:
@@ -398,22 +406,6 @@ class FusedScores(NamedTuple):
 
 #: rows of one missing pattern: (their indices, or None for every row; the pattern's weights; their seen bearings)
 _RowGroup = tuple[list[int] | None, _FusedMarginal, NDArray[np.float64]]
-
-
-class FusedLocation(NamedTuple):
-    """What a localize answer needs of ``m`` vectors: see :meth:`FusedScorer.locate_rows`.
-
-    Attributes:
-        proba: ``(m, K)`` posterior under the measure.
-        cell: ``(m,)`` 0-based most probable cell (first maximum of ``proba``).
-        position: ``(m, d)`` ``proba @ centres``, in the centres' unit.
-        d2_best: ``(m,)`` squared Mahalanobis distance to the Mahalanobis best cell (over the seen landmarks).
-    """
-
-    proba: NDArray[np.float64]
-    cell: NDArray[np.intp]
-    position: NDArray[np.float64]
-    d2_best: NDArray[np.float64]
 
 
 @dataclass(frozen=True)
@@ -466,6 +458,8 @@ class FusedScorer:
             means=np.ascontiguousarray(np.vstack([p.mean[cols] for p in parts])),
             precisions=np.ascontiguousarray(np.concatenate([p.precision[cols] for p in parts])),
             joint_const=np.ascontiguousarray(np.concatenate([p.joint_const for p in parts])),
+            cols=cols,
+            n_cells=self.measure.n_cells,
         )
         self._cache[key] = found
         return found
@@ -542,7 +536,7 @@ class FusedScorer:
         best = np.empty(B, dtype=np.intp)
         d2 = np.empty(B)
         fill = 0.0 if output == "proba" else -math.inf
-        score_rows(sub, *fm.kernel_args, MODES[output], self.measure.cols, fill, out, best, d2)
+        score_rows(sub, *fm.packed, MODES[output], fill, out, best, d2)
         return out, best, d2
 
     def _score_one(self, x: NDArray[np.float64], output: Output) -> FusedScores:
@@ -596,31 +590,57 @@ class FusedScorer:
             out[idx], best[idx], d2_best[idx] = self._kernel_block(sub, fm, output)
         return FusedScores(out, best, d2_best)
 
-    def locate_rows(self, rows: list[list[float]], centres: NDArray[np.float64]) -> FusedLocation:
-        """:meth:`score_rows` in ``proba`` mode plus each row's most probable cell and weighted centre.
+    def locate_all_seen(
+        self,
+        raw: NDArray[np.float64],
+        deg: NDArray[np.bool_],
+        centres: NDArray[np.float64],
+        thresholds: NDArray[np.float64],
+        out: NDArray[np.float64],
+    ) -> int:
+        """Write into ``out`` what a localize answer needs of each row of ``raw`` that sees every landmark.
 
-        One compiled call per missing pattern (:func:`~service.core.chart_kernel.locate_rows`)
-        gives what a localize answer needs, bit for bit equal to ``score_rows(rows,
-        "proba")``, ``numpy.argmax`` of its posterior and
-        :func:`~service.core.chart_kernel.weighted_centres` of it; a row's answer
-        does not depend on the others.
+        One compiled call (:func:`~service.core.chart_kernel.locate_rows`) over the
+        vectors as they arrived; the other rows (a NaN or an infinity in them) get
+        cell ``-1`` and are left to :meth:`locate_pattern_rows`.  A row's answer does
+        not depend on the others, and is bit for bit ``score_rows`` of its radians in
+        ``proba`` mode, ``numpy.argmax`` of that, its
+        :func:`~service.core.chart_kernel.weighted_centres` and its unknown test.
 
         Args:
-            rows: ``m`` vectors of ``L`` bearings (radians, NaN = unseen, each seeing a landmark).
-            centres: ``(K, d)`` C-ordered float centres of the cells (metres).
+            raw: ``(m, L)`` C-ordered bearings as sent (radians or degrees, NaN = unseen).
+            deg: ``(m,)`` whether each row is in degrees.
+            centres: ``(K, d)`` C-ordered cell centres, metres.
+            thresholds: ``(L + 1,)`` squared distance beyond which a vector seeing ``s`` landmarks is unknown.
+            out: ``(m, K + d + 2)``: per row the posterior, the weighted centre, the 0-based
+                most probable cell and the unknown flag (1.0 / 0.0).
+
+        Returns the number of rows left with cell ``-1``.
         """
-        m, K = len(rows), self.measure.n_cells
-        proba = np.empty((m, K))
-        cell = np.empty(m, dtype=np.intp)
-        position = np.empty((m, centres.shape[1]))
-        d2 = np.empty(m)
-        cols = self.measure.cols
-        for idx, fm, sub in self._row_groups(rows):
-            if idx is None:
-                locate_rows(sub, *fm.kernel_args, cols, centres, proba, cell, position, d2)
-                break
-            B = len(idx)
-            p, c, pos, d = np.empty((B, K)), np.empty(B, dtype=np.intp), np.empty((B, centres.shape[1])), np.empty(B)
-            locate_rows(sub, *fm.kernel_args, cols, centres, p, c, pos, d)
-            proba[idx], cell[idx], position[idx], d2[idx] = p, c, pos, d
-        return FusedLocation(proba, cell, position, d2)
+        fm = self._cache.get(self._all_seen_key)
+        if fm is None:
+            fm = self._fused(np.ones(raw.shape[1], dtype=np.bool_))
+        return int(locate_rows(raw, deg, *fm.packed, centres, thresholds, out))
+
+    def locate_pattern_rows(
+        self,
+        raw: NDArray[np.float64],
+        deg: NDArray[np.bool_],
+        rows: NDArray[np.intp],
+        centres: NDArray[np.float64],
+        thresholds: NDArray[np.float64],
+        out: NDArray[np.float64],
+    ) -> None:
+        """:meth:`locate_all_seen` for the rows ``rows`` of ``raw``, which miss landmarks: one call per pattern.
+
+        Each of those rows must be finite or NaN and see a landmark (the caller checks).
+        """
+        seen = ~np.isnan(raw[rows])
+        patterns: dict[bytes, list[int]] = {}
+        for i, row in zip(rows.tolist(), seen, strict=True):
+            patterns.setdefault(row.tobytes(), []).append(i)
+        for key, idx in patterns.items():
+            fm = self._fused(np.frombuffer(key, dtype=np.bool_).copy())
+            block = np.empty((len(idx), out.shape[1]))
+            locate_rows(raw[idx], deg[idx], *fm.packed, centres, thresholds, block)
+            out[idx] = block

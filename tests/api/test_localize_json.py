@@ -19,6 +19,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from service import wire
+from service.core.chart_kernel import _seen_radians
 from service.core.errors import InvalidInputError
 from service.core.world import paper_world
 from service.engine import Engine
@@ -109,9 +110,15 @@ def test_each_json_gives_each_bad_query_its_own_error_and_answers_the_others(eng
     unit=st.sampled_from(["rad", "deg"]),
     bearings=st.lists(st.one_of(st.floats(-720.0, 720.0, allow_nan=False), st.none()), min_size=0, max_size=6),
 )
-def test_radians_as_plain_floats_equal_the_numpy_conversion(unit: str, bearings: list[float | None]) -> None:
-    got = np.array(wire.to_radians_list(bearings, unit), dtype=np.float64)
-    assert got.tobytes() == wire.to_radians(bearings, unit).tobytes()
+def test_the_compiled_conversion_to_radians_equals_the_numpy_one(unit: str, bearings: list[float | None]) -> None:
+    """The localize kernel converts the bearings it is sent (degrees too) exactly as wire.to_radians does."""
+    raw = np.array(bearings, dtype=np.float64)
+    seen = np.flatnonzero(~np.isnan(raw))
+    x = np.full(seen.size, 7.0)
+    assert _seen_radians(raw, unit == "deg", seen, x)
+    assert x.tobytes() == wire.to_radians(bearings, unit)[seen].tobytes()
+    if seen.size < raw.size:  # a landmark not seen is not one of the pattern's
+        assert not _seen_radians(raw, unit == "deg", np.arange(raw.size), np.empty(raw.size))
 
 
 def test_a_wrong_length_is_refused_as_by_the_vectorised_path(engine: Engine) -> None:

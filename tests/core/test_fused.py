@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
+from service import wire
 from service.core.angles import wrap
 from service.core.chart_kernel import weighted_centres
 from service.core.classifier import MEASURES, CellClassifier
@@ -107,23 +108,58 @@ def test_locate_rows_equals_scores_argmax_and_weighted_centres_bit_for_bit(
     fused = clf.fitted_.fused[metric]
     centres = paper.cell_centres()
     centres.setflags(write=False)  # as a snapshot holds them
+    K = centres.shape[0]
     P = _probes(paper)
+    unknown = clf.unknown(P, 1e-3)
     for start in range(0, P.shape[0], 13):
-        rows = P[start : start + 13].tolist()
-        located = fused.locate_rows(rows, centres)
-        scores = fused.score_rows(rows, "proba")
-        assert located.proba.tobytes() == scores.scores.tobytes()
-        assert located.d2_best.tobytes() == scores.d2_best.tobytes()
-        np.testing.assert_array_equal(located.cell, scores.scores.argmax(axis=1))
-        assert located.position.tobytes() == weighted_centres(scores.scores, centres).tobytes()
-        alone = fused.locate_rows(rows[:1], centres)
-        assert [a[0].tobytes() for a in alone] == [a[0].tobytes() for a in located]
+        rows = slice(start, start + 13)
+        raw = np.ascontiguousarray(P[rows])
+        located = clf.locate_rows(raw, np.zeros(raw.shape[0], dtype=np.bool_), metric, 1e-3, centres)
+        scores = fused.score_rows(raw.tolist(), "proba")
+        assert located[:, :K].tobytes() == scores.scores.tobytes()
+        assert located[:, K : K + 2].tobytes() == weighted_centres(scores.scores, centres).tobytes()
+        np.testing.assert_array_equal(located[:, K + 2], scores.scores.argmax(axis=1))
+        np.testing.assert_array_equal(located[:, K + 3], unknown[rows])
+        for i in range(raw.shape[0]):
+            alone = clf.locate_rows(raw[i : i + 1], np.zeros(1, dtype=np.bool_), metric, 1e-3, centres)
+            assert alone[0].tobytes() == located[i].tobytes()
     if cells_seen is not None:
-        assert (located.proba[:, cells_seen:] == 0.0).all()
-    probes = P.tolist()
-    location, unknown = clf.locate_rows(probes, metric, 1e-3, centres)
-    np.testing.assert_array_equal(unknown, clf.unknown(P, 1e-3))
-    np.testing.assert_allclose(location.proba, clf.predict_proba(P, metric), rtol=1e-9, atol=1e-12)
+        assert (located[:, cells_seen:K] == 0.0).all()
+    everything = clf.locate_rows(P, np.zeros(P.shape[0], dtype=np.bool_), metric, 1e-3, centres)
+    np.testing.assert_allclose(everything[:, :K], clf.predict_proba(P, metric), rtol=1e-9, atol=1e-12)
+    assert 0 < everything[:, K + 3].sum() < P.shape[0], "the probes must exercise both answers"
+
+
+def test_locate_rows_takes_degrees_and_radians_row_by_row(paper: World) -> None:
+    """A row sent in degrees gets the answer of its radians (as wire.to_radians converts them), bit for bit."""
+    clf = _model(paper)
+    centres = paper.cell_centres()
+    P = _probes(paper)[:40]
+    degrees = np.rad2deg(P)
+    radians = np.array([wire.to_radians(row.tolist(), "deg") for row in degrees])
+    mixed = np.where(np.arange(40)[:, None] % 2 == 0, degrees, radians)
+    deg = np.arange(40) % 2 == 0
+    got = clf.locate_rows(mixed, deg, "naive_bayes", 1e-3, centres)
+    expected = clf.locate_rows(radians, np.zeros(40, dtype=np.bool_), "naive_bayes", 1e-3, centres)
+    assert got.tobytes() == expected.tobytes()
+
+
+def test_locate_rows_refuses_what_predict_proba_refuses(paper: World) -> None:
+    clf = _model(paper)
+    centres = paper.cell_centres()
+    no = np.zeros(2, dtype=np.bool_)
+    cases = [
+        (np.array([[0.1, 0.2, 0.3, 0.4], [0.1, np.inf, 0.3, 0.4]]), "finite"),
+        (np.array([[0.1, 0.2, 0.3, 0.4], [np.nan] * 4]), "at least one landmark"),
+        (np.array([[0.1, 0.2, 0.3], [0.1, 0.2, 0.3]]), "expected 4 bearings"),
+    ]
+    for X, reason in cases:
+        with pytest.raises(InvalidInputError, match=reason) as fast:
+            clf.locate_rows(X, no, "euclidean", 1e-3, centres)
+        with pytest.raises(InvalidInputError) as slow:
+            clf.predict_proba(X, "euclidean")
+        assert (fast.value.message, fast.value.field) == (slow.value.message, slow.value.field)
+        assert fast.value.field == "bearings"
 
 
 def test_fused_log_proba_output(paper: World) -> None:
