@@ -7,9 +7,15 @@ errors, and ``GET /metrics`` shows exactly one service's numbers.
 
 from __future__ import annotations
 
+import threading
+from bisect import bisect_left
+from collections.abc import Iterator, Sequence
 from typing import Any
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram, generate_latest
+from prometheus_client.core import HistogramMetricFamily
+from prometheus_client.registry import Collector
+from prometheus_client.utils import floatToGoString
 
 #: latency buckets, seconds: sub-millisecond resolution for /localize, seconds for training
 LATENCY_BUCKETS: tuple[float, ...] = (
@@ -35,6 +41,56 @@ LATENCY_BUCKETS: tuple[float, ...] = (
 CONTENT_TYPE = "text/plain; version=0.0.4; charset=utf-8"
 
 
+class GroupedHistogram(Collector):
+    """A histogram by one label whose :meth:`observe` takes ``n`` equal observations at once.
+
+    The zenoh localize worker answers the queries it finds waiting as one group, and
+    each of them took the group's time: ``prometheus_client.Histogram`` would need
+    ``n`` ``observe`` calls (a lock and a bucket walk each, about 2 µs apiece),
+    this one bucket search and one lock.  A custom collector (the client's public
+    extension point) rendered like a ``Histogram``: cumulative ``_bucket`` samples
+    with ``le`` labels, ``_count`` and ``_sum``.
+    """
+
+    def __init__(
+        self, name: str, documentation: str, label: str, buckets: Sequence[float], registry: CollectorRegistry
+    ) -> None:
+        self._name = name
+        self._documentation = documentation
+        self._label = label
+        self._bounds = list(buckets)
+        self._lock = threading.Lock()
+        self._series: dict[str, tuple[list[int], list[float]]] = {}  # label value -> (bucket counts + inf, [sum])
+        registry.register(self)
+
+    def observe(self, value: str, seconds: float, n: int = 1) -> None:
+        """``n`` observations of ``seconds`` under label ``value``."""
+        i = bisect_left(self._bounds, seconds)  # the first bucket whose bound is >= seconds (len: only +Inf)
+        with self._lock:
+            series = self._series.get(value)
+            if series is None:
+                series = self._series[value] = ([0] * (len(self._bounds) + 1), [0.0])
+            series[0][i] += n
+            series[1][0] += seconds * n
+
+    def describe(self) -> Iterator[HistogramMetricFamily]:
+        """The metric family without samples (what ``auto_describe`` registries ask for)."""
+        yield HistogramMetricFamily(self._name, self._documentation, labels=[self._label])
+
+    def collect(self) -> Iterator[HistogramMetricFamily]:
+        """The current samples, one histogram per label value."""
+        with self._lock:
+            series = {k: (list(counts), total[0]) for k, (counts, total) in self._series.items()}
+        family = HistogramMetricFamily(self._name, self._documentation, labels=[self._label])
+        for value, (counts, total) in series.items():
+            buckets, running = [], 0
+            for bound, count in zip([*map(floatToGoString, self._bounds), "+Inf"], counts, strict=True):
+                running += count
+                buckets.append((bound, float(running)))
+            family.add_metric([value], buckets, total)
+        yield family
+
+
 class Telemetry:
     """Counters, histograms and gauges of requests, ingest, drops and the model version."""
 
@@ -58,16 +114,12 @@ class Telemetry:
             "bearloc_bad_samples_dropped", "bad samples refused or dropped", ("source", "reason"), registry=r
         )
         self._queries = Counter("bearloc_zenoh_queries", "zenoh queries answered", ("key", "ok"), registry=r)
-        self._query_latency = Histogram(
-            "bearloc_zenoh_query_duration_seconds",
-            "zenoh query latency, seconds",
-            ("key",),
-            buckets=LATENCY_BUCKETS,
-            registry=r,
+        self._query_latency = GroupedHistogram(
+            "bearloc_zenoh_query_duration_seconds", "zenoh query latency, seconds", "key", LATENCY_BUCKETS, r
         )
         self._model_version = Gauge("bearloc_model_version", "active model version (0 = none)", registry=r)
         self._request_children: dict[tuple[str, str, int], tuple[Any, Any]] = {}
-        self._query_children: dict[tuple[str, bool], tuple[Any, Any]] = {}
+        self._query_counters: dict[tuple[str, bool], Any] = {}
         self._snapshots = Counter(
             "bearloc_snapshots_published", "model snapshots published (training, activation, online)", registry=r
         )
@@ -96,29 +148,15 @@ class Telemetry:
 
     def observe_query(self, key: str, ok: bool, seconds: float) -> None:
         """One zenoh query on ``key`` answered (``ok`` = not ``reply_err``) after ``seconds``."""
-        children = self._query_children.get((key, ok))
-        if children is None:  # as in observe_request: one labels() lookup per label set, not per query
-            children = (
-                self._queries.labels(key=key, ok="true" if ok else "false"),
-                self._query_latency.labels(key=key),
-            )
-            self._query_children[(key, ok)] = children
-        children[0].inc()
-        children[1].observe(seconds)
+        self.observe_queries(key, ok, seconds, 1)
 
     def observe_queries(self, key: str, ok: bool, seconds: float, n: int) -> None:
         """``n`` zenoh queries on ``key`` answered together, each after ``seconds`` (one label lookup for all)."""
-        children = self._query_children.get((key, ok))
-        if children is None:
-            self.observe_query(key, ok, seconds)
-            n -= 1
-            children = self._query_children[(key, ok)]
-        if n <= 0:
-            return
-        children[0].inc(n)
-        observe = children[1].observe
-        for _ in range(n):
-            observe(seconds)
+        counter = self._query_counters.get((key, ok))
+        if counter is None:  # as in observe_request: one labels() lookup per label set, not per query
+            counter = self._query_counters[(key, ok)] = self._queries.labels(key=key, ok="true" if ok else "false")
+        counter.inc(n)
+        self._query_latency.observe(key, seconds, n)
 
     def set_model_version(self, version: int) -> None:
         """The active model version is now ``version`` (0 when none)."""
