@@ -534,8 +534,10 @@ def _send(query: zenoh.Query, answer: bytes | wire.ErrorReply) -> bool:
             query.reply_err(answer.model_dump_json(), encoding=_JSON)
     except zenoh.ZError as e:
         log.debug("zenoh: reply on %s not sent: %s", query.key_expr, e)
-    finally:
-        _quietly(query.drop)
+    try:
+        query.drop()
+    except Exception as e:  # as _quietly, without its call on every query
+        log.debug("zenoh: ignoring error while finalising a query: %s", e)
     return ok
 
 
