@@ -182,8 +182,8 @@ def _joint_row(
 ) -> None:  # pragma: no cover - compiled
     """Write into ``z`` ``(R,)`` the joint log-likelihoods of one fully seen sub-vector ``x`` ``(s,)``, rad.
 
-    The arrays are those of :func:`score_rows`; ``feats`` ``(P + s + 1,)`` and
-    ``resid`` ``(s,)`` are scratch space.
+    The weight arrays are a pattern's, as :func:`pack_pattern` describes them;
+    ``feats`` ``(P + s + 1,)`` and ``resid`` ``(s,)`` are scratch space.
     """
     s = x.shape[0]
     n_pairs = pair_j.shape[0]
@@ -323,7 +323,7 @@ def locate_rows(
     centres: NDArray[np.float64],
     thresholds: NDArray[np.float64],
     out: NDArray[np.float64],
-) -> int:  # pragma: no cover - compiled; exercised through FusedScorer.locate_rows
+) -> int:  # pragma: no cover - compiled; exercised through FusedScorer.locate_all_seen
     """Everything a localize answer needs of ``B`` bearing vectors as they arrived, in one call.
 
     Each row's bearings of the pattern's seen landmarks go to radians (as

@@ -438,12 +438,16 @@ class FusedScorer:
             raise ValueError("fused scorers must share their cells and chart centre")
         object.__setattr__(self, "_all_seen_key", a._all_seen_key)
 
-    def _fused(self, seen: NDArray[np.bool_]) -> _FusedMarginal:
-        """The stacked weights of the pattern ``seen`` ``(L,)``, cached per pattern."""
-        key = seen.tobytes()
+    def _fused(self, key: bytes) -> _FusedMarginal:
+        """The stacked weights of a missing pattern, cached per pattern.
+
+        ``key`` is the pattern's cache key: the bytes of its ``(L,)`` bool array of
+        seen landmarks (``seen.tobytes()``; ``_all_seen_key`` for every landmark).
+        """
         found = self._cache.get(key)
         if found is not None:
             return found
+        seen = np.frombuffer(key, dtype=np.bool_).copy()
         m = self.measure.marginal(seen)
         h = self.mahalanobis.marginal(seen)
         U = m.joint_weights_t.shape[0]
@@ -482,7 +486,7 @@ class FusedScorer:
         for marg, rows in self.measure._groups(X, has_nan):
             seen = np.zeros(L, dtype=bool)
             seen[marg.idx] = True
-            fm = self._fused(seen)
+            fm = self._fused(seen.tobytes())
             n = m if rows is None else rows.size
             for start in range(0, n, BLOCK_ROWS):
                 stop = min(start + BLOCK_ROWS, n)
@@ -551,18 +555,13 @@ class FusedScorer:
         """
         total = sum([sum(x) for x in rows])
         if total == total:  # a sum that is a number: no NaN, every landmark seen
-            fm = self._cache.get(self._all_seen_key)
-            if fm is None:
-                fm = self._fused(np.ones(len(rows[0]), dtype=np.bool_))
-            return [(None, fm, np.array(rows))]
+            return [(None, self._fused(self._all_seen_key), np.array(rows))]
         patterns: dict[bytes, list[int]] = {}
         for i, x in enumerate(rows):  # the cache key of each row's missing pattern (bool_ array bytes)
             patterns.setdefault(bytes([v == v for v in x]), []).append(i)
         groups: list[_RowGroup] = []
         for key, idx in patterns.items():
-            fm = self._cache.get(key)
-            if fm is None:
-                fm = self._fused(np.frombuffer(key, dtype=np.bool_).copy())
+            fm = self._fused(key)
             if fm.measure.all_seen:
                 sub = np.array([rows[i] for i in idx])
             else:
@@ -617,9 +616,7 @@ class FusedScorer:
 
         Returns the number of rows left with cell ``-1``.
         """
-        fm = self._cache.get(self._all_seen_key)
-        if fm is None:
-            fm = self._fused(np.ones(raw.shape[1], dtype=np.bool_))
+        fm = self._fused(self._all_seen_key)
         return int(locate_rows(raw, deg, *fm.packed, centres, thresholds, out))
 
     def locate_pattern_rows(
@@ -640,7 +637,7 @@ class FusedScorer:
         for i, row in zip(rows.tolist(), seen, strict=True):
             patterns.setdefault(row.tobytes(), []).append(i)
         for key, idx in patterns.items():
-            fm = self._fused(np.frombuffer(key, dtype=np.bool_).copy())
+            fm = self._fused(key)
             block = np.empty((len(idx), out.shape[1]))
             locate_rows(raw[idx], deg[idx], *fm.packed, centres, thresholds, block)
             out[idx] = block
