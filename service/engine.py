@@ -190,7 +190,7 @@ class Engine:
     def _check_length(self, snap: Snapshot, x: NDArray[np.float64], field: str) -> None:
         n = snap.world.n_landmarks
         if x.shape[0] != n:
-            raise InvalidInputError(f"expected {n} bearings (one per landmark), got {x.shape[0]}", field=field)
+            raise _wrong_length(n, x.shape[0], field)
 
     def _estimates(
         self,
@@ -254,9 +254,7 @@ class Engine:
         for i, q in enumerate(queries):
             try:
                 if len(q.bearings) != n:
-                    raise InvalidInputError(
-                        f"expected {n} bearings (one per landmark), got {len(q.bearings)}", field="bearings"
-                    )
+                    raise _wrong_length(n, len(q.bearings), "bearings")
                 metric = self._resolve_metric(snap, q.metric)
             except BearlocError as e:
                 out.append(e)
@@ -355,9 +353,7 @@ class Engine:
         metrics: list[str] = []
         for i, q in enumerate(queries):
             if len(q.bearings) != n:
-                raise InvalidInputError(
-                    f"expected {n} bearings (one per landmark), got {len(q.bearings)}", field=f"queries.{i}.bearings"
-                )
+                raise _wrong_length(n, len(q.bearings), f"queries.{i}.bearings")
             metrics.append(self._resolve_metric(snap, q.metric))
         # every row converted in one numpy pass (per-row conversion costs a few numpy calls per query)
         return wire.rows_to_radians([q.bearings for q in queries], [q.unit for q in queries]), metrics
@@ -380,9 +376,7 @@ class Engine:
         x = obs.radians()
         n = self.world.n_landmarks
         if x.shape[0] != n:
-            raise InvalidInputError(
-                f"expected {n} bearings (one per landmark), got {x.shape[0]}", field=field + "bearings"
-            )
+            raise _wrong_length(n, x.shape[0], field + "bearings")
         return NewObservation(
             robot_id=obs.robot_id,
             t=obs.t,
@@ -896,6 +890,11 @@ class Engine:
             landmarks=[wire.Position(x=float(x), y=float(y)) for x, y in w.landmarks],
             cell_centres=[wire.Position(x=float(x), y=float(y)) for x, y in w.cell_centres()],
         )
+
+
+def _wrong_length(n_landmarks: int, got: int, field: str) -> InvalidInputError:
+    """The error for a bearing vector of ``got`` values where the world has ``n_landmarks`` (422 at ``field``)."""
+    return InvalidInputError(f"expected {n_landmarks} bearings (one per landmark), got {got}", field=field)
 
 
 def _by_metric(metrics: list[str]) -> list[tuple[str, list[int]]]:
