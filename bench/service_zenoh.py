@@ -23,7 +23,8 @@ Three processes, as in ``bench/service_rest.py``:
 1. Queries/s: ``get`` on ``bearloc/localize`` versus ``get`` on the echo key,
    same single-query body, with each of ``--windows`` outstanding queries
    (default 1, 4, 16 and 64: one closed-loop caller up to a crowd of robots).
-   Rounds are interleaved (echo, polled echo, service, echo, ...) so a change in
+   Each round lasts ``--seconds`` (0.5 s) whatever the server's speed, and rounds
+   are interleaved (echo, polled echo, service, echo, ...) so a change in
    the machine's load lands on all; the median and the best round of each are
    printed with their ratios.  Target: the service reaches at least 70 % of the
    bare echo's rate at every window (its ratio to the polled echo is printed
@@ -82,6 +83,8 @@ ECHO_POLL_US = ZenohSettings().query_poll_us
 START_TIMEOUT_S = 60.0
 #: gets sent before each timed round (not timed)
 WARMUP = 50
+#: length of one timed round, seconds (every server, every window)
+ROUND_SECONDS = 0.5
 #: queries in flight timed by default: one closed-loop caller, then ever more concurrent callers
 WINDOWS = (1, 4, 16, 64)
 
@@ -100,6 +103,7 @@ class Rates:
 
     rounds: list[float]
     cpu_us: list[float]
+    gets: list[int]
 
     @property
     def median(self) -> float:
@@ -127,7 +131,7 @@ class ZenohBenchResult:
     echo: dict[int, Rates]
     echo_polled: dict[int, Rates]
     localize: dict[int, Rates]
-    queries: int
+    seconds: float
     publish_rate: float
     ingest_rate: float
     sent: int
@@ -200,8 +204,15 @@ def _wait_answering(session: zenoh.Session, key: str, body: bytes, proc: subproc
     raise TimeoutError(key)
 
 
-def _queries_per_second(session: zenoh.Session, key: str, body: bytes, n: int, window: int) -> float:
-    """Rate of ``n`` gets on ``key`` with at most ``window`` outstanding; every get must get one ok reply."""
+def _timed_gets(session: zenoh.Session, key: str, body: bytes, seconds: float, window: int) -> tuple[int, float]:
+    """Gets on ``key`` with at most ``window`` outstanding for about ``seconds``; ``(gets answered, elapsed s)``.
+
+    After :data:`WARMUP` untimed gets, new gets are sent until ``seconds`` have
+    passed, then the outstanding ones are drained (and counted).  Every get must
+    get one ok reply.  A round lasts the same time whatever the server's speed,
+    so a fast server's round is not a few tens of milliseconds that one
+    scheduler hiccup of the shared cores can halve.
+    """
 
     def drain(handler: zenoh.handlers.Handler[zenoh.Reply]) -> None:
         replies = list(handler)
@@ -211,14 +222,19 @@ def _queries_per_second(session: zenoh.Session, key: str, body: bytes, n: int, w
     for _ in range(WARMUP):
         drain(session.get(key, payload=body, timeout=10))
     pending: deque[zenoh.handlers.Handler[zenoh.Reply]] = deque()
+    n = 0
     start = time.perf_counter()
-    for _ in range(n):
+    end = start + seconds
+    while True:
         pending.append(session.get(key, payload=body, timeout=10))
+        n += 1
         if len(pending) >= window:
             drain(pending.popleft())
+        if time.perf_counter() >= end:
+            break
     while pending:
         drain(pending.popleft())
-    return n / (time.perf_counter() - start)
+    return n, time.perf_counter() - start
 
 
 def _cpu_seconds(pid: int) -> float | None:
@@ -275,7 +291,7 @@ def _ingest(session: zenoh.Session, db: Path, bodies: list[bytes]) -> tuple[floa
 def measure(
     workdir: Path,
     *,
-    queries: int = 2000,
+    seconds: float = ROUND_SECONDS,
     windows: tuple[int, ...] = WINDOWS,
     observations: int = 30_000,
     rounds: int = 5,
@@ -320,14 +336,16 @@ def measure(
                 _wait_answering(session, key, body, proc)
             print(f"(service pid {service.pid}, echo pid {echo.pid}, polled echo pid {polled.pid})", flush=True)
             cases = {(name, w): server for w in windows for name, server in servers.items()}
-            rates = {case: Rates([], []) for case in cases}
+            rates = {case: Rates([], [], []) for case in cases}
             for _ in range(rounds):  # interleaved: every server at every window, then again
                 for case, (session, key, proc) in cases.items():
                     cpu_before = _cpu_seconds(proc.pid)
-                    rates[case].rounds.append(_queries_per_second(session, key, body, queries, window=case[1]))
+                    n, elapsed = _timed_gets(session, key, body, seconds, window=case[1])
                     cpu_after = _cpu_seconds(proc.pid)
-                    if cpu_before is not None and cpu_after is not None:  # warm-up gets included: (queries + 50)
-                        rates[case].cpu_us.append((cpu_after - cpu_before) / (queries + WARMUP) * 1e6)
+                    rates[case].rounds.append(n / elapsed)
+                    rates[case].gets.append(n)
+                    if cpu_before is not None and cpu_after is not None:  # warm-up gets included: (n + 50)
+                        rates[case].cpu_us.append((cpu_after - cpu_before) / (n + WARMUP) * 1e6)
 
             # room for every estimate, so this channel never pushes back on the client's receive path
             received = to_service.declare_subscriber(
@@ -343,7 +361,7 @@ def measure(
         echo={w: rates[("echo", w)] for w in windows},
         echo_polled={w: rates[("echo_polled", w)] for w in windows},
         localize={w: rates[("localize", w)] for w in windows},
-        queries=queries,
+        seconds=seconds,
         publish_rate=publish_rate,
         ingest_rate=ingest_rate,
         sent=observations,
@@ -367,7 +385,9 @@ def report(r: ZenohBenchResult) -> str:
             f"  {'':13s} polled echo {polled.median:7.0f}/s (best {polled.best:7.0f}): "
             f"localize / polled echo {svc.median / polled.median:.2f}\n"
             f"  {'':13s} server CPU per query (all threads, median): localize {svc.cpu_us_median:5.0f} us, "
-            f"echo {echo.cpu_us_median:5.0f} us, polled echo {polled.cpu_us_median:5.0f} us"
+            f"echo {echo.cpu_us_median:5.0f} us, polled echo {polled.cpu_us_median:5.0f} us\n"
+            f"  {'':13s} gets per round (median): localize {statistics.median(svc.gets):.0f}, "
+            f"echo {statistics.median(echo.gets):.0f}, polled echo {statistics.median(polled.gets):.0f}"
         )
 
     rounds = len(next(iter(r.echo.values())).rounds)
@@ -376,7 +396,7 @@ def report(r: ZenohBenchResult) -> str:
             "zenoh queries: bearloc/localize of `python -m service` vs a bare echo queryable process, same config",
             f"  (the service's query workers poll {ECHO_POLL_US} us before blocking, as does the polled echo;",
             "  the bare echo blocks at once);",
-            f"  median of {rounds} interleaved rounds of {r.queries} gets each:",
+            f"  median of {rounds} interleaved rounds of {r.seconds:g} s each:",
             *(line(f"{w} in flight:", r.localize[w], r.echo[w], r.echo_polled[w]) for w in r.localize),
             f"zenoh ingest (reliable, CongestionControl.BLOCK, SQLite synchronous={r.synchronous}):",
             f"  sent {r.sent}, stored {r.stored}, lost {r.lost}; published {r.publish_rate:.0f}/s, "
@@ -389,7 +409,7 @@ def report(r: ZenohBenchResult) -> str:
 
 def run(
     *,
-    queries: int = 2000,
+    seconds: float = ROUND_SECONDS,
     windows: tuple[int, ...] = WINDOWS,
     observations: int = 30_000,
     rounds: int = 5,
@@ -399,7 +419,7 @@ def run(
     with tempfile.TemporaryDirectory(prefix="bearloc-bench-") as tmp:
         result = measure(
             Path(tmp),
-            queries=queries,
+            seconds=seconds,
             windows=windows,
             observations=observations,
             rounds=rounds,
@@ -416,7 +436,9 @@ def run(
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0] if __doc__ else None)
-    parser.add_argument("--queries", type=int, default=2000, help="gets per case and round (default 2000)")
+    parser.add_argument(
+        "--seconds", type=float, default=ROUND_SECONDS, help=f"length of each round, s (default {ROUND_SECONDS})"
+    )
     parser.add_argument(
         "--windows",
         type=_windows,
@@ -429,7 +451,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", action="store_true", help="also print the figures as one JSON line")
     args = parser.parse_args(argv)
     figures = run(
-        queries=args.queries,
+        seconds=args.seconds,
         windows=args.windows,
         observations=args.observations,
         rounds=args.rounds,
