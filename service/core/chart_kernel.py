@@ -65,7 +65,8 @@ _I8_1D_RO = types.Array(types.intp, 1, "C", readonly=True)
 #: argument costs numba's dispatcher a type check on every call)
 _PATTERN_ARGS = (_F8_1D_RO, _I8_1D_RO)
 _SCORE_SIGNATURE = types.void(_F8_2D, *_PATTERN_ARGS, types.intp, types.float64, _F8_2D, _I8_1D, _F8_1D)
-_LOCATE_SIGNATURE = types.intp(_F8_2D, _B1_1D, *_PATTERN_ARGS, _F8_2D_RO, _F8_1D_RO, _F8_2D)
+# the fixed arguments first (pattern weights, thresholds), so functools.partial can bind them once per model
+_LOCATE_SIGNATURE = types.intp(*_PATTERN_ARGS, _F8_1D_RO, _F8_2D, _B1_1D, _F8_2D_RO, _F8_2D)
 #: the header of a pattern's integer block: s, P, R, F, U, maha_start, K (then idx, pair_j, pair_k, cols)
 _HEADER = 7
 
@@ -316,14 +317,14 @@ def _seen_radians(
 
 @njit(_LOCATE_SIGNATURE, cache=True, nogil=True)
 def locate_rows(
-    raw: NDArray[np.float64],
-    deg: NDArray[np.bool_],
     floats: NDArray[np.float64],
     ints: NDArray[np.intp],
-    centres: NDArray[np.float64],
     thresholds: NDArray[np.float64],
+    raw: NDArray[np.float64],
+    deg: NDArray[np.bool_],
+    centres: NDArray[np.float64],
     out: NDArray[np.float64],
-) -> int:  # pragma: no cover - compiled; exercised through FusedScorer.locate_all_seen
+) -> int:  # pragma: no cover - compiled; exercised through FusedScorer.all_seen_locator
     """Everything a localize answer needs of ``B`` bearing vectors as they arrived, in one call.
 
     Each row's bearings of the pattern's seen landmarks go to radians (as
@@ -334,11 +335,11 @@ def locate_rows(
     ``thresholds[s]``): bit for bit what those give, one dispatch instead of five.
 
     Args:
+        floats, ints: the pattern's weights (:func:`pack_pattern`).
+        thresholds: ``(L + 1,)`` the squared distance beyond which a vector seeing ``s`` landmarks is unknown.
         raw: ``(B, L)`` bearings as sent (radians or degrees, NaN = unseen).
         deg: ``(B,)`` whether each row is in degrees.
-        floats, ints: the pattern's weights (:func:`pack_pattern`).
         centres: ``(K, d)`` cell centres, metres.
-        thresholds: ``(L + 1,)`` the squared distance beyond which a vector seeing ``s`` landmarks is unknown.
         out: ``(B, K + d + 2)`` written per row with the posterior ``[:K]``, the weighted
             centre ``[K:K + d]``, the 0-based most probable cell ``[K + d]`` and the
             unknown flag (1.0 or 0.0) ``[K + d + 1]``.  A row in which a landmark of the

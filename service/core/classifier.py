@@ -47,7 +47,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.special import chdtri
 
 from .errors import InvalidInputError, NotReadyError
-from .metrics import FusedScorer, GaussianCells
+from .metrics import FusedScorer, GaussianCells, Locate
 from .stats import CellStats, validate_bearings
 
 MEASURES: tuple[str, ...] = ("euclidean", "naive_bayes", "mahalanobis")
@@ -240,6 +240,8 @@ class CellClassifier:
         self._fitted: FittedCells | None = None
         # unknown_thresholds per (level, n_landmarks_), made on first use
         self._thresholds: dict[tuple[float, int], NDArray[np.float64]] = {}
+        # the compiled all-seen locate call per (metric, level) of the current fit, made on first use
+        self._locators: dict[tuple[str, float], Locate] = {}
 
     def _unknown_thresholds(self, level: float) -> NDArray[np.float64]:
         """:func:`unknown_thresholds` of ``level`` for this classifier's landmarks ``(L + 1,)``, computed once per
@@ -290,6 +292,7 @@ class CellClassifier:
         self.stats_ = stats
         self.n_landmarks_ = stats.n_landmarks
         self._fitted = None
+        self._locators = {}
 
     @property
     def fitted_(self) -> FittedCells:
@@ -457,23 +460,31 @@ class CellClassifier:
 
         Returns ``(m, n_cells + d + 2)``: per row the posterior, ``posterior @ centres``,
         the 0-based most probable cell and the unknown flag (1.0 / 0.0); see
-        :meth:`FusedScorer.locate_all_seen <service.core.metrics.FusedScorer.locate_all_seen>`.
+        :meth:`FusedScorer.all_seen_locator <service.core.metrics.FusedScorer.all_seen_locator>`.
         One compiled call when every row sees every landmark (one per missing pattern
         otherwise) and no numpy scan of the batch, so a row's answer does not depend
         on the other rows and equals what it gets alone bit for bit (and
         :meth:`predict_proba_unknown` of its radians up to rounding).  Raises what
         :meth:`predict_proba_unknown` raises for the first row at fault.
         """
-        if not (0.0 < level < 1.0):
-            raise InvalidInputError(f"level must lie in (0, 1), got {level!r}", field="level")
-        fused = self._ready_model(metric).fused[metric]
+        locate = self._locators.get((metric, level))
+        if locate is None:
+            locate = self._locator(metric, level)
         n = self.n_landmarks_
         if raw.ndim != 2 or raw.shape[1] != n:
             raise InvalidInputError(f"expected {n} bearings per vector, got {raw.shape[-1]}", field="bearings")
-        thresholds = self._unknown_thresholds(level)
         out = np.empty((raw.shape[0], centres.shape[0] + centres.shape[1] + 2))
-        if fused.locate_all_seen(raw, deg, centres, thresholds, out):
+        if locate(raw, deg, centres, out):
             rows = np.flatnonzero(out[:, -2] < 0)
             check_query(raw[rows], n)  # an infinity, or a row seeing nothing: the error predict_proba gives
-            fused.locate_pattern_rows(raw, deg, rows, centres, thresholds, out)
+            thresholds = self._unknown_thresholds(level)
+            self.fitted_.fused[metric].locate_pattern_rows(raw, deg, rows, centres, thresholds, out)
         return out
+
+    def _locator(self, metric: str, level: float) -> Locate:
+        """The all-seen locate call of ``metric`` at ``level`` (checked, then kept for the next queries)."""
+        if not (0.0 < level < 1.0):
+            raise InvalidInputError(f"level must lie in (0, 1), got {level!r}", field="level")
+        locate = self._ready_model(metric).fused[metric].all_seen_locator(self._unknown_thresholds(level))
+        self._locators[(metric, level)] = locate
+        return locate

@@ -29,7 +29,9 @@ numbers up to rounding.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import partial
 from typing import Literal, NamedTuple
 
 import numpy as np
@@ -48,6 +50,9 @@ BLOCK_ROWS = 2048
 KERNEL_ROWS = 64
 
 _ONE = np.ones(1)
+
+#: ``locate(raw, deg, centres, out) -> rows left with cell -1``: :meth:`FusedScorer.all_seen_locator`
+Locate = Callable[[NDArray[np.float64], NDArray[np.bool_], NDArray[np.float64], NDArray[np.float64]], int]
 
 
 def factor_covariances(cov: NDArray[np.float64], reg: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -589,35 +594,28 @@ class FusedScorer:
             out[idx], best[idx], d2_best[idx] = self._kernel_block(sub, fm, output)
         return FusedScores(out, best, d2_best)
 
-    def locate_all_seen(
-        self,
-        raw: NDArray[np.float64],
-        deg: NDArray[np.bool_],
-        centres: NDArray[np.float64],
-        thresholds: NDArray[np.float64],
-        out: NDArray[np.float64],
-    ) -> int:
-        """Write into ``out`` what a localize answer needs of each row of ``raw`` that sees every landmark.
+    def all_seen_locator(self, thresholds: NDArray[np.float64]) -> Locate:
+        """The compiled call that writes what a localize answer needs of each row that sees every landmark.
 
-        One compiled call (:func:`~service.core.chart_kernel.locate_rows`) over the
-        vectors as they arrived; the other rows (a NaN or an infinity in them) get
-        cell ``-1`` and are left to :meth:`locate_pattern_rows`.  A row's answer does
-        not depend on the others, and is bit for bit ``score_rows`` of its radians in
-        ``proba`` mode, ``numpy.argmax`` of that, its
-        :func:`~service.core.chart_kernel.weighted_centres` and its unknown test.
+        It is :func:`~service.core.chart_kernel.locate_rows` with this scorer's
+        all-seen weights and ``thresholds`` bound (a ``functools.partial``: no Python
+        frame per call), called as ``locate(raw, deg, centres, out)`` and returning
+        the number of rows left with cell ``-1`` (a NaN or an infinity in them: for
+        :meth:`locate_pattern_rows`).  A row's answer does not depend on the others,
+        and is bit for bit ``score_rows`` of its radians in ``proba`` mode,
+        ``numpy.argmax`` of that, its :func:`~service.core.chart_kernel.weighted_centres`
+        and its unknown test.
 
         Args:
-            raw: ``(m, L)`` C-ordered bearings as sent (radians or degrees, NaN = unseen).
-            deg: ``(m,)`` whether each row is in degrees.
-            centres: ``(K, d)`` C-ordered cell centres, metres.
             thresholds: ``(L + 1,)`` squared distance beyond which a vector seeing ``s`` landmarks is unknown.
-            out: ``(m, K + d + 2)``: per row the posterior, the weighted centre, the 0-based
-                most probable cell and the unknown flag (1.0 / 0.0).
 
-        Returns the number of rows left with cell ``-1``.
+        The call's arguments: ``raw`` ``(m, L)`` C-ordered bearings as sent (radians
+        or degrees, NaN = unseen); ``deg`` ``(m,)`` whether each row is in degrees;
+        ``centres`` ``(K, d)`` C-ordered cell centres, metres; ``out``
+        ``(m, K + d + 2)``, written per row with the posterior, the weighted centre,
+        the 0-based most probable cell and the unknown flag (1.0 / 0.0).
         """
-        fm = self._fused(self._all_seen_key)
-        return int(locate_rows(raw, deg, *fm.packed, centres, thresholds, out))
+        return partial(locate_rows, *self._fused(self._all_seen_key).packed, thresholds)
 
     def locate_pattern_rows(
         self,
@@ -628,7 +626,8 @@ class FusedScorer:
         thresholds: NDArray[np.float64],
         out: NDArray[np.float64],
     ) -> None:
-        """:meth:`locate_all_seen` for the rows ``rows`` of ``raw``, which miss landmarks: one call per pattern.
+        """What :meth:`all_seen_locator`'s call writes, for the rows ``rows`` of ``raw``, which miss landmarks:
+        one compiled call per pattern.
 
         Each of those rows must be finite or NaN and see a landmark (the caller checks).
         """
@@ -639,5 +638,5 @@ class FusedScorer:
         for key, idx in patterns.items():
             fm = self._fused(key)
             block = np.empty((len(idx), out.shape[1]))
-            locate_rows(raw[idx], deg[idx], *fm.packed, centres, thresholds, block)
+            locate_rows(*fm.packed, thresholds, raw[idx], deg[idx], centres, block)
             out[idx] = block

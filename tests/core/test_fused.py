@@ -162,6 +162,28 @@ def test_locate_rows_refuses_what_predict_proba_refuses(paper: World) -> None:
         assert fast.value.field == "bearings"
 
 
+def test_locate_rows_follows_a_refit_and_checks_its_arguments_each_call(paper: World) -> None:
+    """The compiled call kept per (metric, level) belongs to one fit: a partial_fit gets a new one; a bad
+    metric or level is refused on every call, not only the first."""
+    clf = _model(paper)
+    centres = paper.cell_centres()
+    P = np.ascontiguousarray(_probes(paper)[:30])
+    no = np.zeros(P.shape[0], dtype=np.bool_)
+    before = clf.locate_rows(P, no, "mahalanobis", 1e-3, centres)
+    rng = np.random.default_rng(5)
+    positions, cells = paper.random_positions(30, rng)
+    clf.partial_fit(wrap(paper.bearings(positions) + rng.normal(0.0, 0.3, size=(positions.shape[0], 4))), cells)
+    after = clf.locate_rows(P, no, "mahalanobis", 1e-3, centres)
+    fresh = CellClassifier.from_stats(clf.stats_)
+    assert after.tobytes() == fresh.locate_rows(P, no, "mahalanobis", 1e-3, centres).tobytes()
+    assert after.tobytes() != before.tobytes()
+    for _ in range(2):
+        with pytest.raises(InvalidInputError, match="level"):
+            clf.locate_rows(P, no, "mahalanobis", 1.5, centres)
+        with pytest.raises(InvalidInputError, match="metric"):
+            clf.locate_rows(P, no, "manhattan", 1e-3, centres)
+
+
 def test_fused_log_proba_output(paper: World) -> None:
     clf = _model(paper)
     P = _probes(paper)
