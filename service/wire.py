@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -127,8 +127,12 @@ class _Bearings(_Model):
     unit: Unit = "rad"
 
     def model_post_init(self, __context: object) -> None:
-        # one Python call per message for both checks (a field validator would be a second one)
-        _raise_bearing_errors(self, self.unit, ("bearings",), need_seen=True)
+        # one Python call per message for both checks (a field validator would be a second one); the common
+        # case (every landmark seen, all within range) is decided here without a further call
+        bearings: list[Any] = self.bearings  # max and min only run once None is ruled out
+        limit = _LIMITS[self.unit]
+        if None in bearings or max(bearings) > limit or min(bearings) < -limit:
+            _raise_bearing_errors(self, self.unit, ("bearings",), need_seen=True)
 
     def radians(self) -> NDArray[np.float64]:
         """Bearings in radians wrapped to ``[-pi, pi)``, NaN where unseen; shape ``(n_landmarks,)``."""

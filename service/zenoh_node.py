@@ -67,6 +67,8 @@ INTERNAL_ERROR = wire.ErrorReply(error="internal error", status=500)
 JOIN_TIMEOUT_S = 10.0
 _JSON = zenoh.Encoding.APPLICATION_JSON
 _ROBOT_ID = re.compile(wire.ROBOT_ID_PATTERN)
+#: ``LocalizeQuery.model_validate_json`` without its Python wrapper (one frame and a keyword parse less per query)
+_validate_localize_json: Callable[[bytes], wire.LocalizeQuery] = wire.LocalizeQuery.__pydantic_validator__.validate_json
 _M = TypeVar("_M", bound=BaseModel)
 
 
@@ -505,9 +507,10 @@ def read_localize(payload: bytes | None) -> wire.LocalizeQuery | wire.LocalizeBa
     plus validation, for the most common request); the rest go through
     :func:`load_json` first.
     """
-    if payload and len(payload) <= wire.MAX_PAYLOAD_BYTES and b'"queries"' not in payload:
+    # find, not `in`: bytes.__contains__ first tries its argument as an integer and raises and clears a TypeError
+    if payload and len(payload) <= wire.MAX_PAYLOAD_BYTES and payload.find(b'"queries"') < 0:
         try:
-            return wire.LocalizeQuery.model_validate_json(payload)
+            return _validate_localize_json(payload)
         except ValidationError as e:
             first = e.errors(include_url=False)[0]
             if first["type"] == "json_invalid":
