@@ -249,17 +249,15 @@ class Engine:
         caller checks that the snapshot has no SOM part.
         """
         n = snap.world.n_landmarks
+        auto = self._resolve_metric(snap, "auto")
         out: list[dict[str, Any] | BearlocError] = []
         groups: dict[str, list[int]] = {}
         for i, q in enumerate(queries):
-            try:
-                if len(q.bearings) != n:
-                    raise _wrong_length(n, len(q.bearings), "bearings")
-                metric = self._resolve_metric(snap, q.metric)
-            except BearlocError as e:
-                out.append(e)
+            metric = auto if q.metric == "auto" else q.metric
+            if len(q.bearings) != n or metric not in wire.MEASURES:
+                out.append(self._query_error(snap, q))
                 continue
-            out.append({})  # filled in below
+            out.append(_PENDING)  # filled in below
             group = groups.get(metric)
             if group is None:
                 groups[metric] = [i]
@@ -267,11 +265,15 @@ class Engine:
                 group.append(i)
         level = self.settings.model.unknown_level
         for metric, idx in groups.items():
-            group_queries = [queries[i] for i in idx]
-            raw = np.array([q.bearings for q in group_queries], dtype=np.float64)  # None (unseen) -> NaN
-            deg = np.array([q.unit == "deg" for q in group_queries], dtype=np.bool_)
+            group_queries = queries if len(idx) == len(queries) else [queries[i] for i in idx]
+            rows, deg, tags = [], [], []
+            for q in group_queries:  # one pass for the three (a comprehension is a function call each)
+                rows.append(q.bearings)
+                deg.append(q.unit == "deg")
+                tags.append((q.robot_id, None))
+            raw = np.array(rows, dtype=np.float64)  # None (unseen) -> NaN
             try:
-                located = snap.classifier.locate_rows(raw, deg, metric, level, snap.centres)
+                located = snap.classifier.locate_rows(raw, np.array(deg, dtype=np.bool_), metric, level, snap.centres)
             except BearlocError as e:
                 if len(idx) == 1:
                     out[idx[0]] = e
@@ -279,10 +281,20 @@ class Engine:
                 for i in idx:  # one query at fault: each answered alone, for its own answer or reason
                     out[i] = self._fields_each(snap, [queries[i]])[0]
                 continue
-            tags = [(q.robot_id, None) for q in group_queries]
-            for i, row in zip(idx, _fields(snap, metric, located, tags), strict=True):
-                out[i] = row
+            for i, fields in zip(idx, _fields(snap, metric, located, tags), strict=True):
+                out[i] = fields
         return out
+
+    def _query_error(self, snap: Snapshot, q: wire.LocalizeQuery) -> BearlocError:
+        """Why ``q`` cannot be answered: a wrong length or an unknown measure (the caller found one)."""
+        n = snap.world.n_landmarks
+        if len(q.bearings) != n:
+            return _wrong_length(n, len(q.bearings), "bearings")
+        try:
+            self._resolve_metric(snap, q.metric)
+        except BearlocError as e:
+            return e
+        raise AssertionError(f"query {q!r} has no fault")  # pragma: no cover - the caller found one
 
     def _localize_one(self, snap: Snapshot, q: wire.LocalizeQuery) -> wire.Estimate:
         """:meth:`localize` through the vectorised path (any snapshot, SOM part included)."""
@@ -959,6 +971,8 @@ def _fields(
 
 
 _T = TypeVar("_T")
+#: the placeholder of an answer that ``Engine._fields_each`` fills in once its group is scored
+_PENDING: dict[str, Any] = {}
 
 
 def _raise_error(answer: _T | BearlocError) -> _T:
