@@ -182,9 +182,7 @@ class Engine:
             best = snap.meta.get("best_metric")
             return str(best) if best in wire.MEASURES else self.settings.model.default_metric
         if metric not in wire.MEASURES:
-            raise InvalidInputError(
-                f"unknown metric {metric!r}; choose auto or one of {list(wire.MEASURES)}", field="metric"
-            )
+            raise _unknown_metric(metric)
         return metric
 
     def _check_length(self, snap: Snapshot, x: NDArray[np.float64], field: str) -> None:
@@ -253,11 +251,14 @@ class Engine:
         out: list[dict[str, Any] | BearlocError] = []
         groups: dict[str, list[int]] = {}
         for i, q in enumerate(queries):
-            metric = auto if q.metric == "auto" else q.metric
-            if len(q.bearings) != n or metric not in wire.MEASURES:
-                out.append(self._query_error(snap, q))
+            if len(q.bearings) != n:
+                out.append(_wrong_length(n, len(q.bearings), "bearings"))
                 continue
-            out.append(_PENDING)  # filled in below
+            metric = auto if q.metric == "auto" else q.metric
+            if metric not in wire.MEASURES:
+                out.append(_unknown_metric(metric))
+                continue
+            out.append({})  # filled in below
             group = groups.get(metric)
             if group is None:
                 groups[metric] = [i]
@@ -284,17 +285,6 @@ class Engine:
             for i, fields in zip(idx, _fields(snap, metric, located, tags), strict=True):
                 out[i] = fields
         return out
-
-    def _query_error(self, snap: Snapshot, q: wire.LocalizeQuery) -> BearlocError:
-        """Why ``q`` cannot be answered: a wrong length or an unknown measure (the caller found one)."""
-        n = snap.world.n_landmarks
-        if len(q.bearings) != n:
-            return _wrong_length(n, len(q.bearings), "bearings")
-        try:
-            self._resolve_metric(snap, q.metric)
-        except BearlocError as e:
-            return e
-        raise AssertionError(f"query {q!r} has no fault")  # pragma: no cover - the caller found one
 
     def _localize_one(self, snap: Snapshot, q: wire.LocalizeQuery) -> wire.Estimate:
         """:meth:`localize` through the vectorised path (any snapshot, SOM part included)."""
@@ -909,6 +899,11 @@ def _wrong_length(n_landmarks: int, got: int, field: str) -> InvalidInputError:
     return InvalidInputError(f"expected {n_landmarks} bearings (one per landmark), got {got}", field=field)
 
 
+def _unknown_metric(metric: str) -> InvalidInputError:
+    """The refusal of a measure name that is neither ``auto`` nor one of :data:`wire.MEASURES`."""
+    return InvalidInputError(f"unknown metric {metric!r}; choose auto or one of {list(wire.MEASURES)}", field="metric")
+
+
 def _by_metric(metrics: list[str]) -> list[tuple[str, list[int]]]:
     """The queries of each measure: ``[(measure, their indices)]``, measures in name order."""
     distinct = set(metrics)
@@ -971,8 +966,6 @@ def _fields(
 
 
 _T = TypeVar("_T")
-#: the placeholder of an answer that ``Engine._fields_each`` fills in once its group is scored
-_PENDING: dict[str, Any] = {}
 
 
 def _raise_error(answer: _T | BearlocError) -> _T:

@@ -96,13 +96,15 @@ def test_each_json_gives_each_bad_query_its_own_error_and_answers_the_others(eng
     # what the wire model refuses, slipped past its validation: the engine's own checks still apply
     unseen = wire.LocalizeQuery(bearings=[0.1, 0.2, 0.3, 0.4])
     unseen.__dict__["bearings"] = [None] * N_LANDMARKS
-    got = engine.localize_each_json([good, short, unseen, good])
-    assert got[0] == got[3] == engine.localize_json(good)
-    for answer, query in ((got[1], short), (got[2], unseen)):
+    cosine = wire.LocalizeQuery(bearings=[0.1, 0.2, 0.3, 0.4])
+    cosine.__dict__["metric"] = "cosine"
+    got = engine.localize_each_json([good, short, unseen, cosine, good])
+    assert got[0] == got[4] == engine.localize_json(good)
+    for answer, query, field in ((got[1], short, "bearings"), (got[2], unseen, "bearings"), (got[3], cosine, "metric")):
         assert isinstance(answer, InvalidInputError)
         with pytest.raises(InvalidInputError) as alone:
             engine.localize_json(query)
-        assert (answer.message, answer.field) == (alone.value.message, alone.value.field) and answer.field == "bearings"
+        assert (answer.message, answer.field) == (alone.value.message, alone.value.field) and answer.field == field
 
 
 @settings(max_examples=200, deadline=None)
