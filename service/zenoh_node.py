@@ -404,13 +404,14 @@ class ZenohNode:
     ) -> None:
         """Answer each query with ``answer(payload)`` as JSON, or ``reply_err`` with an ``ErrorReply``."""
         receiver = self._query_receiver(channel)
+        reply_key = zenoh.KeyExpr(key)
         while True:
             try:
                 (query,) = receiver.take(1)
             except zenoh.ZError:
                 return
             started = time.perf_counter()
-            ok = _send(query, _compute(partial(answer, _payload(query))))
+            ok = _send(query, _compute(partial(answer, _payload(query))), reply_key)
             self._count(key, int(ok), int(not ok), started)
 
     def _localize_loop(self, channel: zenoh.handlers.Handler[zenoh.Query], key: str) -> None:
@@ -426,6 +427,7 @@ class ZenohNode:
         after its last reply.
         """
         receiver = self._query_receiver(channel)
+        reply_key = zenoh.KeyExpr(key)
         while True:
             try:
                 queries = receiver.take(LOCALIZE_COALESCE)
@@ -433,7 +435,7 @@ class ZenohNode:
                 return
             started = time.perf_counter()
             try:
-                ok = self._answer_localize(queries)
+                ok = self._answer_localize(queries, reply_key)
             except Exception:  # a bug must not stop the worker; unanswered queries end empty when dropped
                 log.exception("zenoh: localize group of %d queries failed", len(queries))
                 continue
@@ -443,8 +445,9 @@ class ZenohNode:
         """A query worker's receiver: it polls ``settings.query_poll_us`` before blocking (see channel_poll)."""
         return PollingReceiver(channel, self._settings.query_poll_us / 1e6)
 
-    def _answer_localize(self, queries: list[zenoh.Query]) -> int:
-        """Parse every query, score the single ones together, reply to each; the count of ok answers."""
+    def _answer_localize(self, queries: list[zenoh.Query], reply_key: zenoh.KeyExpr) -> int:
+        """Parse every query, score the single ones together, reply to each on ``reply_key``; the count of ok
+        answers."""
         answers: list[bytes | wire.ErrorReply] = []
         singles: list[tuple[int, wire.LocalizeQuery]] = []
         for i, query in enumerate(queries):
@@ -461,7 +464,7 @@ class ZenohNode:
         if singles:
             for (i, _), body in zip(singles, self._localize_each([q for _, q in singles]), strict=True):
                 answers[i] = body
-        return sum(_send(query, answer) for query, answer in zip(queries, answers, strict=True))
+        return sum(_send(query, answer, reply_key) for query, answer in zip(queries, answers, strict=True))
 
     def _localize_each(self, requests: list[wire.LocalizeQuery]) -> list[bytes | wire.ErrorReply]:
         """``engine.localize_each_json`` as reply bodies; never raises (a bug answers each query 500)."""
@@ -522,8 +525,12 @@ def read_localize(payload: bytes | None) -> wire.LocalizeQuery | wire.LocalizeBa
     return _validate(wire.LocalizeQuery, doc)
 
 
-def _send(query: zenoh.Query, answer: bytes | wire.ErrorReply) -> bool:
-    """Reply to ``query`` (bytes with ``reply``, an ``ErrorReply`` with ``reply_err``), then finalise it at once.
+def _send(query: zenoh.Query, answer: bytes | wire.ErrorReply, key: zenoh.KeyExpr) -> bool:
+    """Reply to ``query`` (bytes with ``reply`` on ``key``, an ``ErrorReply`` with ``reply_err``), then finalise it.
+
+    ``key`` is the queryable's own key: a ``get`` on a wildcard (``bearloc/*``) then
+    gets each answer under the name of the queryable that sent it, not the
+    wildcard it asked for.
 
     Whether the answer was not an error.  Never raises.  The final message follows
     the reply with nothing in between, so zenoh can send both in one batch; the
@@ -532,7 +539,7 @@ def _send(query: zenoh.Query, answer: bytes | wire.ErrorReply) -> bool:
     ok = isinstance(answer, bytes)
     try:
         if isinstance(answer, bytes):
-            query.reply(query.key_expr, answer, encoding=_JSON)
+            query.reply(key, answer, encoding=_JSON)
         else:
             query.reply_err(answer.model_dump_json(), encoding=_JSON)
     except zenoh.ZError as e:

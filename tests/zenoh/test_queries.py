@@ -252,3 +252,15 @@ def test_an_engine_failure_answers_500_and_the_worker_goes_on(
     assert (err.status, err.error) == (500, "internal error")  # no internals leak to the caller
     monkeypatch.setattr(trained.engine, "list_models", real)
     assert wire.ModelList.model_validate(ok_json(ask(client, wire.models_key()))) == real()
+
+
+def test_a_wildcard_get_gets_each_answer_on_its_queryables_own_key(trained: Service, client: zenoh.Session) -> None:
+    """``get bearloc/*`` reaches every queryable; each answer names the queryable that sent it (not the wildcard),
+    so the caller can tell the localize estimate from the model list (the distance queryable refuses the body)."""
+    wildcard = wire.localize_key().rsplit("/", 1)[0] + "/*"
+    replies = list(client.get(wildcard, payload=json.dumps(GOOD), timeout=DEADLINE_S))
+    answers = {str(r.ok.key_expr): r.ok.payload.to_bytes() for r in replies if r.ok is not None}
+    assert set(answers) == {wire.localize_key(), wire.models_key()}
+    estimate = wire.Estimate.model_validate_json(answers[wire.localize_key()])
+    assert estimate == trained.engine.localize(wire.LocalizeQuery(bearings=BEARINGS))
+    assert sum(r.err is not None for r in replies) == 1  # distance: not a DistanceQuery
