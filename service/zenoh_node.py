@@ -447,24 +447,30 @@ class ZenohNode:
 
     def _answer_localize(self, queries: list[zenoh.Query], reply_key: zenoh.KeyExpr) -> int:
         """Parse every query, score the single ones together, reply to each on ``reply_key``; the count of ok
-        answers."""
+        answers.  Plain loops, no helper per query: this runs once per group on the hot path."""
         answers: list[bytes | wire.ErrorReply] = []
-        singles: list[tuple[int, wire.LocalizeQuery]] = []
-        for i, query in enumerate(queries):
+        singles: list[int] = []  # where the single queries' answers go
+        requests: list[wire.LocalizeQuery] = []
+        for query in queries:
+            payload = query.payload
             try:
-                request = read_localize(_payload(query))
+                request = read_localize(payload.to_bytes() if payload is not None else None)
             except RejectedInputError as r:
                 answers.append(r.reply())
                 continue
             if isinstance(request, wire.LocalizeBatch):
                 answers.append(_compute(partial(self._engine.localize_batch, request)))
             else:
+                singles.append(len(answers))
                 answers.append(b"")  # filled in below
-                singles.append((i, request))
-        if singles:
-            for (i, _), body in zip(singles, self._localize_each([q for _, q in singles]), strict=True):
+                requests.append(request)
+        if requests:
+            for i, body in zip(singles, self._localize_each(requests), strict=True):
                 answers[i] = body
-        return sum(_send(query, answer, reply_key) for query, answer in zip(queries, answers, strict=True))
+        ok = 0
+        for query, answer in zip(queries, answers, strict=True):
+            ok += _send(query, answer, reply_key)
+        return ok
 
     def _localize_each(self, requests: list[wire.LocalizeQuery]) -> list[bytes | wire.ErrorReply]:
         """``engine.localize_each_json`` as reply bodies; never raises (a bug answers each query 500)."""
@@ -475,7 +481,10 @@ class ZenohNode:
         except Exception:
             log.exception("zenoh: localize of %d queries failed", len(requests))
             return [INTERNAL_ERROR] * len(requests)
-        return [b if isinstance(b, bytes) else _from_bearloc(b, "rejected").reply() for b in bodies]
+        answers: list[bytes | wire.ErrorReply] = []
+        for body in bodies:
+            answers.append(body if isinstance(body, bytes) else _from_bearloc(body, "rejected").reply())
+        return answers
 
     def _count(self, key: str, ok: int, failed: int, started: float) -> None:
         """Count ``ok`` answers and ``failed`` ones (``reply_err``) on ``key``, each taking the time since ``started``.
