@@ -5,7 +5,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: demo test bench soak check fmt clean
+.PHONY: demo test bench footprint soak check fmt clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -27,6 +27,10 @@ bench: $(STAMP)
 	$(PY) -m bench.core
 	$(PY) -m bench.graph
 	$(PY) -m bench.service
+
+# cache footprint of a zenoh localize query against the bare echo, under valgrind (skipped without it)
+footprint: $(STAMP)
+	$(PY) -m bench.zenoh_footprint
 
 soak: $(STAMP)
 	$(PY) -m bench.soak
