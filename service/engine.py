@@ -374,11 +374,10 @@ class Engine:
             return int(self.world.cell_of((obs.position.x, obs.position.y))[0])
         return None
 
-    def _prepare(self, obs: wire.Observation, field: str, source: str) -> NewObservation:
-        x = obs.radians()
-        n = self.world.n_landmarks
-        if x.shape[0] != n:
-            raise _wrong_length(n, x.shape[0], field + "bearings")
+    def _prepare(self, obs: wire.Observation, x: NDArray[np.float64] | None, field: str, source: str) -> NewObservation:
+        """``obs`` as it is stored; ``x`` is its bearings in radians, ``None`` when their count is not the world's."""
+        if x is None:
+            raise _wrong_length(self.world.n_landmarks, len(obs.bearings), field + "bearings")
         return NewObservation(
             robot_id=obs.robot_id,
             t=obs.t,
@@ -387,6 +386,18 @@ class Engine:
             cell=self._label(obs, field),
             source=source,
         )
+
+    def _radians_of_fitting(self, observations: Sequence[wire.Observation]) -> dict[int, NDArray[np.float64]]:
+        """The bearings in radians of each observation whose count is the world's, by index, converted in one
+        numpy pass (:func:`wire.rows_to_radians`, bit for bit each one's ``radians()``); rows of one read-only
+        ``(m, n_landmarks)`` array."""
+        n = self.world.n_landmarks
+        fitting = [i for i, obs in enumerate(observations) if len(obs.bearings) == n]
+        if not fitting:
+            return {}
+        X = wire.rows_to_radians([observations[i].bearings for i in fitting], [observations[i].unit for i in fitting])
+        X.setflags(write=False)
+        return dict(zip(fitting, X, strict=True))
 
     def observe(self, obs: wire.Observation, *, source: str = "rest") -> wire.Estimate | None:
         """Store ``obs`` durably, then fold it into the statistics when labelled.
@@ -420,10 +431,11 @@ class Engine:
                 observation is counted as dropped with reason ``store_read_only``
                 and logged (rate-limited).
         """
+        radians = self._radians_of_fitting(observations)
         prepared: list[NewObservation | None] = []
         for i, obs in enumerate(observations):
             try:
-                prepared.append(self._prepare(obs, "" if single else f"observations.{i}.", source))
+                prepared.append(self._prepare(obs, radians.get(i), "" if single else f"observations.{i}.", source))
             except BearlocError:
                 self.telemetry.count_bad_sample(source, "invalid")
                 if on_invalid == "raise":

@@ -111,3 +111,33 @@ def test_snapshot_npz_round_trip_without_pickle(tmp_path: Path) -> None:
     finally:
         engine.close()
         store.close()
+
+
+def test_a_batch_is_stored_in_radians_as_each_observation_converts_itself(tmp_path: Path) -> None:
+    """observe_many converts a batch's bearings in one numpy pass; each stored row equals its own radians()
+    bit for bit (degrees, radians out of [-pi, pi), unseen landmarks), and a wrong length is refused by name."""
+    settings = settings_for(tmp_path / "s.db")
+    store = Store(settings.store.path)
+    engine = Engine(store, settings)
+    engine.start()
+    try:
+        batch = [
+            wire.Observation(robot_id="r", bearings=[10.0, -190.0, None, 359.5], unit="deg"),
+            wire.Observation(robot_id="r", bearings=[3.5, -3.2, 0.1, None]),
+            wire.Observation(robot_id="r", bearings=[0.1, 0.2, 0.3]),  # three of four: refused alone
+            wire.Observation(robot_id="r", bearings=[-6.0, 6.2, 1e-300, -0.0], unit="rad"),
+        ]
+        answers = engine.observe_many(batch, on_invalid="skip")
+        assert answers == [None] * 4  # no model yet
+        stored = sorted(store.list_observations("r"), key=lambda o: o.id)
+        assert len(stored) == 3
+        for row, obs in zip(stored, [batch[0], batch[1], batch[3]], strict=True):
+            expected = obs.radians()
+            got = np.array(row.bearings, dtype=np.float64)
+            assert got.tobytes() == expected.tobytes()
+        with pytest.raises(InvalidInputError) as refused:
+            engine.observe_many(batch)
+        assert refused.value.field == "observations.2.bearings"
+    finally:
+        engine.close()
+        store.close()
