@@ -72,6 +72,12 @@ def _bearing_error(bearings: list[float | None], unit: str, need_seen: bool) -> 
     return None
 
 
+def _seen_and_within(bearings: list[Any], limit: float) -> bool:
+    """Whether every bearing is seen and within ``[-limit, limit]`` (the common case: one C-level pass each
+    for ``None``, ``max`` and ``min``; ``max`` and ``min`` only run once ``None`` is ruled out)."""
+    return None not in bearings and max(bearings) <= limit and min(bearings) >= -limit
+
+
 def _raise_bearing_errors(model: BaseModel, unit: str, names: tuple[str, ...], *, need_seen: bool = False) -> None:
     """Raise a pydantic ValidationError located at each bearing field of ``model`` that is refused.
 
@@ -82,7 +88,7 @@ def _raise_bearing_errors(model: BaseModel, unit: str, names: tuple[str, ...], *
     errors: list[InitErrorDetails] = []
     for name in names:
         value = getattr(model, name)
-        if None not in value and max(value) <= limit and min(value) >= -limit:
+        if _seen_and_within(value, limit):
             continue
         refused = _bearing_error(value, unit, need_seen)
         if refused is not None:
@@ -129,9 +135,7 @@ class _Bearings(_Model):
     def model_post_init(self, __context: object) -> None:
         # one Python call per message for both checks (a field validator would be a second one); the common
         # case (every landmark seen, all within range) is decided here without a further call
-        bearings: list[Any] = self.bearings  # max and min only run once None is ruled out
-        limit = _LIMITS[self.unit]
-        if None in bearings or max(bearings) > limit or min(bearings) < -limit:
+        if not _seen_and_within(self.bearings, _LIMITS[self.unit]):
             _raise_bearing_errors(self, self.unit, ("bearings",), need_seen=True)
 
     def radians(self) -> NDArray[np.float64]:

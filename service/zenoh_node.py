@@ -447,14 +447,13 @@ class ZenohNode:
 
     def _answer_localize(self, queries: list[zenoh.Query], reply_key: zenoh.KeyExpr) -> int:
         """Parse every query, score the single ones together, reply to each on ``reply_key``; the count of ok
-        answers.  Plain loops, no helper per query: this runs once per group on the hot path."""
+        answers.  Plain loops (no comprehension or generator): this runs once per group on the hot path."""
         answers: list[bytes | wire.ErrorReply] = []
         singles: list[int] = []  # where the single queries' answers go
         requests: list[wire.LocalizeQuery] = []
         for query in queries:
-            payload = query.payload
             try:
-                request = read_localize(payload.to_bytes() if payload is not None else None)
+                request = read_localize(_payload(query))
             except RejectedInputError as r:
                 answers.append(r.reply())
                 continue
