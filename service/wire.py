@@ -171,6 +171,14 @@ class LocalizeQuery(_Bearings):
     robot_id: RobotId | None = None
 
 
+def may_be_batch(body: bytes) -> bool:
+    """Whether a ``/localize`` body mentions ``"queries"``, so it may be a :class:`LocalizeBatch`; one that does not
+    is a single :class:`LocalizeQuery` or invalid.  ``bytes.find``, not ``in``: ``bytes.__contains__`` first tries
+    its argument as an integer and raises and clears a ``TypeError`` on every call (both front doors run this per
+    request)."""
+    return body.find(b'"queries"') >= 0
+
+
 class LocalizeBatch(_Model):
     """Several localize queries answered in order."""
 

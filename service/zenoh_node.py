@@ -518,8 +518,7 @@ def read_localize(payload: bytes | None) -> wire.LocalizeQuery | wire.LocalizeBa
     plus validation, for the most common request); the rest go through
     :func:`load_json` first.
     """
-    # find, not `in`: bytes.__contains__ first tries its argument as an integer and raises and clears a TypeError
-    if payload and len(payload) <= wire.MAX_PAYLOAD_BYTES and payload.find(b'"queries"') < 0:
+    if payload and len(payload) <= wire.MAX_PAYLOAD_BYTES and not wire.may_be_batch(payload):
         try:
             return _validate_localize_json(payload)
         except ValidationError as e:

@@ -57,7 +57,7 @@ def answer_one(engine: Engine, raw: bytes) -> bytes:
     input, no model); the caller then hands the request to the app, whose route
     answers it as before, errors included.
     """
-    if raw.find(b'"queries"') >= 0:  # not `in`: bytes.__contains__ first tries an integer, raising a TypeError
+    if wire.may_be_batch(raw):
         raise ValueError("a batch: answered by the route")
     return engine.localize_json(wire.LocalizeQuery.model_validate_json(raw))
 
