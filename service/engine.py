@@ -363,16 +363,13 @@ class Engine:
     # -- observe ----------------------------------------------------------------------------
 
     def _label(self, obs: wire.Observation, field: str) -> int | None:
-        """The 1-based true cell of ``obs`` (given, or the cell of its position), or ``None``."""
-        if obs.cell is not None:
-            if obs.cell > self.world.n_cells:
-                raise InvalidInputError(
-                    f"cell must be in 1..{self.world.n_cells}, got {obs.cell}", field=field + "cell"
-                )
-            return obs.cell
-        if obs.position is not None:
-            return int(self.world.cell_of((obs.position.x, obs.position.y))[0])
-        return None
+        """The 1-based true cell of ``obs`` (:meth:`World.label <service.core.world.World.label>` of its cell and
+        position), or ``None``; errors name ``field + "cell"`` or ``field + "position"``."""
+        position = None if obs.position is None else (obs.position.x, obs.position.y)
+        try:
+            return self.world.label(obs.cell, position)
+        except InvalidInputError as e:
+            raise type(e)(e.message, field=field + (e.field or "")) from None
 
     def _prepare(self, obs: wire.Observation, x: NDArray[np.float64] | None, field: str, source: str) -> NewObservation:
         """``obs`` as it is stored; ``x`` is its bearings in radians, ``None`` when their count is not the world's."""

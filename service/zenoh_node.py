@@ -37,22 +37,23 @@ import re
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from functools import partial
-from typing import TYPE_CHECKING, Any, TypeVar
+from typing import TYPE_CHECKING, Any
 
 import zenoh
-from pydantic import BaseModel, ValidationError
+from pydantic import BaseModel
 
 from service import wire
 from service.channel_poll import PollingReceiver
 from service.core.errors import BearlocError
 from service.settings import ZenohSettings
 from service.zenoh_config import build_config, config_dict, redacted
+from service.zenoh_decode import RejectedInputError, decode_observations, load_json, read_localize, validate
 
 if TYPE_CHECKING:
     from types import TracebackType
 
+    from service.core.world import World
     from service.engine import Engine
 
 log = logging.getLogger("bearloc.zenoh")
@@ -67,126 +68,6 @@ INTERNAL_ERROR = wire.ErrorReply(error="internal error", status=500)
 JOIN_TIMEOUT_S = 10.0
 _JSON = zenoh.Encoding.APPLICATION_JSON
 _ROBOT_ID = re.compile(wire.ROBOT_ID_PATTERN)
-#: ``LocalizeQuery.model_validate_json`` without its Python wrapper (one frame and a keyword parse less per query)
-_validate_localize_json: Callable[[bytes], wire.LocalizeQuery] = wire.LocalizeQuery.__pydantic_validator__.validate_json
-_M = TypeVar("_M", bound=BaseModel)
-
-
-class RejectedInputError(Exception):
-    """Input this node refuses: a dropped sample or a ``reply_err``.
-
-    Attributes:
-        reason: short metric label (``not_json``, ``schema``, ``wrong_length``...).
-        message: what was wrong, for the log and the ``ErrorReply``.
-        field: dotted input field at fault, or ``None``.
-        status: HTTP-like status hint (422 invalid, 413 too large, 409 not ready...).
-    """
-
-    def __init__(self, reason: str, message: str, *, field: str | None = None, status: int = 422) -> None:
-        super().__init__(message)
-        self.reason = reason
-        self.message = message
-        self.field = field
-        self.status = status
-
-    def reply(self) -> wire.ErrorReply:
-        """The ``reply_err`` body for this rejection."""
-        return wire.ErrorReply(error=self.message, field=self.field, status=self.status)
-
-
-# -- decoding: bytes -> wire models, every failure a RejectedInputError ---------------------------
-
-
-def load_json(payload: bytes | None) -> Any:
-    """Parse a JSON body, refusing empty, oversized (> ``wire.MAX_PAYLOAD_BYTES``) or malformed ones."""
-    if not payload:
-        raise RejectedInputError("empty", "empty payload: send a JSON document")
-    if len(payload) > wire.MAX_PAYLOAD_BYTES:
-        raise RejectedInputError(
-            "too_large", f"payload of {len(payload)} bytes exceeds {wire.MAX_PAYLOAD_BYTES} bytes", status=413
-        )
-    try:
-        return json.loads(payload)
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise RejectedInputError("not_json", f"payload is not JSON: {e}") from None
-
-
-def from_validation_error(err: ValidationError) -> RejectedInputError:
-    """A :class:`RejectedInputError` naming the first field at fault, with every complaint in the message."""
-    errors = err.errors(include_url=False)
-    field = ".".join(str(p) for p in errors[0]["loc"]) if errors and errors[0]["loc"] else None
-    parts = [f"{'.'.join(str(p) for p in e['loc']) or '(body)'}: {e['msg']}" for e in errors[:5]]
-    if len(errors) > 5:
-        parts.append(f"... and {len(errors) - 5} more")
-    return RejectedInputError("schema", "; ".join(parts), field=field)
-
-
-def _validate(model: type[_M], doc: Any) -> _M:
-    """``model.model_validate(doc)`` with pydantic errors turned into :class:`RejectedInputError`."""
-    try:
-        return model.model_validate(doc)
-    except ValidationError as e:
-        raise from_validation_error(e) from None
-
-
-@dataclass(frozen=True)
-class WorldShape:
-    """What a bearing vector must look like for the service's world: its length and the cell numbers."""
-
-    n_landmarks: int
-    n_cells: int
-
-    @classmethod
-    def of(cls, world: wire.WorldInfo) -> WorldShape:
-        """The shape of ``world`` (as ``Engine.world_info`` reports it)."""
-        return cls(n_landmarks=len(world.landmarks), n_cells=world.rows * world.cols)
-
-    def check(self, obs: wire.Observation, where: str) -> None:
-        """Refuse ``obs`` when its length or its cell label does not fit (``where`` prefixes the field name)."""
-        if len(obs.bearings) != self.n_landmarks:
-            raise RejectedInputError(
-                "wrong_length",
-                f"{len(obs.bearings)} bearings given, the world has {self.n_landmarks} landmarks",
-                field=where + "bearings",
-            )
-        if obs.cell is not None and obs.cell > self.n_cells:
-            raise RejectedInputError(
-                "bad_cell", f"cell must be in 1..{self.n_cells}, got {obs.cell}", field=where + "cell"
-            )
-
-
-def decode_observations(key: str, payload: bytes | None, shape: WorldShape) -> list[wire.Observation]:
-    """The observations in one sample published on ``key`` (``{prefix}/robot/{id}/observation``).
-
-    The body is one ``Observation`` or an ``ObservationBatch``.  ``robot_id`` may be
-    left out (it is taken from the key); when given it must match the key.  Length
-    and cell label are checked against ``shape`` here, so one bad observation is
-    dropped with its own reason instead of failing its whole batch in the engine.
-    """
-    doc = load_json(payload)
-    key_robot = wire.robot_id_from_key(key)
-    batch = isinstance(doc, dict) and "observations" in doc
-    items = doc["observations"] if batch else [doc]
-    if isinstance(items, list):
-        for i, item in enumerate(items):
-            if not isinstance(item, dict) or key_robot is None:
-                continue
-            if "robot_id" not in item:
-                item["robot_id"] = key_robot
-            elif item["robot_id"] != key_robot:
-                where = f"observations.{i}.robot_id" if batch else "robot_id"
-                raise RejectedInputError(
-                    "robot_id_mismatch",
-                    f"robot_id {item['robot_id']!r} differs from the key's {key_robot!r}",
-                    field=where,
-                )
-    if batch:
-        observations = list(_validate(wire.ObservationBatch, doc).observations)
-    else:
-        observations = [_validate(wire.Observation, doc)]
-    for i, obs in enumerate(observations):
-        shape.check(obs, f"observations.{i}." if batch else "")
-    return observations
 
 
 class _DropLog:
@@ -232,7 +113,7 @@ class ZenohNode:
         self._token: zenoh.LivelinessToken | None = None
         self._threads: list[threading.Thread] = []
         self._closed = False
-        self._shape: WorldShape | None = None
+        self._world: World | None = None  # the engine's, for checking observations as they arrive
         self._log_drop = _DropLog()
 
     # lifecycle ------------------------------------------------------------------------
@@ -244,7 +125,7 @@ class ZenohNode:
                 raise RuntimeError("this ZenohNode was closed; build a new one")
             if self._session is not None:
                 return self
-            self._shape = WorldShape.of(self._engine.world_info())
+            self._world = self._engine.world
             log.info("zenoh: opening session %s", json.dumps(redacted(config_dict(self._settings))))
             session = zenoh.open(build_config(self._settings))
             self._session = session
@@ -332,16 +213,30 @@ class ZenohNode:
                 log.exception("zenoh: ingest of %d samples failed", len(samples))
 
     def _ingest(self, samples: Sequence[zenoh.Sample]) -> None:
-        """Decode, store (one transaction), publish the estimates."""
-        shape = self._shape
-        assert shape is not None, "start() sets the world shape before any worker runs"
+        """Decode, store (one transaction), publish the estimates.
+
+        Each sample is decoded on its own: a refused one (or a refused observation
+        of a batch) is counted and logged with its reason, and one that fails on a
+        bug is logged with its traceback and counted as ``internal_error``; the
+        others of the batch are stored either way.
+        """
+        world = self._world
+        assert world is not None, "start() sets the world before any worker runs"
         observations: list[wire.Observation] = []
         for sample in samples:
             key = str(sample.key_expr)
             try:
-                observations += decode_observations(key, sample.payload.to_bytes(), shape)
+                good, rejected = decode_observations(key, sample.payload.to_bytes(), world)
             except RejectedInputError as r:
                 self._drop(key, r)
+                continue
+            except Exception:
+                log.exception("zenoh: decoding a sample on %s failed", key)
+                self._engine.telemetry.count_bad_sample(SOURCE, "internal_error")
+                continue
+            observations += good
+            for refused in rejected:
+                self._drop(key, refused)
         if not observations:
             return
         try:
@@ -457,6 +352,10 @@ class ZenohNode:
             except RejectedInputError as r:
                 answers.append(r.reply())
                 continue
+            except Exception:  # a bug: this query is answered 500, the rest of the group as ever
+                log.exception("zenoh: reading a localize query failed")
+                answers.append(INTERNAL_ERROR)
+                continue
             if isinstance(request, wire.LocalizeBatch):
                 answers.append(_compute(partial(self._engine.localize_batch, request)))
             else:
@@ -504,32 +403,10 @@ class ZenohNode:
     # answers -------------------------------------------------------------------------
 
     def _answer_distance(self, payload: bytes | None) -> BaseModel:
-        return self._engine.distance(_validate(wire.DistanceQuery, load_json(payload)))
+        return self._engine.distance(validate(wire.DistanceQuery, load_json(payload)))
 
     def _answer_models(self, payload: bytes | None) -> BaseModel:
         return self._engine.list_models()
-
-
-def read_localize(payload: bytes | None) -> wire.LocalizeQuery | wire.LocalizeBatch:
-    """A localize body: a ``LocalizeBatch`` when it has ``queries``, else one ``LocalizeQuery``.
-
-    A body that cannot be a batch (no ``"queries"`` in it) is parsed and validated
-    in one pass by pydantic's JSON parser (a third faster than ``json.loads``
-    plus validation, for the most common request); the rest go through
-    :func:`load_json` first.
-    """
-    if payload and len(payload) <= wire.MAX_PAYLOAD_BYTES and not wire.may_be_batch(payload):
-        try:
-            return _validate_localize_json(payload)
-        except ValidationError as e:
-            first = e.errors(include_url=False)[0]
-            if first["type"] == "json_invalid":
-                raise RejectedInputError("not_json", f"payload is not JSON: {first['msg']}") from None
-            raise from_validation_error(e) from None
-    doc = load_json(payload)
-    if isinstance(doc, dict) and "queries" in doc:
-        return _validate(wire.LocalizeBatch, doc)
-    return _validate(wire.LocalizeQuery, doc)
 
 
 def _send(query: zenoh.Query, answer: bytes | wire.ErrorReply, key: zenoh.KeyExpr) -> bool:

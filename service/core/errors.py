@@ -35,6 +35,10 @@ class InvalidInputError(BearlocError):
     status = 422
 
 
+class LabelMismatchError(InvalidInputError):
+    """An observation's ``cell`` and ``position`` name different places: one of the two labels is wrong."""
+
+
 class NotFoundError(BearlocError):
     """The caller named something that does not exist (a model version, a preset)."""
 

@@ -17,7 +17,11 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from .angles import wrap
-from .errors import InvalidInputError, NotFoundError
+from .errors import InvalidInputError, LabelMismatchError, NotFoundError
+
+#: slack on the room's walls and a cell's bounds for a labelled position, as a fraction of the room's larger side
+#: (a position computed on a wall may round a hair outside it)
+LABEL_TOLERANCE = 1e-9
 
 
 @dataclass(frozen=True)
@@ -106,6 +110,39 @@ class World:
         cw, ch = self.cell_size
         row, col = divmod(cell - 1, self.cols)
         return col * cw, row * ch, (col + 1) * cw, (row + 1) * ch
+
+    def label(self, cell: int | None, position: tuple[float, float] | None) -> int | None:
+        """The 1-based cell an observation labelled with ``cell`` and/or ``position`` (metres) was seen in.
+
+        ``None`` when it carries neither.  A position must lie in the room (walls
+        included): :meth:`cell_of` would clip one outside to an edge cell, a wrong
+        label the statistics would learn from.  When both are given the position
+        must lie in that cell (its closed bounds, so a point on the line between
+        two cells fits either, give or take :data:`LABEL_TOLERANCE` of the room's
+        size for rounding).  Raises :class:`InvalidInputError` naming ``cell`` or
+        ``position``; :class:`LabelMismatchError` (naming ``cell``) when the two disagree.
+        """
+        if cell is not None and not 1 <= cell <= self.n_cells:
+            raise InvalidInputError(f"cell must be in 1..{self.n_cells}, got {cell}", field="cell")
+        if position is None:
+            return cell
+        x, y = position
+        tol = LABEL_TOLERANCE * max(self.width, self.height)
+        if not (-tol <= x <= self.width + tol and -tol <= y <= self.height + tol):
+            raise InvalidInputError(
+                f"position ({x:g}, {y:g}) lies outside the room [0, {self.width:g}] x [0, {self.height:g}] m",
+                field="position",
+            )
+        of_position = int(self.cell_of((x, y))[0])
+        if cell is None or cell == of_position:
+            return of_position
+        x0, y0, x1, y1 = self.cell_bounds(cell)
+        if not (x0 - tol <= x <= x1 + tol and y0 - tol <= y <= y1 + tol):
+            raise LabelMismatchError(
+                f"cell {cell} does not contain position ({x:g}, {y:g}), which lies in cell {of_position}",
+                field="cell",
+            )
+        return cell
 
     def contains(self, xy: ArrayLike) -> NDArray[np.bool_]:
         """Whether each position ``(m, 2)`` lies inside the room (walls included)."""

@@ -7,7 +7,7 @@ import json
 import pytest
 import zenoh
 
-from service import wire
+from service import wire, zenoh_node
 
 from .conftest import Service, connect, metric_value, recv, survey, wait_for
 
@@ -72,6 +72,13 @@ BAD_SAMPLES = [
     (json.dumps({"bearings": [0.1, 0.2, 0.3, 0.4], "cell": 99}).encode(), "bad_cell"),
     (b"[1, 2, 3]", "schema"),
     (b"x" * (wire.MAX_PAYLOAD_BYTES + 1), "too_large"),
+    (b'{"observations": ' + b"[" * 50_000 + b"]" * 50_000 + b"}", "not_json"),  # nested past the recursion limit
+    (b'{"bearings": [' + b"1" * 5000 + b", 1, 1, 1]}", "not_json"),  # an integer past the 4300-digit limit
+    (json.dumps({"bearings": [0.1, 0.2, 0.3, 0.4], "position": {"x": 100, "y": 1}}).encode(), "bad_position"),
+    (
+        json.dumps({"bearings": [0.1, 0.2, 0.3, 0.4], "cell": 1, "position": {"x": 2.5, "y": 4.5}}).encode(),
+        "label_mismatch",
+    ),
 ]
 
 
@@ -115,3 +122,39 @@ def test_a_failing_engine_call_does_not_kill_the_worker(
     client.put(wire.observation_key("r5"), second.model_dump_json(), congestion_control=BLOCK)
     est = wire.Estimate.model_validate_json(recv(sub.handler, "an estimate after the failure").payload.to_bytes())
     assert est.t == second.t
+
+
+def test_a_bad_observation_in_a_batch_is_dropped_alone_and_the_rest_stored(
+    trained: Service, client: zenoh.Session
+) -> None:
+    sub = _estimates(client, "r6")
+    good = [{"bearings": o.bearings, "t": o.t} for o in survey(1, seed=5)[:4]]
+    items = [good[0], {"bearings": [0.1]}, good[1], {"bearings": good[2]["bearings"], "cell": 0}, good[2], good[3]]
+    before = trained.store.count_observations()
+    client.put(wire.observation_key("r6"), json.dumps({"observations": items}), congestion_control=BLOCK)
+    got = [wire.Estimate.model_validate_json(recv(sub.handler, "an estimate").payload.to_bytes()) for _ in good]
+    assert [e.t for e in got] == [o["t"] for o in good]
+    wait_for(lambda: trained.store.count_observations() == before + len(good), "the four good ones stored")
+    assert (_bad_samples(trained, "wrong_length"), _bad_samples(trained, "bad_cell")) == (1, 1)
+
+
+def test_a_sample_that_fails_to_decode_on_a_bug_costs_only_itself(
+    trained: Service, client: zenoh.Session, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    real = zenoh_node.decode_observations
+
+    def broken_on_marker(key: str, payload: bytes | None, world: object) -> object:
+        if payload and b"MARKER" in payload:
+            raise RuntimeError("a bug")
+        return real(key, payload, world)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(zenoh_node, "decode_observations", broken_on_marker)
+    sub = _estimates(client, "r7")
+    pub = _publisher(client, "r7")
+    first, second = survey(1, seed=6, robot_id="r7")[:2]
+    pub.put(first.model_dump_json())
+    pub.put(json.dumps({"bearings": first.bearings, "MARKER": 1}))
+    pub.put(second.model_dump_json())
+    got = [wire.Estimate.model_validate_json(recv(sub.handler, "an estimate").payload.to_bytes()) for _ in range(2)]
+    assert [e.t for e in got] == [first.t, second.t]
+    assert _bad_samples(trained, "internal_error") == 1

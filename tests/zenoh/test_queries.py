@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 import zenoh
 
-from service import wire
+from service import wire, zenoh_node
 from service.core.errors import BearlocError
 from service.engine import Engine
 from service.zenoh_node import LOCALIZE_COALESCE
@@ -220,6 +220,51 @@ def test_waiting_queries_are_scored_together_each_with_exactly_its_own_answer(
     assert len(group_sizes) == (1 if n <= LOCALIZE_COALESCE else 2)
     failed = 3 if with_bad else 0
     _wait_for_counts(trained.engine, wire.localize_key(), ok=1 + n - failed, failed=failed)
+
+
+UNREADABLE = [
+    b'{"queries": ' + b"[" * 50_000 + b"]" * 50_000 + b"}",  # nested past json.loads' recursion limit
+    b'{"queries": [{"bearings": [' + b"1" * 5000 + b", 1, 1, 1]}]}",  # an integer past the 4300-digit limit
+]
+
+
+def test_unreadable_json_in_a_group_is_refused_alone_and_the_others_answered(
+    trained: Service, client: zenoh.Session, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    good = _bodies(6)
+    bodies: list[str | bytes] = [good[0], UNREADABLE[0], good[1], good[2], UNREADABLE[1], *good[3:]]
+    replies, _ = _hold_then_pile_up(trained.engine, client, monkeypatch, bodies)  # type: ignore[arg-type]
+    assert all(len(r) == 1 for r in replies)
+    for body, (reply,) in zip(bodies, replies, strict=True):
+        if body in UNREADABLE:
+            err = err_json(reply)
+            assert (err.status, "not JSON" in err.error) == (422, True)
+        else:
+            assert ok_json(reply) == trained.engine.localize(wire.LocalizeQuery.model_validate_json(body)).model_dump()
+
+
+def test_a_query_that_fails_to_parse_on_a_bug_is_answered_500_alone(
+    trained: Service, client: zenoh.Session, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    real = zenoh_node.read_localize
+
+    def broken_on_marker(payload: bytes | None) -> wire.LocalizeQuery | wire.LocalizeBatch:
+        if payload and b"MARKER" in payload:
+            raise RuntimeError("a bug")
+        return real(payload)
+
+    monkeypatch.setattr(zenoh_node, "read_localize", broken_on_marker)
+    good = _bodies(2)
+    bodies = [good[0], json.dumps({"bearings": BEARINGS, "robot_id": "MARKER"}), good[1]]
+    replies, _ = _hold_then_pile_up(trained.engine, client, monkeypatch, bodies)
+    assert [len(r) for r in replies] == [1, 1, 1]
+    assert (err_json(replies[1][0]).status, err_json(replies[1][0]).error) == (500, "internal error")
+    assert ok_json(replies[0][0])["robot_id"] == "r0" and ok_json(replies[2][0])["robot_id"] == "r1"
+
+
+def test_distance_refuses_unreadable_json_as_not_json(trained: Service, client: zenoh.Session) -> None:
+    err = err_json(ask(client, wire.distance_key(), b'{"a": [' + b"1" * 5000 + b"]}"))
+    assert (err.status, "not JSON" in err.error) == (422, True)
 
 
 def test_a_localize_failure_answers_500_and_the_worker_goes_on(
