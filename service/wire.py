@@ -27,7 +27,7 @@ from typing import Annotated, Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, ValidationError
 from pydantic_core import InitErrorDetails, PydanticCustomError
 
 MAX_LANDMARKS = 64
@@ -299,7 +299,7 @@ class ModelList(_Model):
 class TrainRequest(_Model):
     """Train from the store; every field optional."""
 
-    activate: bool = True
+    activate: StrictBool = Field(default=True, description="activate the new version (a JSON true or false)")
 
 
 class TrainAnswer(_Model):

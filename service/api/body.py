@@ -29,7 +29,11 @@ def decode_json(raw: bytes) -> Any:
     """The JSON document in ``raw``; a 422 ``json_invalid`` error located at the body when it is not JSON."""
     try:
         return json.loads(raw)
-    except (ValueError, UnicodeDecodeError) as exc:
+    except RecursionError:
+        raise RequestValidationError(
+            [{"loc": ("body",), "msg": "JSON decode error: nested too deep", "type": "json_invalid"}]
+        ) from None
+    except ValueError as exc:  # JSONDecodeError, UnicodeDecodeError, an integer of more than 4300 digits
         raise RequestValidationError(
             [{"loc": ("body",), "msg": f"JSON decode error: {exc}", "type": "json_invalid"}]
         ) from None
@@ -40,14 +44,21 @@ def _is_json_error(exc: ValidationError) -> bool:
 
 
 def parse_one_or_batch(raw: bytes, single: type[Single], batch: type[Batch], key: str) -> Single | Batch:
-    """``batch`` when the document is an object with ``key``, else ``single``; 422 on any validation error."""
-    model: type[Single] | type[Batch] = batch if f'"{key}"'.encode() in raw else single
+    """``batch`` when the document is an object with ``key``, else ``single``; 422 on any validation error.
+
+    The bytes only suggest the model (``"key"`` somewhere in them): when that
+    guess fails, the decoded document decides, so a single item whose string
+    value is the key (a robot called ``queries``) is still read as one item.
+    """
+    guess: type[Single] | type[Batch] = batch if f'"{key}"'.encode() in raw else single
     try:
-        return model.model_validate_json(raw)
+        return guess.model_validate_json(raw)
     except ValidationError as exc:
-        if not _is_json_error(exc):
+        if guess is single and not _is_json_error(exc):
             raise validation_error(exc) from None
-    doc = decode_json(raw)  # not strict JSON: decode leniently to name the field (NaN) or report the syntax error
+    # not strict JSON (decoded leniently to name the field, e.g. NaN, or to report the syntax error), or maybe not
+    # a batch after all: the document decides
+    doc = decode_json(raw)
     model = batch if isinstance(doc, dict) and key in doc else single
     try:
         return model.model_validate(doc)

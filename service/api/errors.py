@@ -4,24 +4,45 @@ Every error body is ``{"detail": [{"loc": [where, *field], "msg": ..., "type": .
 so clients parse one shape: ``where`` is ``"path"`` or ``"query"`` when the
 field at fault is a path or query parameter, else ``"body"``; ``field`` is the
 core error's dotted field (``observations.3.bearings`` -> ``["observations", 3, "bearings"]``).
+That holds for Starlette's own refusals too (404 no such route, 405 wrong
+method) and for a bug (500 ``internal_error``, no internals in the body).
+
+Error bodies are :class:`ErrorResponse`: JSON with every non-ASCII character
+escaped, because an error may echo the client's input and a lone surrogate
+(``"\\ud800"`` is legal JSON text, and not encodable as UTF-8) must not turn
+a 422 into a 500.
 """
 
 from __future__ import annotations
 
+import json
 import math
 import re
 import sqlite3
 from typing import Any
 
 from fastapi import FastAPI, Request
+from fastapi.encoders import jsonable_encoder
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import ValidationError
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service.core.errors import BearlocError
 from service.store import StoreReadOnlyError
 
 _CAMEL = re.compile(r"(?<!^)(?=[A-Z])")
+
+
+#: ``type`` of the error item for a Starlette refusal whose detail is plain text, by status
+_HTTP_TYPES = {404: "not_found", 405: "method_not_allowed"}
+
+
+class ErrorResponse(JSONResponse):
+    """A JSON error body, compact, with every non-ASCII character escaped (see the module docstring)."""
+
+    def render(self, content: Any) -> bytes:
+        return json.dumps(content, ensure_ascii=True, allow_nan=False, separators=(",", ":")).encode("ascii")
 
 
 def error_type(exc: BearlocError) -> str:
@@ -62,15 +83,36 @@ def validation_error(exc: ValidationError, *, prefix: tuple[str, ...] = ("body",
     return RequestValidationError(errors)
 
 
+async def request_validation_handler(request: Request, exc: Exception) -> JSONResponse:
+    """A request that failed validation -> 422 with FastAPI's body, rendered safely (:class:`ErrorResponse`)."""
+    assert isinstance(exc, RequestValidationError)
+    return ErrorResponse({"detail": jsonable_encoder(exc.errors())}, status_code=422)
+
+
+async def http_error_handler(request: Request, exc: Exception) -> JSONResponse:
+    """An ``HTTPException`` (ours: 401, 413; Starlette's: 404, 405) -> its status, detail in the one shape."""
+    assert isinstance(exc, StarletteHTTPException)
+    if isinstance(exc.detail, list):  # already the shape (raised by this service)
+        content: dict[str, Any] = {"detail": exc.detail}
+    else:
+        content = detail(["path"], str(exc.detail), _HTTP_TYPES.get(exc.status_code, "http_error"))
+    return ErrorResponse(content, status_code=exc.status_code, headers=exc.headers)
+
+
+async def internal_error_handler(request: Request, exc: Exception) -> JSONResponse:
+    """A bug -> 500 ``internal_error`` in the one shape, without internals (the server logs the traceback)."""
+    return ErrorResponse(detail(["body"], "internal error", "internal_error"), status_code=500)
+
+
 async def bearloc_error_handler(request: Request, exc: Exception) -> JSONResponse:
     """A core error -> its status hint (422 / 404 / 409) with the field at fault."""
     assert isinstance(exc, BearlocError)
-    return JSONResponse(detail(field_loc(exc.field, request), exc.message, error_type(exc)), status_code=exc.status)
+    return ErrorResponse(detail(field_loc(exc.field, request), exc.message, error_type(exc)), status_code=exc.status)
 
 
 async def store_error_handler(request: Request, exc: Exception) -> JSONResponse:
     """The store cannot write (disk full, read-only file, I/O error) -> 503 saying so; the client may retry."""
-    return JSONResponse(
+    return ErrorResponse(
         detail(["body"], f"store unavailable: {exc}", "store_unavailable"),
         status_code=503,
         headers={"Retry-After": "5"},
@@ -83,7 +125,7 @@ async def store_read_only_handler(request: Request, exc: Exception) -> JSONRespo
     Reads keep working; the write was refused before SQLite was asked, so
     nothing changed.  ``Retry-After``: the store looks for write access again every second or so.
     """
-    return JSONResponse(
+    return ErrorResponse(
         detail(["body"], str(exc), "store_read_only"),
         status_code=503,
         headers={"Retry-After": "5"},
@@ -92,6 +134,9 @@ async def store_read_only_handler(request: Request, exc: Exception) -> JSONRespo
 
 def install(app: FastAPI) -> None:
     """Register the handlers on ``app``."""
+    app.add_exception_handler(RequestValidationError, request_validation_handler)
+    app.add_exception_handler(StarletteHTTPException, http_error_handler)
+    app.add_exception_handler(Exception, internal_error_handler)
     app.add_exception_handler(BearlocError, bearloc_error_handler)
     app.add_exception_handler(sqlite3.Error, store_error_handler)
     app.add_exception_handler(StoreReadOnlyError, store_read_only_handler)

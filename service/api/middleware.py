@@ -21,7 +21,8 @@ from service.telemetry import Telemetry
 
 def _too_large(max_bytes: int) -> bytes:
     msg = f"request body is larger than {max_bytes} bytes"
-    return json.dumps({"detail": [{"loc": ["body"], "msg": msg, "type": "payload_too_large"}]}).encode()
+    body = {"detail": [{"loc": ["body"], "msg": msg, "type": "payload_too_large"}]}
+    return json.dumps(body, separators=(",", ":")).encode()  # compact, like every other error body
 
 
 class BodyLimit:
