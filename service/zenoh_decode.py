@@ -165,15 +165,16 @@ def decode_observations(
 
 
 def _fill_robot_id(item: Any, key_robot: str | None, where: str) -> None:
-    """Set a missing ``robot_id`` of ``item`` (a JSON object) from the key; refuse a string that differs.
-
-    Anything that is not an object or whose ``robot_id`` is not a string is left
-    for the schema to refuse.
+    """Set a missing (or ``null``) ``robot_id`` of ``item`` (a JSON object) from the key; refuse a string that
+    differs.  Anything that is not an object, or whose ``robot_id`` is neither a string nor ``null``, is left for
+    the schema to refuse.
     """
     if not isinstance(item, dict) or key_robot is None:
         return
-    given = item.setdefault("robot_id", key_robot)
-    if isinstance(given, str) and given != key_robot:
+    given = item.get("robot_id")
+    if given is None:
+        item["robot_id"] = key_robot
+    elif isinstance(given, str) and given != key_robot:
         raise RejectedInputError(
             "robot_id_mismatch", f"robot_id {given!r} differs from the key's {key_robot!r}", field=where + "robot_id"
         )

@@ -100,9 +100,15 @@ def test_an_observation_takes_its_robot_id_from_the_key() -> None:
 
 
 def test_a_batch_body_gives_every_observation() -> None:
-    body = {"observations": [{"bearings": B, "cell": 3}, {"bearings": B, "robot_id": "r1"}]}
+    body = {
+        "observations": [
+            {"bearings": B, "cell": 3},
+            {"bearings": B, "robot_id": "r1"},
+            {"bearings": B, "robot_id": None},
+        ]
+    }
     got, rejected = decode_observations(KEY, json.dumps(body).encode(), WORLD)
-    assert [(o.robot_id, o.cell) for o in got] == [("r1", 3), ("r1", None)] and rejected == []
+    assert [(o.robot_id, o.cell) for o in got] == [("r1", 3), ("r1", None), ("r1", None)] and rejected == []
 
 
 def test_a_position_labels_its_cell_and_must_agree_with_a_given_one() -> None:
