@@ -117,6 +117,7 @@ class Engine:
         self._retrainer: threading.Thread | None = None
         self._retrain_lock = threading.Lock()
         self._retrain_tried_at = 0  # newest observation id when the last background run started
+        self._trained_through = 0  # newest observation id any stored version was trained on (its watermark)
         self._unstored = 0  # observations answered but dropped by a read-only store since the last warning
         self._unstored_logged_at = -1e9
 
@@ -127,6 +128,7 @@ class Engine:
         with self._robots_lock:
             for r in self.store.robot_summaries():
                 self._robots[r.robot_id] = _Robot(r.last_seen, r.n_observations)
+        self._trained_through = max((int(r.meta.get("watermark", 0)) for r in self.store.list_models()), default=0)
         active = self.store.active_version()
         if active is not None:
             with self._write_lock:
@@ -504,9 +506,12 @@ class Engine:
             self._publish_pending()
 
     def _maybe_retrain(self, newest_id: int) -> None:
-        """Start a background training run when ``graph.rebuild_every`` observations arrived after the active version.
+        """Start a background training run when ``graph.rebuild_every`` observations arrived after the newest version.
 
-        With no active version yet, the count starts at the first observation,
+        The count starts at the newest training data of any stored version, not
+        the active one's: an operator who activates an older version (or rolls
+        back) keeps it until ``rebuild_every`` more observations arrive, restart
+        or not.  With no version yet, the count starts at the first observation,
         so a robot that only walks (no labels) gets a SOM model without anyone
         asking.  Never two runs at once; the run stores and activates a new
         version like ``POST /models/train`` (cells, graph and SOM, whatever the
@@ -516,7 +521,7 @@ class Engine:
         """
         every = self.settings.graph.rebuild_every
         snap = self._snapshot
-        since = max(0 if snap is None else snap.watermark, self._retrain_tried_at)
+        since = max(0 if snap is None else snap.watermark, self._trained_through, self._retrain_tried_at)
         if every is None or self._stop.is_set() or newest_id - since < every:
             return
         with self._retrain_lock:
@@ -831,6 +836,7 @@ class Engine:
         blob = snap.to_npz_bytes()
         with self._write_lock:
             version = self.store.add_model(blob, snap.meta, activate=req.activate)
+            self._trained_through = max(self._trained_through, upto)
             if req.activate:
                 self._install(snap.with_version(version))
         return wire.TrainAnswer(

@@ -130,8 +130,9 @@ class GraphSettings(_Group):
         ge=1,
         description=(
             "retrain (cells + graph + SOM) in the background and activate the result once this many observations "
-            "have been stored after the active version's training data (with no model yet: after the first this "
-            "many); null = train only on POST /models/train"
+            "have been stored after the newest version's training data (so an activated older version or a "
+            "rollback stays until then; with no model yet: after the first this many); null = train only on "
+            "POST /models/train"
         ),
     )
     method: str = Field(default="walk", description="graph method of `service.core.graph.build_graph`: walk|knn|paper")

@@ -113,3 +113,25 @@ def test_background_retrain_after_rebuild_every_new_observations(tmp_path: Path)
         assert listing["active"] == 2
         report = c.get("/models/2/report").json()
         assert report["parts"] == ["cells", "graph", "som"] and report["watermark"] == 12 * 15 + 300
+
+
+def test_a_rollback_is_not_undone_by_the_next_observation_nor_after_a_restart(tmp_path: Path) -> None:
+    """The background retrain counts new observations from the newest version's data, not the active one's."""
+    settings = settings_for(tmp_path / "db.sqlite", graph={"rebuild_every": 300, "min_observations": 100})
+    with ThreadServer(settings) as srv, httpx.Client(base_url=srv.base_url) as c:
+        c.post("/observations", json={"observations": survey(12)})
+        assert c.post("/models/train").json()["version"] == 1
+        c.post("/observations", json={"observations": walk(300)})  # a background retrain: version 2 active
+        deadline = time.monotonic() + 60
+        while c.get("/models").json()["active"] != 2 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        while srv.runtime.engine.retraining:
+            time.sleep(0.05)
+        assert c.post("/models/rollback").json()["version"] == 1
+        c.post("/observations", json={"observations": walk(5, seed=3)})
+        assert not srv.runtime.engine.retraining
+    with ThreadServer(settings) as srv, httpx.Client(base_url=srv.base_url) as c:
+        c.post("/observations", json={"observations": walk(5, seed=4)})
+        assert not srv.runtime.engine.retraining
+        listing = c.get("/models").json()
+        assert (listing["active"], [m["version"] for m in listing["models"]]) == (1, [1, 2])
