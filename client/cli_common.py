@@ -17,12 +17,12 @@ from typing import Protocol
 
 from service import wire
 
-from .errors import BearlocClientError, TransportError
+from .errors import BearlocClientError, ServiceError, TransportError
 from .http import DEFAULT_URL, HttpClient
 from .zenoh_client import ZenohClient
 
-#: words accepted for an unseen landmark
-UNSEEN_WORDS = frozenset({"null", "none", "nan", "-", "x"})
+#: words accepted for an unseen landmark (not ``nan``: NaN is refused everywhere, an unseen landmark is ``null``)
+UNSEEN_WORDS = frozenset({"null", "none", "-", "x"})
 
 
 class QueryClient(Protocol):
@@ -43,8 +43,16 @@ class QueryClient(Protocol):
     def close(self) -> None: ...
 
 
+def positive_seconds(text: str) -> float:
+    """An ``argparse`` type: a finite number of seconds above 0."""
+    value = float(text)
+    if not (value > 0 and math.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"must be a positive number of seconds, got {text!r}")
+    return value
+
+
 def add_connection_arguments(parser: argparse.ArgumentParser) -> None:
-    """``--url``, ``--api-key``, ``--zenoh``, ``--timeout``, ``--json``."""
+    """``--url``, ``--api-key``, ``--zenoh``, ``--prefix``, ``--timeout``, ``--json``."""
     parser.add_argument(
         "--url",
         default=os.environ.get("BEARLOC_URL", DEFAULT_URL),
@@ -56,17 +64,23 @@ def add_connection_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--zenoh", metavar="ENDPOINT", default=None, help="ask over zenoh instead, e.g. tcp/127.0.0.1:7447"
     )
-    parser.add_argument("--timeout", type=float, default=10.0, help="seconds to wait for an answer (default 10)")
+    parser.add_argument(
+        "--prefix", default=wire.DEFAULT_PREFIX, help="zenoh key prefix of the service (default bearloc; with --zenoh)"
+    )
+    parser.add_argument(
+        "--timeout", type=positive_seconds, default=10.0, help="seconds to wait for an answer (default 10)"
+    )
     parser.add_argument("--json", action="store_true", help="print the answer as the service's JSON document")
 
 
 def parse_bearing(text: str) -> float | None:
-    """One bearing from the command line; ``null``/``nan``/``-``/``x`` mean "landmark not seen"."""
+    """One bearing from the command line; ``null``/``none``/``-``/``x`` mean "landmark not seen"; NaN and
+    infinities are refused (``ValueError``) as the service refuses them."""
     if text.strip().lower() in UNSEEN_WORDS:
         return None
     value = float(text)
-    if math.isnan(value):
-        return None
+    if not math.isfinite(value):
+        raise ValueError(f"{text!r} is not a finite number")
     return value
 
 
@@ -77,14 +91,16 @@ def bearing_list(texts: list[str]) -> list[float | None]:
         try:
             out.append(parse_bearing(t))
         except ValueError:
-            raise ValueError(f"bearing {i + 1} ({t!r}) is not a number (use null for an unseen landmark)") from None
+            raise ValueError(
+                f"bearing {i + 1} ({t!r}) is not a finite number (use null for an unseen landmark)"
+            ) from None
     return out
 
 
 def open_client(args: argparse.Namespace) -> QueryClient:
     """An HTTP or zenoh client as the options say."""
     if args.zenoh:
-        return ZenohClient([args.zenoh], timeout=args.timeout)
+        return ZenohClient([args.zenoh], prefix=args.prefix, timeout=args.timeout)
     return HttpClient(args.url, api_key=args.api_key, timeout=args.timeout)
 
 
@@ -92,7 +108,10 @@ def run_with_client(prog: str, args: argparse.Namespace, action: Callable[[Query
     """Open a client, run ``action`` and print what it returns; map failures to exit codes and messages."""
     try:
         client = open_client(args)
-    except Exception as e:  # zenoh.open refusing the endpoint, a malformed URL
+    except TransportError as e:  # zenoh refusing the endpoint, nothing to connect to in client mode
+        print(f"{prog}: {e}", file=sys.stderr)
+        return 3
+    except Exception as e:  # a malformed URL
         print(f"{prog}: cannot connect: {e}", file=sys.stderr)
         return 3
     try:
@@ -101,8 +120,11 @@ def run_with_client(prog: str, args: argparse.Namespace, action: Callable[[Query
     except TransportError as e:
         print(f"{prog}: {e}", file=sys.stderr)
         return 3
+    except ServiceError as e:  # the service's refusal, or the same check made here before sending
+        print(f"{prog}: refused: {e}", file=sys.stderr)
+        return 1
     except BearlocClientError as e:
-        print(f"{prog}: the service refused: {e}", file=sys.stderr)
+        print(f"{prog}: {e}", file=sys.stderr)
         return 1
     except ValueError as e:  # the request did not pass the wire schema here, before it was sent
         print(f"{prog}: invalid input: {e}", file=sys.stderr)

@@ -18,7 +18,7 @@ from pydantic import BaseModel, ValidationError
 from service import wire
 
 from .errors import TransportError, from_body
-from .queries import localize_query
+from .queries import build, localize_query
 
 if TYPE_CHECKING:
     from types import TracebackType
@@ -85,19 +85,20 @@ class HttpClient:
 
     def localize_batch(self, queries: Sequence[wire.LocalizeQuery]) -> list[wire.Estimate]:
         """Answers to several queries in order: ``POST /localize`` with ``{"queries": [...]}``."""
-        batch = wire.LocalizeBatch(queries=list(queries))
+        batch = build(wire.LocalizeBatch, queries=list(queries))
         return list(self._call(wire.EstimateBatch, "POST", "/localize", batch).estimates)
 
     def distance(
         self, a: Sequence[float | None], b: Sequence[float | None], unit: wire.Unit = "rad"
     ) -> wire.DistanceAnswer:
         """Geodesic distance between two bearing vectors, with its path: ``POST /distance``."""
-        return self._call(wire.DistanceAnswer, "POST", "/distance", wire.DistanceQuery(a=list(a), b=list(b), unit=unit))
+        query = build(wire.DistanceQuery, a=list(a), b=list(b), unit=unit)
+        return self._call(wire.DistanceAnswer, "POST", "/distance", query)
 
     def observe(self, observations: wire.Observation | Sequence[wire.Observation]) -> wire.Accepted:
         """Store observations (survey ones train the model online): ``POST /observations``."""
         items = [observations] if isinstance(observations, wire.Observation) else list(observations)
-        return self._call(wire.Accepted, "POST", "/observations", wire.ObservationBatch(observations=items))
+        return self._call(wire.Accepted, "POST", "/observations", build(wire.ObservationBatch, observations=items))
 
     def models(self) -> wire.ModelList:
         """Every stored model version and which one is active: ``GET /models``."""
@@ -105,7 +106,7 @@ class HttpClient:
 
     def train(self, activate: bool = True) -> wire.TrainAnswer:
         """Train a new version from the stored observations: ``POST /models/train``."""
-        return self._call(wire.TrainAnswer, "POST", "/models/train", wire.TrainRequest(activate=activate))
+        return self._call(wire.TrainAnswer, "POST", "/models/train", build(wire.TrainRequest, activate=activate))
 
     def world(self) -> wire.WorldInfo:
         """The room, cell grid and landmarks the service models: ``GET /world``."""

@@ -11,6 +11,7 @@ The service's queryables answer exactly the documents its REST routes answer
 from __future__ import annotations
 
 import contextlib
+import json
 import queue
 from collections.abc import Iterator, Sequence
 from typing import TYPE_CHECKING, TypeVar
@@ -19,9 +20,10 @@ import zenoh
 from pydantic import BaseModel, ValidationError
 
 from service import wire
+from service.zenoh_config import zenoh_reason
 
 from .errors import ServiceError, TransportError, from_body
-from .queries import localize_query
+from .queries import build, localize_query
 from .zenoh_config import Mode, session_config
 
 if TYPE_CHECKING:
@@ -100,7 +102,10 @@ class ZenohClient:
     ) -> None:
         self.prefix = prefix
         self.timeout = timeout
-        self._session = zenoh.open(session_config(connect, listen, mode, username, password))
+        try:
+            self._session = zenoh.open(session_config(connect, listen, mode, username, password))
+        except zenoh.ZError as e:  # a malformed endpoint, nothing listening (client mode), refused credentials
+            raise TransportError(f"cannot open a zenoh session to {', '.join(connect)}: {zenoh_reason(e)}") from None
         self._streams: list[EstimateStream] = []
 
     def _query(self, model: type[_M], key: str, body: BaseModel | None) -> _M:
@@ -117,9 +122,15 @@ class ZenohClient:
                 except ValidationError as e:
                     raise TransportError(f"the reply on {key} is not a {model.__name__}: {e}") from e
             if reply.err is not None:
-                error: ServiceError = from_body(422, reply.err.payload.to_bytes())
+                refusal = reply.err.payload.to_bytes()
+                if not _is_error_reply(refusal):  # zenoh's own error (e.g. "Timeout"), not the service's refusal
+                    text = refusal.decode("utf-8", errors="replace")
+                    raise TransportError(f"no answer on {key} within {self.timeout:g} s (zenoh: {text})")
+                error: ServiceError = from_body(422, refusal)
                 raise error
-        raise TransportError(f"no reply on {key} within {self.timeout:g} s: is the service running and reachable?")
+        raise TransportError(
+            f"no service answered on {key} (waited up to {self.timeout:g} s): is it running and reachable?"
+        )
 
     def localize(
         self,
@@ -134,14 +145,14 @@ class ZenohClient:
 
     def localize_batch(self, queries: Sequence[wire.LocalizeQuery]) -> list[wire.Estimate]:
         """Answers to several queries in order, in one ``get``."""
-        batch = wire.LocalizeBatch(queries=list(queries))
+        batch = build(wire.LocalizeBatch, queries=list(queries))
         return list(self._query(wire.EstimateBatch, wire.localize_key(self.prefix), batch).estimates)
 
     def distance(
         self, a: Sequence[float | None], b: Sequence[float | None], unit: wire.Unit = "rad"
     ) -> wire.DistanceAnswer:
         """Geodesic distance between two bearing vectors: one ``get`` on ``{prefix}/distance``."""
-        query = wire.DistanceQuery(a=list(a), b=list(b), unit=unit)
+        query = build(wire.DistanceQuery, a=list(a), b=list(b), unit=unit)
         return self._query(wire.DistanceAnswer, wire.distance_key(self.prefix), query)
 
     def models(self) -> wire.ModelList:
@@ -169,3 +180,12 @@ class ZenohClient:
         self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
     ) -> None:
         self.close()
+
+
+def _is_error_reply(body: bytes) -> bool:
+    """Whether a ``reply_err`` body is the service's :class:`service.wire.ErrorReply` (a JSON object with ``error``)."""
+    try:
+        doc = json.loads(body)
+    except ValueError:
+        return False
+    return isinstance(doc, dict) and "error" in doc

@@ -19,10 +19,14 @@ from dataclasses import asdict
 from types import FrameType
 
 import numpy as np
+import zenoh
 
+from client.errors import InvalidInputError
+from client.queries import build
 from service import wire
 from service.core.errors import BearlocError
 from service.core.world import World, preset
+from service.zenoh_config import zenoh_reason
 
 from .noise import BearingSensor
 from .publisher import RobotLink
@@ -33,12 +37,20 @@ from .tracker import AccuracyReport
 PASSWORD_ENV = "BEARLOC_ROBOT_ZENOH_PASSWORD"
 
 
+def _count(text: str) -> int:
+    """An ``argparse`` type: a whole number, 0 or more."""
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"must be 0 or more, got {value}")
+    return value
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Declare the robot's options on ``parser``."""
     parser.add_argument("--id", dest="robot_id", required=True, help="robot id, 1-64 of [A-Za-z0-9_.-]")
     parser.add_argument("--survey", action="store_true", help="attach the true position (online training data)")
     parser.add_argument(
-        "--steps", type=int, default=None, help="stop after this many steps (default: run until stopped)"
+        "--steps", type=_count, default=None, help="stop after this many steps (default: run until stopped)"
     )
     parser.add_argument("--speed", type=float, default=0.5, help="walking speed, m/s (default 0.5)")
     parser.add_argument("--rate", type=float, default=5.0, help="observations per second (default 5)")
@@ -118,10 +130,10 @@ def run(args: argparse.Namespace) -> int:
             survey=args.survey,
             seed=args.seed if args.seed is not None else seed_for(args.robot_id),
         )
-        wire.Observation(robot_id=args.robot_id, bearings=[0.0])  # validates the id the way the service will
+        build(wire.Observation, robot_id=args.robot_id, bearings=[0.0])  # checks the id as the service will
         sensor = BearingSensor(args.noise_deg, args.p_unseen)
         world = _load_world(args)
-    except (ValueError, BearlocError) as e:
+    except (ValueError, BearlocError, InvalidInputError) as e:
         print(f"bearloc robot: {e}", file=sys.stderr)
         return 2
     except Exception as e:  # the world service could not be reached: say so, no traceback
@@ -146,10 +158,16 @@ def run(args: argparse.Namespace) -> int:
 
     connect = args.connect if args.connect else ["tcp/127.0.0.1:7447"]
     password = os.environ.get(PASSWORD_ENV) if args.zenoh_user else None
-    with RobotLink(
-        config.robot_id, connect, args.listen, args.mode, args.prefix, username=args.zenoh_user, password=password
-    ) as link:
-        if args.wait_service > 0 and not link.wait_for_service(args.wait_service):
+    try:
+        link = RobotLink(
+            config.robot_id, connect, args.listen, args.mode, args.prefix, username=args.zenoh_user, password=password
+        )
+    except (ValueError, zenoh.ZError) as e:  # credentials half given, a malformed or busy endpoint, no router
+        hint = " (a client-mode robot needs its router or service up; a peer waits)" if args.mode == "client" else ""
+        print(f"bearloc robot: cannot open a zenoh session on {connect}: {zenoh_reason(e)}{hint}", file=sys.stderr)
+        return 2
+    with link:
+        if args.wait_service > 0 and not link.wait_for_service(args.wait_service, stop) and not stop.is_set():
             print(
                 f"bearloc robot: no service seen on {connect} after {args.wait_service:g} s; publishing anyway",
                 file=sys.stderr,

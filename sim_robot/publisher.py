@@ -14,6 +14,7 @@ One session per robot.  It declares
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
@@ -71,17 +72,22 @@ class RobotLink:
             self._session.close()
             raise
 
-    def wait_for_service(self, timeout_s: float) -> bool:
-        """Block until the service's liveliness token is visible (or ``timeout_s`` passes); returns whether it is."""
+    def wait_for_service(self, timeout_s: float, stop: threading.Event | None = None) -> bool:
+        """Block until the service's liveliness token is visible, ``timeout_s`` passes or ``stop`` is set (checked
+        at least every second); returns whether the service was seen."""
         deadline = time.monotonic() + timeout_s
         key = wire.service_liveliness_key(self.prefix)
-        while True:
+        while stop is None or not stop.is_set():
             replies = self._session.liveliness().get(key, timeout=min(1.0, max(0.1, deadline - time.monotonic())))
             if any(r.ok is not None for r in replies):
                 return True
             if time.monotonic() >= deadline:
                 return False
-            time.sleep(0.2)
+            if stop is not None and stop.wait(0.2):
+                break
+            if stop is None:
+                time.sleep(0.2)
+        return False
 
     def publish(self, observation: wire.Observation) -> None:
         """Send one observation to the service."""

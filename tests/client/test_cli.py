@@ -41,6 +41,23 @@ def test_errors_print_the_reason_and_exit_nonzero(trained: ServiceThread, capsys
     assert main(["localize", "0.1", "0.2", "--url", trained.url]) == 1
     assert "expected 4 bearings" in capsys.readouterr().err
     assert main(["localize", "0.1", "north", "0.3", "0.4", "--url", trained.url]) == 1
-    assert "('north') is not a number" in capsys.readouterr().err
+    assert "('north') is not a finite number" in capsys.readouterr().err
+    assert main(["localize", "nan", "0.2", "0.3", "0.4", "--url", trained.url]) == 1  # NaN is refused, null is unseen
+    assert "('nan') is not a finite number" in capsys.readouterr().err
+    assert main(["localize", "0.1", "0.2", "0.3", "0.4", "--robot-id", "no spaces", "--url", trained.url]) == 1
+    err = capsys.readouterr().err
+    assert "robot_id" in err and err.count("\n") == 1  # one line, not pydantic's dump
+    assert main(["models", "--zenoh", "garbage"]) == 3
+    assert "garbage" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as usage:
+        main(["models", "--timeout", "0", "--url", trained.url])
+    assert usage.value.code == 2
     assert main(["models", "--url", f"http://127.0.0.1:{free_port()}", "--timeout", "1"]) == 3
     assert "failed" in capsys.readouterr().err
+
+
+def test_zenoh_commands_take_the_services_prefix(trained: ServiceThread, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["models", "--zenoh", trained.zenoh_endpoint, "--prefix", "bearloc"]) == 0
+    assert capsys.readouterr().out.startswith("* v1 ")
+    assert main(["models", "--zenoh", trained.zenoh_endpoint, "--prefix", "elsewhere", "--timeout", "1"]) == 3
+    assert "elsewhere/models" in capsys.readouterr().err

@@ -79,3 +79,23 @@ def test_observe_and_api_key(tmp_path: Path) -> None:
 def test_unreachable_service_is_a_transport_error() -> None:
     with HttpClient(f"http://127.0.0.1:{free_port()}", timeout=2) as http, pytest.raises(TransportError):
         http.models()
+
+
+@pytest.mark.parametrize(
+    ("call", "field"),
+    [
+        (lambda c: c.localize([float("inf"), 0.1, 0.2, 0.3]), "bearings.0"),
+        (lambda c: c.localize([None, None, None, None]), "bearings"),
+        (lambda c: c.localize([0.1, 0.2, 0.3, 0.4], robot_id="no spaces"), "robot_id"),
+        (lambda c: c.localize_batch([]), "queries"),
+        (lambda c: c.distance([400.0, 0, 0, 0], [0.0, 0, 0, 0], unit="deg"), "a"),
+        (lambda c: c.observe([]), "observations"),
+    ],
+)
+def test_input_refused_before_sending_is_the_clients_own_422(call: object, field: str) -> None:
+    """Checked against the wire models here, as the service would: the same error type as the service's 422,
+    one line and the field named, and nothing sent (no service listens on that port)."""
+    with HttpClient(f"http://127.0.0.1:{free_port()}") as http, pytest.raises(InvalidInputError) as err:
+        call(http)  # type: ignore[operator]
+    assert (err.value.status, err.value.field) == (422, field)
+    assert "\n" not in str(err.value)

@@ -59,3 +59,24 @@ def test_client_configs_never_scout_by_multicast() -> None:
     assert "listen" not in config_dict([], mode="client")
     with pytest.raises(ValueError):
         config_dict([], username="u")
+
+
+def test_a_malformed_endpoint_is_a_transport_error() -> None:
+    with pytest.raises(TransportError) as err:
+        ZenohClient(["garbage"])
+    assert "garbage" in str(err.value) and ".rs:" not in str(err.value)
+
+
+def test_zenohs_own_timeout_is_a_transport_error_not_a_refusal(fresh: ServiceThread) -> None:
+    """A queryable that never answers: zenoh ends the get with its own error reply ("Timeout"), which is no
+    answer from the service, so no ServiceError with a made-up status."""
+    with ZenohClient([fresh.zenoh_endpoint], prefix="silent", timeout=0.5) as zc:
+        held: list[object] = []
+        queryable = zc._session.declare_queryable("silent/models", held.append)  # keeps every query, answers none
+        try:
+            with pytest.raises(TransportError) as err:
+                zc.models()
+            assert "silent/models" in str(err.value)
+        finally:
+            held.clear()
+            queryable.undeclare()

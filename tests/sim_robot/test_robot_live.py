@@ -16,7 +16,7 @@ from service.core.world import paper_world
 from sim_robot.noise import BearingSensor
 from sim_robot.publisher import RobotLink
 from sim_robot.robot import RobotConfig, SimRobot
-from tests.e2e.harness import REPO, ServiceThread, child_env, survey_observations, wait_for
+from tests.e2e.harness import REPO, ServiceThread, child_env, free_port, survey_observations, wait_for
 
 
 @pytest.fixture(scope="module")
@@ -106,3 +106,30 @@ def test_robot_cli_refuses_a_bad_id_and_an_unreachable_world(tmp_path: Path) -> 
         env=child_env(), cwd=REPO, capture_output=True, text=True, timeout=60,
     )  # fmt: skip
     assert unreachable.returncode == 2 and "cannot get the world" in unreachable.stderr
+
+
+@pytest.mark.parametrize(
+    ("args", "says"),
+    [
+        (["--connect", "garbage"], "cannot open a zenoh session"),
+        (["--mode", "client", "--connect", "tcp/127.0.0.1:9"], "router or service up"),
+        (["--zenoh-user", "u"], "username and password go together"),
+        (["--steps", "-5"], "--steps"),
+        (["--speed", "inf"], "speed"),
+    ],
+)
+def test_robot_cli_start_up_errors_are_one_line_and_exit_2(args: list[str], says: str) -> None:
+    done = subprocess.run(
+        [sys.executable, "-m", "sim_robot", "--id", "r", "--steps", "1", *args],
+        env=child_env(), cwd=REPO, capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert done.returncode == 2 and says in done.stderr, done.stderr
+    assert "Traceback" not in done.stderr
+
+
+def test_waiting_for_the_service_ends_when_the_robot_is_stopped() -> None:
+    """No service anywhere: the wait would last an hour, but a stop (Ctrl-C) ends it at once."""
+    stop = threading.Event()
+    with RobotLink("waiter", [f"tcp/127.0.0.1:{free_port()}"]) as link:
+        threading.Timer(0.3, stop.set).start()
+        assert link.wait_for_service(3600.0, stop) is False
