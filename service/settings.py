@@ -18,7 +18,7 @@ import os
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, SecretStr
+from pydantic import BaseModel, ConfigDict, Field, SecretStr, field_validator
 from pydantic_settings import (
     BaseSettings,
     JsonConfigSettingsSource,
@@ -28,6 +28,10 @@ from pydantic_settings import (
 )
 
 CONFIG_ENV = "BEARLOC_CONFIG"
+
+
+#: log levels both ``logging`` and uvicorn know
+LogLevel = Literal["critical", "error", "warning", "info", "debug"]
 
 
 class _Group(BaseModel):
@@ -203,7 +207,15 @@ class Settings(BaseSettings):
     model: ModelSettings = Field(default_factory=ModelSettings, description="classifier, training, online updates")
     graph: GraphSettings = Field(default_factory=GraphSettings, description="geodesic graph")
     zenoh: ZenohSettings = Field(default_factory=ZenohSettings, description="zenoh front door")
-    log_level: str = Field(default="info", description="log level of the service and uvicorn")
+    log_level: LogLevel = Field(
+        default="info", description="log level of the service and uvicorn: critical|error|warning|info|debug"
+    )
+
+    @field_validator("log_level", mode="before")
+    @classmethod
+    def _lower_log_level(cls, value: object) -> object:
+        """``INFO`` and ``info`` alike (the environment is often upper case)."""
+        return value.lower() if isinstance(value, str) else value
 
     @classmethod
     def settings_customise_sources(

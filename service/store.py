@@ -267,7 +267,10 @@ class Store:
         if synchronous not in ("FULL", "NORMAL"):
             raise ValueError(f"synchronous must be FULL or NORMAL, got {synchronous!r}")
         self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:  # a parent that is a file, a path under /proc, no permission
+            raise StoreOpenError(self.path, f"cannot create its folder: {exc.strerror or exc}") from None
         self._synchronous = synchronous
         self._busy_timeout_ms = busy_timeout_ms
         self._probe_every_s = probe_every_s

@@ -20,6 +20,7 @@ plain JSON without opening a session.
 from __future__ import annotations
 
 import json
+import re
 from typing import Any
 
 import zenoh
@@ -54,3 +55,12 @@ def redacted(cfg: dict[str, Any]) -> dict[str, Any]:
 def build_config(settings: ZenohSettings) -> zenoh.Config:
     """A ``zenoh.Config`` for ``settings`` (see :func:`config_dict`)."""
     return zenoh.Config.from_json5(json.dumps(config_dict(settings)))
+
+
+#: the `` at /path/file.rs:123`` zenoh appends to its error messages (a place in its sources, not the user's)
+_RUST_LOCATION = re.compile(r"\s+at\s+\S+\.rs:\d+\.?")
+
+
+def zenoh_reason(exc: Exception) -> str:
+    """A zenoh error's message without the location in zenoh's Rust sources it ends with, for one-line reports."""
+    return _RUST_LOCATION.sub("", str(exc)).strip()

@@ -1,24 +1,30 @@
 """``bearloc serve``: run the localization service (REST via uvicorn + the zenoh node) in one process.
 
 Settings come from the environment / ``BEARLOC_CONFIG`` (see the README);
-the flags override the few that are handy on a command line.  uvicorn owns
-SIGINT/SIGTERM: it stops serving and runs the app's lifespan shutdown, which
-closes the zenoh node, the engine and the store.
+the flags override the few that are handy on a command line.  The runtime
+starts before uvicorn, so a start-up failure is one line on stderr and exit
+status 2.  uvicorn owns SIGINT/SIGTERM: it stops serving and runs the app's
+lifespan shutdown, which closes the zenoh node, the engine and the store.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import sys
 from pathlib import Path
 from typing import Any
 
 import uvicorn
+import zenoh
+from pydantic import ValidationError
 
 from service.api.app import create_app
 from service.bootstrap import build
+from service.core.errors import BearlocError
 from service.settings import Settings
 from service.store import StoreOpenError
+from service.zenoh_config import zenoh_reason
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -59,24 +65,54 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
 
 
 def serve(settings: Settings) -> None:
-    """Build the runtime and serve it until SIGINT/SIGTERM."""
+    """Build and start the runtime, then serve it until SIGINT/SIGTERM.
+
+    The runtime starts before uvicorn so that a start-up failure (a store that
+    cannot be opened, a zenoh endpoint that is malformed or taken) reaches
+    :func:`run` as one error, not as a lifespan traceback; the app's lifespan
+    then finds it started and closes it on shutdown, before uvicorn re-raises
+    the signal that stopped it.  ``runtime.close`` is safe to call twice: the
+    ``finally`` covers a uvicorn that never started (a port already taken).
+    """
     logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    app = create_app(build(settings))
-    uvicorn.run(
-        app,
-        host=settings.api.host,
-        port=settings.api.port,
-        log_level=settings.log_level.lower(),
-        access_log=False,
-        lifespan="on",
-    )
+    runtime = build(settings)
+    try:
+        runtime.start()
+        uvicorn.run(
+            create_app(runtime),
+            host=settings.api.host,
+            port=settings.api.port,
+            log_level=settings.log_level,
+            access_log=False,
+            lifespan="on",
+        )
+    finally:
+        runtime.close()
 
 
 def run(args: argparse.Namespace) -> int:
-    """Entry point of ``bearloc serve``; exit status 2 with one clear line when the store cannot be opened."""
+    """Entry point of ``bearloc serve``; exit status 2 with one clear line when it cannot start (bad settings, a
+    store that cannot be opened, an unknown world, a zenoh endpoint that is malformed or taken)."""
+    log = logging.getLogger("bearloc")
     try:
-        serve(settings_from_args(args))
-    except StoreOpenError as exc:
-        logging.getLogger("bearloc").error("%s", exc)
+        settings = settings_from_args(args)
+    except ValidationError as exc:
+        print(f"bearloc serve: invalid settings: {one_line(exc)}", file=sys.stderr)
+        return 2
+    try:
+        serve(settings)
+    except (StoreOpenError, BearlocError) as exc:
+        log.error("%s", exc)
+        return 2
+    except zenoh.ZError as exc:
+        log.error("cannot open the zenoh session on %s: %s", settings.zenoh.listen, zenoh_reason(exc))
         return 2
     return 0
+
+
+def one_line(exc: ValidationError) -> str:
+    """The first complaint of a settings error as ``field: message`` (and how many more)."""
+    errors = exc.errors(include_url=False)
+    first = errors[0]
+    more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
+    return f"{'.'.join(str(p) for p in first['loc'])}: {first['msg']}{more}"

@@ -1,0 +1,50 @@
+"""``python -m service`` (the command the container runs) refusing to start: one line on stderr, exit status 2."""
+
+from __future__ import annotations
+
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tests.e2e.harness import REPO, child_env, free_port
+
+
+def _serve(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "service", "--port", str(free_port()), *args],
+        env=child_env(), cwd=REPO, capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize(
+    ("args", "says"),
+    [
+        (["--world", "nope", "--no-zenoh"], "unknown world preset 'nope'"),
+        (["--log-level", "bogus", "--no-zenoh"], "log_level"),
+        (["--zenoh-listen", "garbage"], "cannot open the zenoh session on ['garbage']"),
+    ],
+)
+def test_bad_start_up_options_are_one_line_and_exit_2(tmp_path: Path, args: list[str], says: str) -> None:
+    done = _serve("--db", str(tmp_path / "b.db"), *args)
+    assert done.returncode == 2 and says in done.stderr, done.stderr
+    assert "Traceback" not in done.stderr
+
+
+def test_a_zenoh_endpoint_already_taken_is_one_line_and_exit_2(tmp_path: Path) -> None:
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        done = _serve("--db", str(tmp_path / "b.db"), "--zenoh-listen", f"tcp/127.0.0.1:{port}")
+    assert done.returncode == 2 and "Address already in use" in done.stderr, done.stderr
+    assert "Traceback" not in done.stderr
+
+
+def test_a_store_folder_that_cannot_be_made_is_one_line_and_exit_2(tmp_path: Path) -> None:
+    (tmp_path / "file").write_text("not a folder")
+    done = _serve("--db", str(tmp_path / "file" / "b.db"), "--no-zenoh")
+    assert done.returncode == 2 and "cannot create its folder" in done.stderr, done.stderr
+    assert "Traceback" not in done.stderr
