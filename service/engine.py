@@ -801,9 +801,11 @@ class Engine:
                 raise NotReadyError(
                     "no labelled observations stored yet (send observations with a position or cell)" + no_som
                 )
+            never = [j + 1 for j in range(stats.n_landmarks) if not stats.seen_counts[:, j].any()]
+            blind = f"; landmark {', '.join(map(str, never))} is seen in none of them" if never else ""
             raise NotReadyError(
                 f"not enough labelled observations: no cell has model.min_samples={self.options.min_samples} "
-                f"(per landmark pair) yet; {n_labelled} labelled rows stored" + no_som
+                f"of every landmark and landmark pair yet; {n_labelled} labelled rows stored{blind}" + no_som
             )
         if cells_ok:
             report = self._held_out_report(labelled, upto)

@@ -135,3 +135,13 @@ def test_a_rollback_is_not_undone_by_the_next_observation_nor_after_a_restart(tm
         assert not srv.runtime.engine.retraining
         listing = c.get("/models").json()
         assert (listing["active"], [m["version"] for m in listing["models"]]) == (1, [1, 2])
+
+
+def test_training_says_which_landmark_no_labelled_row_sees(client: httpx.Client) -> None:
+    rows = survey(20)
+    for row in rows:
+        row["bearings"][3] = None
+    assert client.post("/observations", json={"observations": rows}).status_code == 202
+    r = client.post("/models/train")
+    assert r.status_code == 409
+    assert "landmark 4 is seen in none of them" in r.json()["detail"][0]["msg"]
