@@ -15,6 +15,8 @@ from typing import Any
 
 from pydantic import ValidationError
 
+from service.wire import first_complaint
+
 
 class BearlocClientError(Exception):
     """Base class of every error raised by :mod:`client`.
@@ -115,10 +117,5 @@ def from_body(status: int, body: bytes) -> ServiceError:
 def from_validation_error(err: ValidationError) -> InvalidInputError:
     """The refusal of a request built here, before sending (the same wire models as the service): a 422
     :class:`InvalidInputError` naming the first field at fault, in one line."""
-    errors = err.errors(include_url=False)
-    if not errors:
-        return InvalidInputError(str(err), status=422)
-    first = errors[0]
-    more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
-    field = ".".join(str(p) for p in first["loc"]) or None
-    return InvalidInputError(f"{first['msg']}{more}", status=422, field=field)
+    field, message = first_complaint(err)
+    return InvalidInputError(message, status=422, field=field)

@@ -171,6 +171,17 @@ class LocalizeQuery(_Bearings):
     robot_id: RobotId | None = None
 
 
+def first_complaint(err: ValidationError) -> tuple[str | None, str]:
+    """``(dotted field or None, message)`` of the first complaint in ``err``, the message saying how many more
+    there are: what a one-line refusal shows."""
+    errors = err.errors(include_url=False)
+    if not errors:
+        return None, str(err)
+    first = errors[0]
+    more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
+    return ".".join(str(p) for p in first["loc"]) or None, f"{first['msg']}{more}"
+
+
 def may_be_batch(body: bytes) -> bool:
     """Whether a ``/localize`` body mentions ``"queries"``, so it may be a :class:`LocalizeBatch`; one that does not
     is a single :class:`LocalizeQuery` or invalid.  ``bytes.find``, not ``in``: ``bytes.__contains__`` first tries

@@ -24,6 +24,7 @@ from service.bootstrap import build
 from service.core.errors import BearlocError
 from service.settings import Settings
 from service.store import StoreOpenError
+from service.wire import first_complaint
 from service.zenoh_config import zenoh_reason
 
 
@@ -97,7 +98,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         settings = settings_from_args(args)
     except ValidationError as exc:
-        print(f"bearloc serve: invalid settings: {one_line(exc)}", file=sys.stderr)
+        field, message = first_complaint(exc)
+        print(f"bearloc serve: invalid settings: {field}: {message}", file=sys.stderr)
         return 2
     try:
         serve(settings)
@@ -108,11 +110,3 @@ def run(args: argparse.Namespace) -> int:
         log.error("cannot open the zenoh session on %s: %s", settings.zenoh.listen, zenoh_reason(exc))
         return 2
     return 0
-
-
-def one_line(exc: ValidationError) -> str:
-    """The first complaint of a settings error as ``field: message`` (and how many more)."""
-    errors = exc.errors(include_url=False)
-    first = errors[0]
-    more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
-    return f"{'.'.join(str(p) for p in first['loc'])}: {first['msg']}{more}"
