@@ -148,6 +148,14 @@ class GraphSettings(_Group):
     som_rows: int | None = Field(default=None, ge=1, description="SOM neuron rows; null = the world's cell rows")
     som_cols: int | None = Field(default=None, ge=1, description="SOM neuron columns; null = the world's cell columns")
     som_epochs: int = Field(default=30, ge=1, description="batch epochs of the SOM")
+
+    @field_validator("rebuild_every", "step", "som_rows", "som_cols", mode="before")
+    @classmethod
+    def _null_word(cls, value: object) -> object:
+        """``null`` / ``none`` (any case) from an environment variable mean null, as JSON's ``null`` does (TOML
+        has no null: an environment variable or a JSON file is how these are switched off)."""
+        return None if isinstance(value, str) and value.strip().lower() in ("null", "none") else value
+
     som_seed: int = Field(default=0, ge=0, description="seed of the SOM's random generator (training is reproducible)")
 
 

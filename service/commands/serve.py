@@ -18,6 +18,7 @@ from typing import Any
 import uvicorn
 import zenoh
 from pydantic import ValidationError
+from pydantic_settings import SettingsError
 
 from service.api.app import create_app
 from service.bootstrap import build
@@ -100,6 +101,13 @@ def run(args: argparse.Namespace) -> int:
     except ValidationError as exc:
         field, message = first_complaint(exc)
         print(f"bearloc serve: invalid settings: {field}: {message}", file=sys.stderr)
+        return 2
+    except SettingsError as exc:  # an environment value that is not the JSON a list or group field needs
+        hint = "lists and groups are JSON, e.g. BEARLOC_ZENOH__LISTEN='[\"tcp/127.0.0.1:7447\"]'"
+        print(f"bearloc serve: invalid settings: {exc} ({hint})", file=sys.stderr)
+        return 2
+    except (OSError, ValueError) as exc:  # the BEARLOC_CONFIG file: missing, unreadable, not TOML / JSON
+        print(f"bearloc serve: cannot read the settings file: {exc}", file=sys.stderr)
         return 2
     try:
         serve(settings)

@@ -94,3 +94,11 @@ def test_the_readme_documents_every_setting_with_its_environment_variable_and_de
         assert _documented_default(cell, default) == default, (
             f"{name}: README says {cell!r}, the default is {default!r}"
         )
+
+
+@pytest.mark.parametrize("word", ["null", "None", " NULL "])
+def test_optional_numbers_can_be_switched_off_from_the_environment(monkeypatch: pytest.MonkeyPatch, word: str) -> None:
+    monkeypatch.setenv("BEARLOC_GRAPH__REBUILD_EVERY", word)
+    monkeypatch.setenv("BEARLOC_GRAPH__STEP", word)
+    graph = Settings().graph
+    assert (graph.rebuild_every, graph.step) == (None, None)

@@ -12,10 +12,10 @@ import pytest
 from tests.e2e.harness import REPO, child_env, free_port
 
 
-def _serve(*args: str) -> subprocess.CompletedProcess[str]:
+def _serve(*args: str, **env: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
         [sys.executable, "-m", "service", "--port", str(free_port()), *args],
-        env=child_env(), cwd=REPO, capture_output=True, text=True, timeout=120,
+        env=child_env(**env), cwd=REPO, capture_output=True, text=True, timeout=120,
     )  # fmt: skip
 
 
@@ -47,4 +47,24 @@ def test_a_store_folder_that_cannot_be_made_is_one_line_and_exit_2(tmp_path: Pat
     (tmp_path / "file").write_text("not a folder")
     done = _serve("--db", str(tmp_path / "file" / "b.db"), "--no-zenoh")
     assert done.returncode == 2 and "cannot create its folder" in done.stderr, done.stderr
+    assert "Traceback" not in done.stderr
+
+
+@pytest.mark.parametrize(
+    ("env", "file_text", "says"),
+    [
+        ({"BEARLOC_ZENOH__LISTEN": "tcp/127.0.0.1:7447"}, None, "lists and groups are JSON"),
+        ({"BEARLOC_CONFIG": "/nonexistent/bearloc.toml"}, None, "is not a file"),
+        ({}, "model = [", "cannot read the settings file"),
+    ],
+    ids=["list-not-json", "missing-file", "bad-toml"],
+)
+def test_settings_that_cannot_be_read_are_one_line_and_exit_2(
+    tmp_path: Path, env: dict[str, str], file_text: str | None, says: str
+) -> None:
+    if file_text is not None:
+        (tmp_path / "bearloc.toml").write_text(file_text)
+        env = {**env, "BEARLOC_CONFIG": str(tmp_path / "bearloc.toml")}
+    done = _serve("--db", str(tmp_path / "b.db"), "--no-zenoh", **env)
+    assert done.returncode == 2 and says in done.stderr, done.stderr
     assert "Traceback" not in done.stderr
