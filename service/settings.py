@@ -15,10 +15,11 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, SecretStr, field_validator
+from pydantic import BaseModel, ConfigDict, Field, SecretStr, field_validator, model_validator
 from pydantic_settings import (
     BaseSettings,
     JsonConfigSettingsSource,
@@ -35,7 +36,7 @@ LogLevel = Literal["critical", "error", "warning", "info", "debug"]
 
 
 class _Group(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)  # every number finite: NaN or inf is refused
 
 
 class StoreSettings(_Group):
@@ -107,6 +108,7 @@ class ModelSettings(_Group):
     read_chunk_rows: int = Field(
         default=20_000,
         ge=1,
+        le=1_000_000_000,  # SQLite takes it as a 64-bit LIMIT; 1e9 already means "everything at once"
         description=(
             "labelled rows read from the store at a time when training, evaluating and replaying "
             "(bounds memory whatever is stored)"
@@ -139,7 +141,9 @@ class GraphSettings(_Group):
             "POST /models/train"
         ),
     )
-    method: str = Field(default="walk", description="graph method of `service.core.graph.build_graph`: walk|knn|paper")
+    method: Literal["walk", "knn", "paper"] = Field(
+        default="walk", description="graph method of `service.core.graph.build_graph`: walk|knn|paper"
+    )
     step: float | None = Field(default=None, gt=0, description="robot step between observations, metres (if known)")
     som: bool = Field(
         default=True,
@@ -149,6 +153,8 @@ class GraphSettings(_Group):
     som_cols: int | None = Field(default=None, ge=1, description="SOM neuron columns; null = the world's cell columns")
     som_epochs: int = Field(default=30, ge=1, description="batch epochs of the SOM")
 
+    som_seed: int = Field(default=0, ge=0, description="seed of the SOM's random generator (training is reproducible)")
+
     @field_validator("rebuild_every", "step", "som_rows", "som_cols", mode="before")
     @classmethod
     def _null_word(cls, value: object) -> object:
@@ -156,7 +162,14 @@ class GraphSettings(_Group):
         has no null: an environment variable or a JSON file is how these are switched off)."""
         return None if isinstance(value, str) and value.strip().lower() in ("null", "none") else value
 
-    som_seed: int = Field(default=0, ge=0, description="seed of the SOM's random generator (training is reproducible)")
+    @model_validator(mode="after")
+    def _graph_can_be_built(self) -> GraphSettings:
+        if self.min_observations > self.max_observations:
+            raise ValueError(
+                f"min_observations ({self.min_observations}) exceeds max_observations ({self.max_observations}): "
+                "no graph could ever be built"
+            )
+        return self
 
 
 class ZenohSettings(_Group):
@@ -171,7 +184,7 @@ class ZenohSettings(_Group):
     username: str | None = Field(default=None, description="zenoh user/password authentication: user")
     password: SecretStr | None = Field(default=None, description="zenoh user/password authentication: password")
     queue_size: int = Field(default=10_000, ge=1, description="capacity of the channels between callbacks and workers")
-    workers: int = Field(default=1, ge=1, description="worker threads draining the channels")
+    workers: int = Field(default=1, ge=1, le=64, description="worker threads draining the channels")
     auth_dictionary_file: Path | None = Field(
         default=None,
         description="file of `user:password` lines; when set, sessions connecting to this node must match one",
@@ -185,6 +198,12 @@ class ZenohSettings(_Group):
         le=100_000,
         description="how long a query worker polls its channel before it blocks, microseconds (0: block at once)",
     )
+
+    @model_validator(mode="after")
+    def _credentials_together(self) -> ZenohSettings:
+        if (self.username is None) != (self.password is None):
+            raise ValueError("username and password go together: give both or neither")
+        return self
 
     def to_zenoh_config_json5(self) -> str:
         """The zenoh configuration these settings describe, as JSON5 text for ``zenoh.Config.from_json5``."""
@@ -219,6 +238,14 @@ class Settings(BaseSettings):
         default="info", description="log level of the service and uvicorn: critical|error|warning|info|debug"
     )
 
+    @field_validator("api_key")
+    @classmethod
+    def _key_not_empty(cls, value: SecretStr | None) -> SecretStr | None:
+        """An empty key (an unset variable substituted into a compose file) would let anyone in with an empty token."""
+        if value is not None and not value.get_secret_value().strip():
+            raise ValueError("the API key is empty: give a key, or leave BEARLOC_API_KEY unset for open routes")
+        return value
+
     @field_validator("log_level", mode="before")
     @classmethod
     def _lower_log_level(cls, value: object) -> object:
@@ -244,5 +271,29 @@ class Settings(BaseSettings):
             if path.suffix.lower() == ".toml":
                 sources.append(TomlConfigSettingsSource(settings_cls, toml_file=path))
             else:
+                text = path.read_text()
+                if text.strip() and not isinstance(json.loads(text), dict):
+                    raise ValueError(f"{CONFIG_ENV}={config!r} must hold a JSON object (the settings groups)")
                 sources.append(JsonConfigSettingsSource(settings_cls, json_file=path))
         return tuple(sources)
+
+
+#: ``BEARLOC_*`` variables other bearloc tools read (the client CLI, the simulated robot): not the service's
+OTHER_TOOLS_ENV = frozenset({"BEARLOC_URL", "BEARLOC_ROBOT_ZENOH_PASSWORD", CONFIG_ENV})
+
+
+def unknown_environment(environ: Mapping[str, str]) -> list[str]:
+    """The ``BEARLOC_*`` variables in ``environ`` that name no setting (a typo such as ``BEARLOC_API_KEYS``).
+
+    A nested name with an unknown field (``BEARLOC_MODEL__FOO``) is refused by the
+    settings themselves; an unknown top-level one is ignored by pydantic-settings,
+    so the service warns about it.
+    """
+    fields = set(Settings.model_fields)
+    out = []
+    for name in sorted(environ):
+        if not name.startswith("BEARLOC_") or name in OTHER_TOOLS_ENV:
+            continue
+        if name.removeprefix("BEARLOC_").split("__", 1)[0].lower() not in fields:
+            out.append(name)
+    return out

@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
+import socket
 import sys
 from pathlib import Path
 from typing import Any
@@ -23,7 +25,7 @@ from pydantic_settings import SettingsError
 from service.api.app import create_app
 from service.bootstrap import build
 from service.core.errors import BearlocError
-from service.settings import Settings
+from service.settings import Settings, unknown_environment
 from service.store import StoreOpenError
 from service.wire import first_complaint
 from service.zenoh_config import zenoh_reason
@@ -66,30 +68,43 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
     return Settings.model_validate(data)
 
 
-def serve(settings: Settings) -> None:
-    """Build and start the runtime, then serve it until SIGINT/SIGTERM.
+def serve(settings: Settings, sock: socket.socket) -> None:
+    """Build and start the runtime, then serve it on ``sock`` (see :func:`bind_port`) until SIGINT/SIGTERM.
 
-    The runtime starts before uvicorn so that a start-up failure (a store that
-    cannot be opened, a zenoh endpoint that is malformed or taken) reaches
-    :func:`run` as one error, not as a lifespan traceback; the app's lifespan
-    then finds it started and closes it on shutdown, before uvicorn re-raises
-    the signal that stopped it.  ``runtime.close`` is safe to call twice: the
-    ``finally`` covers a uvicorn that never started (a port already taken).
+    Everything that can refuse to start happens before uvicorn runs, so that it
+    reaches :func:`run` as one error rather than as uvicorn's or the lifespan's
+    traceback: :func:`run` binds the port first, then the store and the zenoh
+    node open here.  The app's lifespan
+    finds the runtime started and closes it on shutdown, before uvicorn
+    re-raises the signal that stopped it; ``runtime.close`` is safe to call
+    twice, and the ``finally`` covers a uvicorn that failed on its own.
     """
-    logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     runtime = build(settings)
     try:
         runtime.start()
-        uvicorn.run(
-            create_app(runtime),
-            host=settings.api.host,
-            port=settings.api.port,
-            log_level=settings.log_level,
-            access_log=False,
-            lifespan="on",
-        )
+        config = uvicorn.Config(create_app(runtime), log_level=settings.log_level, access_log=False, lifespan="on")
+        host, port = sock.getsockname()[:2]
+        logging.getLogger("bearloc").info("serving REST on http://%s:%d (OpenAPI at /docs)", host, port)
+        uvicorn.Server(config).run(sockets=[sock])
     finally:
         runtime.close()
+
+
+def bind_port(host: str, port: int) -> socket.socket:
+    """A TCP socket bound to ``host:port`` for uvicorn to listen on (``SO_REUSEADDR``, as uvicorn binds its own).
+
+    Raises ``OSError`` when the port is taken or the host does not resolve.
+    """
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    sock = socket.socket(family, socket.SOCK_STREAM)
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        sock.bind((host, port))
+    except OSError:
+        sock.close()
+        raise
+    sock.set_inheritable(True)
+    return sock
 
 
 def run(args: argparse.Namespace) -> int:
@@ -109,12 +124,22 @@ def run(args: argparse.Namespace) -> int:
     except (OSError, ValueError) as exc:  # the BEARLOC_CONFIG file: missing, unreadable, not TOML / JSON
         print(f"bearloc serve: cannot read the settings file: {exc}", file=sys.stderr)
         return 2
+    logging.basicConfig(level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    for name in unknown_environment(os.environ):
+        log.warning("%s names no setting and is ignored (a typo?)", name)
     try:
-        serve(settings)
+        sock = bind_port(settings.api.host, settings.api.port)
+    except OSError as exc:  # the port is taken, the host does not resolve
+        log.error("cannot serve on %s:%d: %s", settings.api.host, settings.api.port, exc.strerror or exc)
+        return 2
+    try:
+        serve(settings, sock)
     except (StoreOpenError, BearlocError) as exc:
         log.error("%s", exc)
         return 2
     except zenoh.ZError as exc:
         log.error("cannot open the zenoh session on %s: %s", settings.zenoh.listen, zenoh_reason(exc))
         return 2
+    finally:
+        sock.close()
     return 0

@@ -78,7 +78,7 @@ def test_distance_with_a_graph(tclient: httpx.Client) -> None:
 
 
 def test_too_few_rows_for_a_graph_gives_a_cells_only_model_and_distance_stays_409(tmp_path: Path) -> None:
-    settings = settings_for(tmp_path / "db.sqlite", graph={"min_observations": 1000})
+    settings = settings_for(tmp_path / "db.sqlite", graph={"min_observations": 1000, "max_observations": 2000})
     with ThreadServer(settings) as srv, httpx.Client(base_url=srv.base_url) as c:
         c.post("/observations", json={"observations": survey(12, seed=5) + walk(50)})
         trained = c.post("/models/train").json()

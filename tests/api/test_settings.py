@@ -102,3 +102,16 @@ def test_optional_numbers_can_be_switched_off_from_the_environment(monkeypatch: 
     monkeypatch.setenv("BEARLOC_GRAPH__STEP", word)
     graph = Settings().graph
     assert (graph.rebuild_every, graph.step) == (None, None)
+
+
+def test_unknown_top_level_variables_are_found_for_a_warning() -> None:
+    from service.settings import unknown_environment
+
+    env = {
+        "BEARLOC_API_KEYS": "x",
+        "BEARLOC_API__PORT": "1",
+        "BEARLOC_URL": "u",
+        "BEARLOC_MODEL__REG": "0",
+        "HOME": "/",
+    }
+    assert unknown_environment(env) == ["BEARLOC_API_KEYS"]

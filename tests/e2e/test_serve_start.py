@@ -68,3 +68,34 @@ def test_settings_that_cannot_be_read_are_one_line_and_exit_2(
     done = _serve("--db", str(tmp_path / "b.db"), "--no-zenoh", **env)
     assert done.returncode == 2 and says in done.stderr, done.stderr
     assert "Traceback" not in done.stderr
+
+
+def test_a_rest_port_already_taken_is_one_line_and_exit_2(tmp_path: Path) -> None:
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        done = subprocess.run(
+            [sys.executable, "-m", "service", "--port", str(port), "--db", str(tmp_path / "b.db"), "--no-zenoh"],
+            env=child_env(), cwd=REPO, capture_output=True, text=True, timeout=120,
+        )  # fmt: skip
+    assert done.returncode == 2 and f"cannot serve on 127.0.0.1:{port}" in done.stderr, done.stderr
+    assert "Traceback" not in done.stderr
+
+
+@pytest.mark.parametrize(
+    ("env", "says"),
+    [
+        ({"BEARLOC_API_KEY": ""}, "the API key is empty"),
+        ({"BEARLOC_GRAPH__MIN_OBSERVATIONS": "1000", "BEARLOC_GRAPH__MAX_OBSERVATIONS": "300"}, "exceeds"),
+        ({"BEARLOC_MODEL__REG": "inf"}, "model.reg"),
+        ({"BEARLOC_GRAPH__METHOD": "bogus"}, "graph.method"),
+        ({"BEARLOC_ZENOH__USERNAME": "u"}, "username and password go together"),
+        ({"BEARLOC_ZENOH__WORKERS": "100000"}, "zenoh.workers"),
+    ],
+    ids=["empty-key", "min-over-max", "inf", "method", "user-alone", "workers"],
+)
+def test_settings_that_cannot_work_are_refused_at_start(tmp_path: Path, env: dict[str, str], says: str) -> None:
+    done = _serve("--db", str(tmp_path / "b.db"), "--no-zenoh", **env)
+    assert done.returncode == 2 and says in done.stderr, done.stderr
+    assert "Traceback" not in done.stderr
