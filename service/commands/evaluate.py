@@ -15,6 +15,7 @@ import json
 import sys
 from dataclasses import replace
 
+from service.commands.arg_types import float_in, int_in
 from service.commands.world_options import add_world_arguments, world_from_args
 from service.core.errors import BearlocError, InvalidInputError
 from service.core.evaluate import ExperimentConfig, MeasureResult, most_confused, run_experiment
@@ -28,15 +29,27 @@ MEASURE_TITLES = {"euclidean": "Euclidean", "naive_bayes": "Naive Bayes", "mahal
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``bearloc evaluate``."""
     add_world_arguments(parser)
-    parser.add_argument("--noise-deg", type=float, default=0.0, help="bearing noise std, degrees (default 0)")
+    parser.add_argument(
+        "--noise-deg", type=float_in(0, 180), default=0.0, help="bearing noise std, degrees (default 0)"
+    )
     parser.add_argument(
         "--train", choices=("lattice", "random"), default="lattice", help="training points per cell (default lattice)"
     )
-    parser.add_argument("--per-side", type=int, default=16, help="training lattice side per cell (default 16 = 256)")
-    parser.add_argument("--per-cell", type=int, default=250, help="random test points per cell (default 250)")
-    parser.add_argument("--seeds", type=int, default=10, help="number of repetitions, seeds 0..N-1 (default 10)")
-    parser.add_argument("--reg", type=float, default=None, help="covariance ridge, rad² (default: the classifier's)")
-    parser.add_argument("--top", type=int, default=3, help="confused cell pairs to list per measure (default 3)")
+    parser.add_argument(
+        "--per-side", type=int_in(1, 200), default=16, help="training lattice side per cell (default 16 = 256)"
+    )
+    parser.add_argument(
+        "--per-cell", type=int_in(1, 100_000), default=250, help="random test points per cell (default 250)"
+    )
+    parser.add_argument(
+        "--seeds", type=int_in(1, 1000), default=10, help="number of repetitions, seeds 0..N-1 (default 10)"
+    )
+    parser.add_argument(
+        "--reg", type=float_in(0, 1), default=None, help="covariance ridge, rad² (default: the classifier's)"
+    )
+    parser.add_argument(
+        "--top", type=int_in(0, 1000), default=3, help="confused cell pairs to list per measure (default 3)"
+    )
     parser.add_argument("--json", action="store_true", help="print machine-readable JSON instead of a table")
     parser.add_argument(
         "--sweep",

@@ -17,6 +17,7 @@ import json
 import math
 import sys
 
+from service.commands.arg_types import float_in, int_in
 from service.commands.world_options import add_world_arguments, world_from_args
 from service.core.errors import BearlocError, InvalidInputError
 from service.core.graph_eval import DISTANCE_METHODS, GraphExperimentConfig, run_graph_experiment
@@ -25,11 +26,15 @@ from service.core.graph_eval import DISTANCE_METHODS, GraphExperimentConfig, run
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``bearloc evaluate-graph``."""
     add_world_arguments(parser)
-    parser.add_argument("--n", type=int, default=2000, help="observations (steps) per walk (default 2000)")
-    parser.add_argument("--step", type=float, default=0.1, help="step length, metres (default 0.1)")
-    parser.add_argument("--noise-deg", type=float, default=2.0, help="bearing noise std, degrees (default 2)")
-    parser.add_argument("--seeds", type=int, default=2, help="number of walks, seeds 0..N-1 (default 2)")
-    parser.add_argument("--pairs", type=int, default=5000, help="random pairs scored per walk (default 5000)")
+    parser.add_argument("--n", type=int_in(50, 5000), default=2000, help="observations (steps) per walk (default 2000)")
+    parser.add_argument(
+        "--step", type=float_in(0, 10, low_open=True), default=0.1, help="step length, metres (default 0.1)"
+    )
+    parser.add_argument("--noise-deg", type=float_in(0, 90), default=2.0, help="bearing noise std, degrees (default 2)")
+    parser.add_argument("--seeds", type=int_in(1, 100), default=2, help="number of walks, seeds 0..N-1 (default 2)")
+    parser.add_argument(
+        "--pairs", type=int_in(10, 1_000_000), default=5000, help="random pairs scored per walk (default 5000)"
+    )
     parser.add_argument(
         "--methods",
         default=",".join(DISTANCE_METHODS),

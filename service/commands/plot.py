@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from service.commands.arg_types import int_in
 from service.commands.world_options import add_world_arguments, world_from_args
 from service.core.classifier import MEASURES, CellClassifier
 from service.core.errors import BearlocError
@@ -29,11 +30,15 @@ TITLES = {"euclidean": "Euclidean", "naive_bayes": "Naive Bayes", "mahalanobis":
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``bearloc plot``."""
-    parser.add_argument("--out", required=True, type=Path, help="directory for the PNG files (created if missing)")
+    parser.add_argument("--out", required=True, type=_folder, help="directory for the PNG files (created if missing)")
     add_world_arguments(parser)
-    parser.add_argument("--per-side", type=int, default=16, help="training lattice side per cell (default 16)")
-    parser.add_argument("--resolution", type=int, default=100, help="ground grid points per metre (default 100)")
-    parser.add_argument("--dpi", type=int, default=120, help="PNG resolution (default 120)")
+    parser.add_argument(
+        "--per-side", type=int_in(1, 200), default=16, help="training lattice side per cell (default 16)"
+    )
+    parser.add_argument(
+        "--resolution", type=int_in(1, 400), default=100, help="ground grid points per metre (default 100)"
+    )
+    parser.add_argument("--dpi", type=int_in(10, 1200), default=120, help="PNG resolution (default 120)")
 
 
 def palette_image(predicted: np.ndarray, palette: list[tuple[float, float, float]]) -> np.ndarray:
@@ -102,4 +107,14 @@ def run(args: argparse.Namespace) -> int:
     except BearlocError as err:
         print(f"bearloc plot: {err}", file=sys.stderr)
         return 2
+    except OSError as err:  # the folder cannot be made or written (a file in the way, no permission, /proc)
+        print(f"bearloc plot: cannot write to {args.out}: {err.strerror or err}", file=sys.stderr)
+        return 2
     return 0
+
+
+def _folder(text: str) -> Path:
+    """``--out``: a folder path, not empty (an empty one would write into the current folder)."""
+    if not text.strip():
+        raise argparse.ArgumentTypeError("give a folder for the PNG files")
+    return Path(text)
