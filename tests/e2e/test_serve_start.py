@@ -5,6 +5,8 @@ from __future__ import annotations
 import socket
 import subprocess
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -12,11 +14,26 @@ import pytest
 from tests.e2e.harness import REPO, child_env, free_port
 
 
-def _serve(*args: str, **env: str) -> subprocess.CompletedProcess[str]:
+def _serve(*args: str, port: int | None = None, **env: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-m", "service", "--port", str(free_port()), *args],
+        [sys.executable, "-m", "service", "--port", str(port or free_port()), *args],
         env=child_env(**env), cwd=REPO, capture_output=True, text=True, timeout=120,
     )  # fmt: skip
+
+
+def _assert_refused(done: subprocess.CompletedProcess[str], says: str) -> None:
+    """Exit status 2, ``says`` on stderr, and no traceback."""
+    assert done.returncode == 2 and says in done.stderr, done.stderr
+    assert "Traceback" not in done.stderr
+
+
+@contextmanager
+def _taken_port() -> Iterator[int]:
+    """A loopback port something else listens on."""
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        yield taken.getsockname()[1]
 
 
 @pytest.mark.parametrize(
@@ -29,25 +46,18 @@ def _serve(*args: str, **env: str) -> subprocess.CompletedProcess[str]:
 )
 def test_bad_start_up_options_are_one_line_and_exit_2(tmp_path: Path, args: list[str], says: str) -> None:
     done = _serve("--db", str(tmp_path / "b.db"), *args)
-    assert done.returncode == 2 and says in done.stderr, done.stderr
-    assert "Traceback" not in done.stderr
+    _assert_refused(done, says)
 
 
 def test_a_zenoh_endpoint_already_taken_is_one_line_and_exit_2(tmp_path: Path) -> None:
-    with socket.socket() as taken:
-        taken.bind(("127.0.0.1", 0))
-        taken.listen()
-        port = taken.getsockname()[1]
+    with _taken_port() as port:
         done = _serve("--db", str(tmp_path / "b.db"), "--zenoh-listen", f"tcp/127.0.0.1:{port}")
-    assert done.returncode == 2 and "Address already in use" in done.stderr, done.stderr
-    assert "Traceback" not in done.stderr
+    _assert_refused(done, "Address already in use")
 
 
 def test_a_store_folder_that_cannot_be_made_is_one_line_and_exit_2(tmp_path: Path) -> None:
     (tmp_path / "file").write_text("not a folder")
-    done = _serve("--db", str(tmp_path / "file" / "b.db"), "--no-zenoh")
-    assert done.returncode == 2 and "cannot create its folder" in done.stderr, done.stderr
-    assert "Traceback" not in done.stderr
+    _assert_refused(_serve("--db", str(tmp_path / "file" / "b.db"), "--no-zenoh"), "cannot create its folder")
 
 
 @pytest.mark.parametrize(
@@ -66,21 +76,13 @@ def test_settings_that_cannot_be_read_are_one_line_and_exit_2(
         (tmp_path / "bearloc.toml").write_text(file_text)
         env = {**env, "BEARLOC_CONFIG": str(tmp_path / "bearloc.toml")}
     done = _serve("--db", str(tmp_path / "b.db"), "--no-zenoh", **env)
-    assert done.returncode == 2 and says in done.stderr, done.stderr
-    assert "Traceback" not in done.stderr
+    _assert_refused(done, says)
 
 
 def test_a_rest_port_already_taken_is_one_line_and_exit_2(tmp_path: Path) -> None:
-    with socket.socket() as taken:
-        taken.bind(("127.0.0.1", 0))
-        taken.listen()
-        port = taken.getsockname()[1]
-        done = subprocess.run(
-            [sys.executable, "-m", "service", "--port", str(port), "--db", str(tmp_path / "b.db"), "--no-zenoh"],
-            env=child_env(), cwd=REPO, capture_output=True, text=True, timeout=120,
-        )  # fmt: skip
-    assert done.returncode == 2 and f"cannot serve on 127.0.0.1:{port}" in done.stderr, done.stderr
-    assert "Traceback" not in done.stderr
+    with _taken_port() as port:
+        done = _serve("--db", str(tmp_path / "b.db"), "--no-zenoh", port=port)
+    _assert_refused(done, f"cannot serve on 127.0.0.1:{port}")
 
 
 @pytest.mark.parametrize(
@@ -97,5 +99,4 @@ def test_a_rest_port_already_taken_is_one_line_and_exit_2(tmp_path: Path) -> Non
 )
 def test_settings_that_cannot_work_are_refused_at_start(tmp_path: Path, env: dict[str, str], says: str) -> None:
     done = _serve("--db", str(tmp_path / "b.db"), "--no-zenoh", **env)
-    assert done.returncode == 2 and says in done.stderr, done.stderr
-    assert "Traceback" not in done.stderr
+    _assert_refused(done, says)
