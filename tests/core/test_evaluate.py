@@ -101,7 +101,9 @@ def test_evaluate_command_table_and_options(capsys: pytest.CaptureFixture[str]) 
         assert metric in out
     assert main(["evaluate", "--landmarks", "1,2;oops"]) == 2
     assert "landmarks" in capsys.readouterr().err
-    assert main(["evaluate", "--seeds", "0"]) == 2
+    with pytest.raises(SystemExit) as usage:  # a usage error: argparse exits 2 with one line
+        main(["evaluate", "--seeds", "0"])
+    assert usage.value.code == 2
 
 
 def test_plot_command_writes_one_png_per_measure(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
