@@ -74,10 +74,10 @@ def serve(settings: Settings, sock: socket.socket) -> None:
     Everything that can refuse to start happens before uvicorn runs, so that it
     reaches :func:`run` as one error rather than as uvicorn's or the lifespan's
     traceback: :func:`run` binds the port first, then the store and the zenoh
-    node open here.  The app's lifespan
-    finds the runtime started and closes it on shutdown, before uvicorn
-    re-raises the signal that stopped it; ``runtime.close`` is safe to call
-    twice, and the ``finally`` covers a uvicorn that failed on its own.
+    node open here.  The app's lifespan finds the runtime started and closes it
+    on shutdown, before uvicorn re-raises the signal that stopped it;
+    ``runtime.close`` is safe to call twice, and the ``finally`` covers a
+    uvicorn that failed on its own.
     """
     runtime = build(settings)
     try:
