@@ -252,7 +252,7 @@ class DistanceQuery(_Model):
 class PathVertex(_Model):
     """One vertex on a geodesic path through the training graph."""
 
-    id: int = Field(description="vertex id in the graph; -1 for the query points themselves")
+    id: int = Field(description="vertex id in the graph (the path lists graph vertices only, not the query points)")
     bearings: list[float | None] = Field(description="the vertex's bearing vector, radians")
     position: Position | None = Field(default=None, description="true position when the training data had it")
 
