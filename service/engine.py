@@ -25,6 +25,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal, TypeVar
@@ -57,6 +58,10 @@ OnReadOnly = Literal["raise", "answer"]
 
 #: when accuracies tie, the simpler measure wins
 _MEASURE_ORDER: tuple[str, ...] = wire.MEASURES
+
+#: fewest rows a robot needs among the graph's observations for its stream to count (the walk metric learns its
+#: step statistics from consecutive rows)
+MIN_STREAM_ROWS = 3
 
 
 @dataclass
@@ -732,17 +737,27 @@ class Engine:
         data = self.store.observation_arrays(
             self.world.n_landmarks, upto_id=upto, complete=True, newest=gs.max_observations
         )
-        complete = np.arange(len(data))
+        per_robot = Counter(data.robot_ids)
+        # a robot with fewer than MIN_STREAM_ROWS rows here has no walk to learn steps from: its rows are left out
+        complete = np.array(
+            [i for i, r in enumerate(data.robot_ids) if per_robot[r] >= MIN_STREAM_ROWS], dtype=np.int64
+        )
         if complete.size < gs.min_observations:
-            return None, f"{complete.size} complete observations < graph.min_observations={gs.min_observations}", None
+            short = len(data) - complete.size
+            why = f" ({short} of them from robots with fewer than {MIN_STREAM_ROWS} rows, left out)" if short else ""
+            note = f"{complete.size} complete observations{why} < graph.min_observations={gs.min_observations}"
+            return None, note, None
         robots = sorted({data.robot_ids[i] for i in complete})
         index = {r: k for k, r in enumerate(robots)}
         segments = np.array([index[data.robot_ids[i]] for i in complete], dtype=np.int64)
-        order = np.lexsort((complete, segments))  # one contiguous, time-ordered stream per robot
+        order = np.lexsort((complete, segments))  # one contiguous stream per robot, in the order rows were stored
         rows = complete[order]
-        graph = build_graph(
-            data.X[rows], segments=segments[order], positions=data.positions[rows], method=gs.method, step=gs.step
-        )
+        try:
+            graph = build_graph(
+                data.X[rows], segments=segments[order], positions=data.positions[rows], method=gs.method, step=gs.step
+            )
+        except InvalidInputError as exc:  # data the graph method cannot use: the other parts still train
+            return None, f"no graph: {exc.message}", None
         _warm_graph(graph)
         return graph, None, _GraphRows(data.X[rows], data.cells[rows], data.positions[rows])
 

@@ -29,7 +29,7 @@ import math
 import threading
 import time
 from collections import deque
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any
@@ -67,6 +67,9 @@ WINDOW = 300
 ROBOT_WINDOW = 100
 #: newest labelled observations read and scored per refresh at most (bounds the work after a burst or a restart)
 MAX_SCORED = 200
+#: most robots a ``state`` event shows (alive ones first, then the most recently seen): robot ids come from
+#: clients, and an event carrying every id ever seen would grow without bound and stall every stream
+MAX_ROBOTS = 100
 
 
 @dataclass
@@ -98,6 +101,7 @@ class DashboardHub:
         self._last_refresh = 0.0
         self.version = 0
         self._state: dict[str, Any] = {}
+        self._encoded = ""  # _state as JSON, for the streams
         engine.add_listener(self.on_event)
 
     def on_event(self, kind: str, message: BaseModel) -> None:
@@ -119,11 +123,12 @@ class DashboardHub:
             active = next((m for m in models.models if m.active), None)
             robots = self._engine.robots()
             self._score_new_observations()
+            shown = _newest_robots(robots.robots, MAX_ROBOTS)
             with self._lock:
                 self._model = active
-                for r in robots.robots:
-                    self._robots.setdefault(r.robot_id, _RobotView())
+                self._robots = {r.robot_id: self._robots.get(r.robot_id) or _RobotView() for r in shown}
                 self._state = self._build_state(robots)
+                self._encoded = json.dumps(self._state, allow_nan=False)  # once per version, off the event loop
                 self.version += 1
 
     def _score_new_observations(self) -> None:
@@ -190,6 +195,7 @@ class DashboardHub:
             "time": time.time(),
             "model": None if model is None else model.model_dump(),
             "n_observations": sum(r.n_observations for r in robots.robots),
+            "n_robots": len(robots.robots),
             "robots": out_robots,
             "running": {m: _share(h) for m, h in self._running.items()},
         }
@@ -198,6 +204,11 @@ class DashboardHub:
         """``(version, document)`` of the newest state."""
         with self._lock:
             return self.version, self._state
+
+    def encoded(self) -> tuple[int, str]:
+        """``(version, the document as JSON)``: encoded once per version for every stream ("" before the first)."""
+        with self._lock:
+            return self.version, self._encoded
 
 
 def _share(hits: deque[bool]) -> dict[str, float | int | None]:
@@ -253,12 +264,18 @@ async def events(request: Request, engine: EngineDep) -> Response:
             if await request.is_disconnected():
                 return
             await run_in_threadpool(hub.refresh)
-            version, doc = hub.state()
-            if version != sent and doc:
+            version, text = hub.encoded()
+            if version != sent and text:
                 sent = version
-                yield f"event: state\ndata: {json.dumps(doc, allow_nan=False)}\n\n"
+                yield f"event: state\ndata: {text}\n\n"
             await asyncio.sleep(TICK_S)
 
     return StreamingResponse(
         stream(), media_type="text/event-stream", headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"}
     )
+
+
+def _newest_robots(robots: Sequence[wire.RobotInfo], limit: int) -> list[wire.RobotInfo]:
+    """At most ``limit`` of ``robots``: the alive ones first, then the most recently seen."""
+    ranked = sorted(robots, key=lambda r: (not r.alive, -(r.last_seen or 0.0), r.robot_id))
+    return ranked[:limit]

@@ -145,3 +145,18 @@ def test_training_says_which_landmark_no_labelled_row_sees(client: httpx.Client)
     r = client.post("/models/train")
     assert r.status_code == 409
     assert "landmark 4 is seen in none of them" in r.json()["detail"][0]["msg"]
+
+
+def test_robots_with_too_short_streams_leave_the_graph_out_not_the_model(tmp_path: Path) -> None:
+    """Thousands of robots with one observation each: no walk to learn from, so no graph part, but the labelled
+    data still trains the cell part (it used to fail the whole training with a 422 about "segments")."""
+    settings = settings_for(tmp_path / "db.sqlite", graph={"min_observations": 100, "max_observations": 400})
+    with ThreadServer(settings) as srv, httpx.Client(base_url=srv.base_url, timeout=60) as c:
+        c.post("/observations", json={"observations": survey(12)})
+        lone = [{**row, "robot_id": f"r{i}"} for i, row in enumerate(walk(400))]
+        assert c.post("/observations", json={"observations": lone}).status_code == 202
+        trained = c.post("/models/train")
+        assert trained.status_code == 200, trained.text
+        assert trained.json()["parts"] == ["cells"]
+        report = c.get(f"/models/{trained.json()['version']}/report").json()
+        assert "fewer than 3 rows" in report["graph"]
