@@ -76,6 +76,10 @@ class BodyLimit:
         await send({"type": "http.response.body", "body": body})
 
 
+#: FastAPI's documentation routes: plain Starlette routes, which do not name themselves in ``scope["route"]``
+DOC_PATHS = frozenset({"/docs", "/docs/oauth2-redirect", "/redoc", "/openapi.json"})
+
+
 class RequestMetrics:
     """Count and time every HTTP request by route template, method and status."""
 
@@ -100,5 +104,5 @@ class RequestMetrics:
             await self.app(scope, receive, recording_send)
         finally:
             route: Any = scope.get("route")
-            template = getattr(route, "path", None) or "unmatched"
+            template = getattr(route, "path", None) or (scope["path"] if scope["path"] in DOC_PATHS else "unmatched")
             self.telemetry.observe_request(template, scope["method"], status, time.perf_counter() - started)

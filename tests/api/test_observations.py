@@ -62,7 +62,11 @@ def test_world_health_ready(client: httpx.Client) -> None:
 def test_metrics_count_requests_ingest_and_model(client: httpx.Client) -> None:
     client.post("/observations", json={"observations": walk(3)})
     client.get("/models/7/report")
+    client.get("/openapi.json")
+    client.get("/no/such/route")
     text = client.get("/metrics").text
+    assert 'bearloc_http_requests_total{method="GET",route="/openapi.json",status="200"} 1.0' in text
+    assert 'bearloc_http_requests_total{method="GET",route="unmatched",status="404"} 1.0' in text
     assert 'bearloc_observations_ingested_total{source="rest"} 3.0' in text
     assert 'bearloc_http_requests_total{method="POST",route="/observations",status="202"} 1.0' in text
     assert 'bearloc_http_requests_total{method="GET",route="/models/{version}/report",status="404"} 1.0' in text
