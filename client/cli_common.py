@@ -16,6 +16,7 @@ from collections.abc import Callable
 from typing import Protocol
 
 from service import wire
+from service.commands.arg_types import float_in
 
 from .errors import BearlocClientError, ServiceError, TransportError
 from .http import DEFAULT_URL, HttpClient
@@ -43,14 +44,6 @@ class QueryClient(Protocol):
     def close(self) -> None: ...
 
 
-def positive_seconds(text: str) -> float:
-    """An ``argparse`` type: a finite number of seconds above 0."""
-    value = float(text)
-    if not (value > 0 and math.isfinite(value)):
-        raise argparse.ArgumentTypeError(f"must be a positive number of seconds, got {text!r}")
-    return value
-
-
 def add_connection_arguments(parser: argparse.ArgumentParser) -> None:
     """``--url``, ``--api-key``, ``--zenoh``, ``--prefix``, ``--timeout``, ``--json``."""
     parser.add_argument(
@@ -68,7 +61,7 @@ def add_connection_arguments(parser: argparse.ArgumentParser) -> None:
         "--prefix", default=wire.DEFAULT_PREFIX, help="zenoh key prefix of the service (default bearloc; with --zenoh)"
     )
     parser.add_argument(
-        "--timeout", type=positive_seconds, default=10.0, help="seconds to wait for an answer (default 10)"
+        "--timeout", type=float_in(0, low_open=True), default=10.0, help="seconds to wait for an answer (default 10)"
     )
     parser.add_argument("--json", action="store_true", help="print the answer as the service's JSON document")
 

@@ -24,6 +24,7 @@ import zenoh
 from client.errors import InvalidInputError
 from client.queries import build
 from service import wire
+from service.commands.arg_types import int_in
 from service.core.errors import BearlocError
 from service.core.world import World, preset
 from service.zenoh_config import zenoh_reason
@@ -37,20 +38,12 @@ from .tracker import AccuracyReport
 PASSWORD_ENV = "BEARLOC_ROBOT_ZENOH_PASSWORD"
 
 
-def _count(text: str) -> int:
-    """An ``argparse`` type: a whole number, 0 or more."""
-    value = int(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be 0 or more, got {value}")
-    return value
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Declare the robot's options on ``parser``."""
     parser.add_argument("--id", dest="robot_id", required=True, help="robot id, 1-64 of [A-Za-z0-9_.-]")
     parser.add_argument("--survey", action="store_true", help="attach the true position (online training data)")
     parser.add_argument(
-        "--steps", type=_count, default=None, help="stop after this many steps (default: run until stopped)"
+        "--steps", type=int_in(0), default=None, help="stop after this many steps (default: run until stopped)"
     )
     parser.add_argument("--speed", type=float, default=0.5, help="walking speed, m/s (default 0.5)")
     parser.add_argument("--rate", type=float, default=5.0, help="observations per second (default 5)")
