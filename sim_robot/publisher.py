@@ -77,16 +77,13 @@ class RobotLink:
         at least every second); returns whether the service was seen."""
         deadline = time.monotonic() + timeout_s
         key = wire.service_liveliness_key(self.prefix)
-        while stop is None or not stop.is_set():
+        stop = stop or threading.Event()  # never set: wait for the service or the deadline only
+        while not stop.is_set():
             replies = self._session.liveliness().get(key, timeout=min(1.0, max(0.1, deadline - time.monotonic())))
             if any(r.ok is not None for r in replies):
                 return True
-            if time.monotonic() >= deadline:
+            if time.monotonic() >= deadline or stop.wait(0.2):
                 return False
-            if stop is not None and stop.wait(0.2):
-                break
-            if stop is None:
-                time.sleep(0.2)
         return False
 
     def publish(self, observation: wire.Observation) -> None:
