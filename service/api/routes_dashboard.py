@@ -86,7 +86,7 @@ class DashboardHub:
 
     Thread safety: :meth:`on_event` runs on whatever thread the engine emits
     from; :meth:`refresh` runs in the thread pool; both hold ``_lock`` while
-    they touch the views, and :meth:`state` copies under it.
+    they touch the views, and :meth:`encoded` reads under it.
     """
 
     def __init__(self, engine: Engine) -> None:
@@ -100,8 +100,7 @@ class DashboardHub:
         self._scored_version: int | None = None
         self._last_refresh = 0.0
         self.version = 0
-        self._state: dict[str, Any] = {}
-        self._encoded = ""  # _state as JSON, for the streams
+        self._encoded = ""  # the newest state document as JSON, for the streams
         engine.add_listener(self.on_event)
 
     def on_event(self, kind: str, message: BaseModel) -> None:
@@ -127,8 +126,7 @@ class DashboardHub:
             with self._lock:
                 self._model = active
                 self._robots = {r.robot_id: self._robots.get(r.robot_id) or _RobotView() for r in shown}
-                self._state = self._build_state(robots)
-                self._encoded = json.dumps(self._state, allow_nan=False)  # once per version, off the event loop
+                self._encoded = json.dumps(self._build_state(robots), allow_nan=False)  # once per version, off the loop
                 self.version += 1
 
     def _score_new_observations(self) -> None:
@@ -199,11 +197,6 @@ class DashboardHub:
             "robots": out_robots,
             "running": {m: _share(h) for m, h in self._running.items()},
         }
-
-    def state(self) -> tuple[int, dict[str, Any]]:
-        """``(version, document)`` of the newest state."""
-        with self._lock:
-            return self.version, self._state
 
     def encoded(self) -> tuple[int, str]:
         """``(version, the document as JSON)``: encoded once per version for every stream ("" before the first)."""
