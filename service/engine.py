@@ -43,6 +43,7 @@ from service.core.graph import GeodesicGraph, build_graph
 from service.core.som_model import SomModel
 from service.core.stats import CellStats
 from service.core.world import World, preset
+from service.one_query import OneQueryAnswerer
 from service.settings import Settings
 from service.snapshot import ClassifierOptions, Snapshot
 from service.som_answers import neuron_fields, som_estimates, som_summary
@@ -112,6 +113,7 @@ class Engine:
             reg=settings.model.reg, min_samples=settings.model.min_samples, priors=settings.model.priors
         )
         self._snapshot: Snapshot | None = None
+        self._one_query: OneQueryAnswerer | None = None  # of the snapshot it names, rebuilt when that is replaced
         self._online: _Online | None = None
         self._write_lock = threading.Lock()
         self._robots_lock = threading.Lock()
@@ -314,8 +316,18 @@ class Engine:
         float formatting, ``null``s and key order of ``Estimate.model_dump_json``;
         infinities and NaN as ``null`` like the model's default), which saves
         building and validating an ``Estimate`` and its ``Position`` per request.
+        The common query (every landmark seen, no SOM part) takes
+        :class:`~service.one_query.OneQueryAnswerer`'s flat pass, the same bytes.
         """
         snap = self._require_snapshot()
+        answerer = self._one_query
+        if answerer is None or answerer.snapshot is not snap:
+            answerer = self._one_query = OneQueryAnswerer(
+                snap, self._resolve_metric(snap, "auto"), self.settings.model.unknown_level
+            )
+        body = answerer.answer(q)
+        if body is not None:
+            return body
         if snap.som is not None:
             return self._localize_one(snap, q).model_dump_json().encode()
         return to_json(_raise_error(self._fields_each(snap, [q])[0]), inf_nan_mode="null")

@@ -342,26 +342,24 @@ class ZenohNode:
 
     def _answer_localize(self, queries: list[zenoh.Query], reply_key: zenoh.KeyExpr) -> int:
         """Parse every query, score the single ones together, reply to each on ``reply_key``; the count of ok
-        answers.  Plain loops (no comprehension or generator): this runs once per group on the hot path."""
+        answers.  Plain loops (no comprehension or generator): this runs once per group on the hot path.
+
+        A group of one (a worker that keeps up) is answered alone: a single query by
+        ``engine.localize_json`` (its one-query pass), the same bytes as the group's path gives it."""
+        if len(queries) == 1:
+            query = queries[0]
+            return _send(query, self._answer_alone(_read_localize(query)), reply_key)
         answers: list[bytes | wire.ErrorReply] = []
         singles: list[int] = []  # where the single queries' answers go
         requests: list[wire.LocalizeQuery] = []
         for query in queries:
-            try:
-                request = read_localize(_payload(query))
-            except RejectedInputError as r:
-                answers.append(r.reply())
-                continue
-            except Exception:  # a bug: this query is answered 500, the rest of the group as ever
-                log.exception("zenoh: reading a localize query failed")
-                answers.append(INTERNAL_ERROR)
-                continue
-            if isinstance(request, wire.LocalizeBatch):
-                answers.append(_compute(partial(self._engine.localize_batch, request)))
-            else:
+            request = _read_localize(query)
+            if isinstance(request, wire.LocalizeQuery):
                 singles.append(len(answers))
                 answers.append(b"")  # filled in below
                 requests.append(request)
+            else:
+                answers.append(self._answer_alone(request))
         if requests:
             for i, body in zip(singles, self._localize_each(requests), strict=True):
                 answers[i] = body
@@ -369,6 +367,16 @@ class ZenohNode:
         for query, answer in zip(queries, answers, strict=True):
             ok += _send(query, answer, reply_key)
         return ok
+
+    def _answer_alone(
+        self, request: wire.LocalizeQuery | wire.LocalizeBatch | wire.ErrorReply
+    ) -> bytes | wire.ErrorReply:
+        """The reply body to one request read by :func:`_read_localize` (a refusal stays as it is); never raises."""
+        if isinstance(request, wire.ErrorReply):
+            return request
+        if isinstance(request, wire.LocalizeBatch):
+            return _compute(partial(self._engine.localize_batch, request))
+        return _compute(partial(self._engine.localize_json, request))
 
     def _localize_each(self, requests: list[wire.LocalizeQuery]) -> list[bytes | wire.ErrorReply]:
         """``engine.localize_each_json`` as reply bodies; never raises (a bug answers each query 500)."""
@@ -433,6 +441,18 @@ def _send(query: zenoh.Query, answer: bytes | wire.ErrorReply, key: zenoh.KeyExp
     except Exception as e:  # as _quietly, without its call on every query
         log.debug("zenoh: ignoring error while finalising a query: %s", e)
     return ok
+
+
+def _read_localize(query: zenoh.Query) -> wire.LocalizeQuery | wire.LocalizeBatch | wire.ErrorReply:
+    """The request in a localize query's payload, or the reply that refuses it.  Never raises: a bug reading it
+    is logged and answered 500 (:data:`INTERNAL_ERROR`), the rest of its group as ever."""
+    try:
+        return read_localize(_payload(query))
+    except RejectedInputError as r:
+        return r.reply()
+    except Exception:
+        log.exception("zenoh: reading a localize query failed")
+        return INTERNAL_ERROR
 
 
 def _payload(query: zenoh.Query) -> bytes | None:

@@ -467,9 +467,7 @@ class CellClassifier:
         :meth:`predict_proba_unknown` of its radians up to rounding).  Raises what
         :meth:`predict_proba_unknown` raises for the first row at fault.
         """
-        locate = self._locators.get((metric, level))
-        if locate is None:
-            locate = self._locator(metric, level)
+        locate = self.all_seen_locator(metric, level)
         n = self.n_landmarks_
         if raw.ndim != 2 or raw.shape[1] != n:
             raise InvalidInputError(f"expected {n} bearings per vector, got {raw.shape[-1]}", field="bearings")
@@ -481,8 +479,14 @@ class CellClassifier:
             self.fitted_.fused[metric].locate_pattern_rows(raw, deg, rows, centres, thresholds, out)
         return out
 
-    def _locator(self, metric: str, level: float) -> Locate:
-        """The all-seen locate call of ``metric`` at ``level`` (checked, then kept for the next queries)."""
+    def all_seen_locator(self, metric: str, level: float) -> Locate:
+        """The compiled call that locates vectors seeing every landmark under ``metric`` at ``level`` (checked once,
+        then kept for the next queries): :meth:`FusedScorer.all_seen_locator
+        <service.core.metrics.FusedScorer.all_seen_locator>` with this classifier's unknown-place thresholds.
+        Raises what :meth:`predict_proba_unknown` raises for an unknown metric, a bad level or no usable cell."""
+        locate = self._locators.get((metric, level))
+        if locate is not None:
+            return locate
         if not (0.0 < level < 1.0):
             raise InvalidInputError(f"level must lie in (0, 1), got {level!r}", field="level")
         locate = self._ready_model(metric).fused[metric].all_seen_locator(self._unknown_thresholds(level))

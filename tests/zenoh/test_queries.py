@@ -6,6 +6,7 @@ import json
 import threading
 import time
 from pathlib import Path
+from typing import NoReturn
 
 import pytest
 import zenoh
@@ -162,27 +163,29 @@ def _hold_then_pile_up(
 ) -> tuple[list[list[zenoh.Reply]], list[int]]:
     """Hold the localize worker on a first query, queue ``bodies`` behind it, release; their replies and group sizes.
 
-    The first query's ``engine.localize_each_json`` waits on a gate, so every
-    later query piles up in the worker's channel; a ``bearloc/models`` query
-    answered afterwards proves they have all arrived (one link, in order).
+    The first query, answered alone, waits on a gate in ``engine.localize_json``,
+    so every later query piles up in the worker's channel; a ``bearloc/models``
+    query answered afterwards proves they have all arrived (one link, in order).
+    The group sizes are those of the worker's ``engine.localize_each_json`` calls.
     """
     gate, first_in = threading.Event(), threading.Event()
-    real = engine.localize_each_json
+    real_one, real_each = engine.localize_json, engine.localize_each_json
     group_sizes: list[int] = []
 
-    def held(queries: list[wire.LocalizeQuery]) -> list[bytes | BearlocError]:
+    def held(query: wire.LocalizeQuery) -> bytes:
         first_in.set()
         gate.wait(DEADLINE_S)  # hold the worker so the next queries pile up in its channel
-        return real(queries)
+        return real_one(query)
 
     def spy(queries: list[wire.LocalizeQuery]) -> list[bytes | BearlocError]:
         group_sizes.append(len(queries))
-        return real(queries)
+        return real_each(queries)
 
-    monkeypatch.setattr(engine, "localize_each_json", held)
+    monkeypatch.setattr(engine, "localize_json", held)
+    monkeypatch.setattr(engine, "localize_each_json", spy)
     first = client.get(wire.localize_key(), payload=json.dumps(GOOD), timeout=DEADLINE_S)
     assert first_in.wait(DEADLINE_S)
-    monkeypatch.setattr(engine, "localize_each_json", spy)
+    monkeypatch.setattr(engine, "localize_json", real_one)
     pending = [client.get(wire.localize_key(), payload=b, timeout=DEADLINE_S) for b in bodies]
     ask(client, wire.models_key())
     gate.set()
@@ -270,18 +273,22 @@ def test_distance_refuses_unreadable_json_as_not_json(trained: Service, client: 
 def test_a_localize_failure_answers_500_and_the_worker_goes_on(
     trained: Service, client: zenoh.Session, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    real = trained.engine.localize_each_json
+    expected = json.loads(trained.engine.localize_json(wire.LocalizeQuery(bearings=BEARINGS)))
 
-    def broken(queries: list[wire.LocalizeQuery]) -> list[bytes | BearlocError]:
+    def broken(*args: object) -> NoReturn:
         raise RuntimeError("a bug")
 
-    monkeypatch.setattr(trained.engine, "localize_each_json", broken)
+    monkeypatch.setattr(trained.engine, "localize_json", broken)  # a lone query is answered by localize_json
     err = err_json(ask(client, wire.localize_key(), json.dumps(GOOD)))
     assert (err.status, err.error) == (500, "internal error")  # no internals leak to the caller
-    monkeypatch.setattr(trained.engine, "localize_each_json", real)
-    assert ok_json(ask(client, wire.localize_key(), json.dumps(GOOD))) == json.loads(
-        trained.engine.localize_json(wire.LocalizeQuery(bearings=BEARINGS))
-    )
+    monkeypatch.undo()
+    # a group is answered by localize_each_json: every query of it gets the 500
+    monkeypatch.setattr(trained.engine, "localize_each_json", broken)
+    replies, group_sizes = _hold_then_pile_up(trained.engine, client, monkeypatch, _bodies(3))
+    assert group_sizes == [3]
+    assert [(err_json(r).status, err_json(r).error) for (r,) in replies] == [(500, "internal error")] * 3
+    monkeypatch.undo()
+    assert ok_json(ask(client, wire.localize_key(), json.dumps(GOOD))) == expected
 
 
 def test_an_engine_failure_answers_500_and_the_worker_goes_on(

@@ -1,0 +1,106 @@
+"""The answer to one localize query in one flat pass: from the validated query to the answer's JSON bytes.
+
+Both front doors answer most requests one query at a time (a REST ``POST
+/localize`` with one query; a zenoh ``get`` on ``bearloc/localize`` when the
+worker keeps up), and on a loaded two-core machine the cost of such an answer
+is mostly the code and data it touches, fetched again for every query
+(``bench/zenoh_footprint.py``).  :class:`OneQueryAnswerer` therefore answers the
+common case — every landmark seen, a snapshot without a SOM part — with no
+grouping, no per-row tags and no intermediate lists: one compiled call
+(:func:`~service.core.chart_kernel.locate_rows`, through
+:meth:`CellClassifier.all_seen_locator
+<service.core.classifier.CellClassifier.all_seen_locator>`) and one
+pydantic-core serialisation.
+
+Its bytes are exactly those of the engine's general path for the same query
+(``tests/test_one_query.py`` holds the two to it); every other query (a landmark
+unseen, the wrong number of bearings, a measure the model cannot answer yet, a
+SOM part) gets ``None``, and the engine answers it the general way, with the
+same errors as ever.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from pydantic_core import to_json
+
+from service import wire
+from service.core.errors import BearlocError
+from service.core.metrics import Locate
+from service.snapshot import Snapshot
+
+#: ``deg`` argument of the compiled call for a query in radians / in degrees, shared by every call (the kernel
+#: only reads it; it stays writable because the kernel's one signature takes a writable array)
+_UNIT_IS_DEG = {"rad": np.zeros(1, np.bool_), "deg": np.ones(1, np.bool_)}
+
+
+class OneQueryAnswerer:
+    """Answers single localize queries from one snapshot, as the engine's general path would, or declines.
+
+    Args:
+        snapshot: the model the answers come from; the answerer is only valid while it is the active one
+            (the engine keeps one answerer per snapshot and compares identities).
+        auto_metric: the measure ``"auto"`` stands for on this snapshot.
+        level: the unknown-place test's level (``settings.model.unknown_level``), in ``(0, 1)``.
+    """
+
+    __slots__ = ("_K", "_auto", "_centres", "_level", "_locators", "_n", "_out_shape", "_usable", "snapshot")
+
+    def __init__(self, snapshot: Snapshot, auto_metric: str, level: float) -> None:
+        self.snapshot = snapshot
+        self._auto = auto_metric
+        self._level = level
+        self._n = snapshot.world.n_landmarks
+        self._centres = snapshot.centres
+        K, d = snapshot.centres.shape
+        self._K = K
+        self._out_shape = (1, K + d + 2)
+        self._locators: dict[str, Locate | None] = {}
+        # a SOM part adds neuron fields, and a model without usable cells answers from the SOM alone
+        self._usable = snapshot.som is None and snapshot.has_cells
+
+    def answer(self, q: wire.LocalizeQuery) -> bytes | None:
+        """``q``'s :class:`wire.Estimate` as JSON bytes (those of the engine's general path), or ``None`` when
+        this path does not answer it (see the module docstring): the general path then answers or refuses."""
+        bearings = q.bearings
+        if len(bearings) != self._n:
+            return None
+        metric = self._auto if q.metric == "auto" else q.metric
+        locate = self._locators.get(metric)
+        if locate is None:
+            locate = self._locator(metric)
+            if locate is None:
+                return None
+        out = np.empty(self._out_shape)
+        # bearings as sent, None (unseen) -> NaN; a NaN or an infinity leaves the row unanswered (count 1)
+        if locate(np.array([bearings], dtype=np.float64), _UNIT_IS_DEG[q.unit], self._centres, out):
+            return None
+        row = out[0].tolist()
+        K = self._K
+        return to_json(
+            {
+                "cell": int(row[K + 2]) + 1,
+                "probabilities": row[:K],
+                "position": {"x": row[K], "y": row[K + 1]},
+                "unknown": row[K + 3] > 0.0,
+                "metric": metric,
+                "model_version": self.snapshot.version,
+                "robot_id": q.robot_id,
+                "t": None,
+                "neuron": None,
+                "neuron_probabilities": None,
+            },
+            inf_nan_mode="null",
+        )
+
+    def _locator(self, metric: str) -> Locate | None:
+        """The compiled all-seen call of ``metric`` (kept for the next queries), or ``None`` when this path does not
+        answer ``metric`` (a SOM part, or a measure the classifier refuses: the general path words the error)."""
+        if not self._usable or metric not in wire.MEASURES:
+            return None
+        try:
+            locate = self.snapshot.classifier.all_seen_locator(metric, self._level)
+        except BearlocError:
+            return None
+        self._locators[metric] = locate
+        return locate

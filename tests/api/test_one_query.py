@@ -1,0 +1,113 @@
+"""``OneQueryAnswerer``: the flat one-query pass answers the common query, declines the rest, follows the model.
+
+An engine over a real SQLite store, trained on a noisy survey of the paper's
+room (cells only).  ``tests/api/test_localize_json.py`` holds
+``Engine.localize_json`` (this pass first) byte-identical to the vectorised
+path for any query; this module checks that the pass really is the one
+answering the common query (it could decline everything and still agree), that
+it declines what it must, and that a new active model is never answered from
+the old one.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from service import wire
+from service.core.world import paper_world
+from service.engine import Engine
+from service.one_query import OneQueryAnswerer
+from service.settings import Settings
+from service.store import Store
+from sim_robot.survey import survey_observations
+
+N_LANDMARKS = paper_world().n_landmarks
+
+
+@pytest.fixture()
+def engine(tmp_path: Path) -> Iterator[Engine]:
+    """A started engine with a trained cells-only model (graph and SOM off), online updates published at once."""
+    db = tmp_path / "bearloc.db"
+    cfg = Settings(
+        store={"path": db},  # type: ignore[arg-type]
+        zenoh={"enabled": False},  # type: ignore[arg-type]
+        graph={"enabled": False},  # type: ignore[arg-type]
+        model={"snapshot_every_n": 1},  # type: ignore[arg-type]
+    )
+    store = Store(db)
+    eng = Engine(store, cfg)
+    eng.start()
+    eng.observe_many(survey_observations(paper_world(), 30, noise_rad=0.02, seed=3, robot_id="survey"))
+    eng.train(wire.TrainRequest())
+    try:
+        yield eng
+    finally:
+        eng.close()
+        store.close()
+
+
+def _answerer(engine: Engine) -> OneQueryAnswerer:
+    snap = engine.snapshot
+    assert snap is not None
+    return OneQueryAnswerer(snap, engine._resolve_metric(snap, "auto"), engine.settings.model.unknown_level)
+
+
+def _vectorised_json(engine: Engine, q: wire.LocalizeQuery) -> bytes:
+    snap = engine.snapshot
+    assert snap is not None
+    return engine._localize_one(snap, q).model_dump_json().encode()
+
+
+def _all_seen(draw: st.DrawFn) -> wire.LocalizeQuery:
+    unit = draw(st.sampled_from(["rad", "deg"]))
+    limit = 360.0 if unit == "deg" else 2.0 * math.pi
+    bearings = draw(st.lists(st.floats(-limit, limit), min_size=N_LANDMARKS, max_size=N_LANDMARKS))
+    return wire.LocalizeQuery(
+        bearings=bearings,
+        unit=unit,  # type: ignore[arg-type]
+        metric=draw(st.sampled_from(["auto", *wire.MEASURES])),  # type: ignore[arg-type]
+        robot_id=draw(st.one_of(st.none(), st.just("r1"))),
+    )
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(q=st.composite(_all_seen)())
+def test_it_answers_every_all_seen_query_with_the_vectorised_bytes(engine: Engine, q: wire.LocalizeQuery) -> None:
+    body = _answerer(engine).answer(q)
+    assert body is not None  # answered here, not declined to the general path
+    assert body == _vectorised_json(engine, q)
+
+
+def test_it_declines_what_the_general_path_must_answer_or_refuse(engine: Engine) -> None:
+    answerer = _answerer(engine)
+    unseen = wire.LocalizeQuery(bearings=[0.1, None, 0.3, 0.4])
+    short = wire.LocalizeQuery(bearings=[0.1, 0.2])
+    assert answerer.answer(unseen) is None  # a landmark unseen: the pattern path
+    assert answerer.answer(short) is None  # wrong length: the general path's 422
+    cosine = wire.LocalizeQuery(bearings=[0.1, 0.2, 0.3, 0.4])
+    cosine.__dict__["metric"] = "cosine"  # past the wire model's validation: the engine's own check words it
+    assert answerer.answer(cosine) is None
+    infinite = wire.LocalizeQuery(bearings=[0.1, 0.2, 0.3, 0.4])
+    infinite.__dict__["bearings"] = [0.1, math.inf, 0.3, 0.4]
+    assert answerer.answer(infinite) is None
+    assert engine.localize_json(unseen) == _vectorised_json(engine, unseen)
+
+
+def test_a_new_active_model_is_answered_from_itself(engine: Engine) -> None:
+    q = wire.LocalizeQuery(bearings=[0.1, 0.2, 0.3, 0.4])
+    first = json.loads(engine.localize_json(q))
+    before = engine.snapshot
+    engine.observe_many(survey_observations(paper_world(), 2, noise_rad=0.3, seed=9, robot_id="survey"))
+    assert engine.snapshot is not before  # an online update published a new snapshot of the same version
+    assert engine.localize_json(q) == _vectorised_json(engine, q)
+    trained = engine.train(wire.TrainRequest())
+    second = json.loads(engine.localize_json(q))
+    assert (first["model_version"], second["model_version"]) == (trained.version - 1, trained.version)
+    assert engine.localize_json(q) == _vectorised_json(engine, q)
