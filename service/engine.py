@@ -241,7 +241,7 @@ class Engine:
         return rows
 
     def _fields_each(
-        self, snap: Snapshot, queries: Sequence[wire.LocalizeQuery]
+        self, snap: Snapshot, queries: Sequence[wire.AnyLocalizeQuery]
     ) -> list[dict[str, Any] | BearlocError]:
         """The fields of each query's :class:`wire.Estimate` as plain values (model field order), or its own error.
 
@@ -295,21 +295,21 @@ class Engine:
                 out[i] = fields
         return out
 
-    def _localize_one(self, snap: Snapshot, q: wire.LocalizeQuery) -> wire.Estimate:
+    def _localize_one(self, snap: Snapshot, q: wire.AnyLocalizeQuery) -> wire.Estimate:
         """:meth:`localize` through the vectorised path (any snapshot, SOM part included)."""
         x = q.radians()
         self._check_length(snap, x, "bearings")
         metric = self._resolve_metric(snap, q.metric)
         return self._estimates(snap, x[None, :], metric, [(q.robot_id, None)])[0]
 
-    def localize(self, q: wire.LocalizeQuery) -> wire.Estimate:
+    def localize(self, q: wire.AnyLocalizeQuery) -> wire.Estimate:
         """Where ``q.bearings`` were seen, with the active model; NotReadyError (409) before any model."""
         snap = self._require_snapshot()
         if snap.som is not None:
             return self._localize_one(snap, q)
         return wire.Estimate.model_validate(_raise_error(self._fields_each(snap, [q])[0]))
 
-    def localize_json(self, q: wire.LocalizeQuery) -> bytes:
+    def localize_json(self, q: wire.AnyLocalizeQuery) -> bytes:
         """:meth:`localize` serialised: the bytes of ``localize(q).model_dump_json()``, without the model object.
 
         The plain field values go straight to pydantic-core's serialiser (the
@@ -332,7 +332,7 @@ class Engine:
             return self._localize_one(snap, q).model_dump_json().encode()
         return to_json(_raise_error(self._fields_each(snap, [q])[0]), inf_nan_mode="null")
 
-    def localize_each_json(self, queries: Sequence[wire.LocalizeQuery]) -> list[bytes | BearlocError]:
+    def localize_each_json(self, queries: Sequence[wire.AnyLocalizeQuery]) -> list[bytes | BearlocError]:
         """Each query's :meth:`localize_json` bytes, or the error it alone raises, all from the same snapshot.
 
         For the zenoh worker, which answers the queries it finds waiting in one
@@ -349,7 +349,7 @@ class Engine:
             for fields in self._fields_each(snap, queries)
         ]
 
-    def _som_json_or_error(self, snap: Snapshot, q: wire.LocalizeQuery) -> bytes | BearlocError:
+    def _som_json_or_error(self, snap: Snapshot, q: wire.AnyLocalizeQuery) -> bytes | BearlocError:
         """``q`` answered through the vectorised path, serialised, or the error it raised."""
         try:
             return self._localize_one(snap, q).model_dump_json().encode()

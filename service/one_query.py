@@ -13,10 +13,10 @@ grouping, no per-row tags and no intermediate lists: one compiled call
 pydantic-core serialisation.
 
 Its bytes are exactly those of the engine's general path for the same query
-(``tests/test_one_query.py`` holds the two to it); every other query (a landmark
-unseen, the wrong number of bearings, a measure the model cannot answer yet, a
-SOM part) gets ``None``, and the engine answers it the general way, with the
-same errors as ever.
+(``tests/api/test_localize_json.py`` and ``tests/api/test_one_query.py`` hold
+the two to it); every other query (a landmark unseen, the wrong number of
+bearings, a measure the model cannot answer yet, a SOM part) gets ``None``, and
+the engine answers it the general way, with the same errors as ever.
 """
 
 from __future__ import annotations
@@ -44,7 +44,7 @@ class OneQueryAnswerer:
         level: the unknown-place test's level (``settings.model.unknown_level``), in ``(0, 1)``.
     """
 
-    __slots__ = ("_K", "_auto", "_centres", "_level", "_locators", "_n", "_out_shape", "_usable", "snapshot")
+    __slots__ = ("_K", "_auto", "_centres", "_direct", "_level", "_locators", "_n", "_out_shape", "_usable", "snapshot")
 
     def __init__(self, snapshot: Snapshot, auto_metric: str, level: float) -> None:
         self.snapshot = snapshot
@@ -58,8 +58,11 @@ class OneQueryAnswerer:
         self._locators: dict[str, Locate | None] = {}
         # a SOM part adds neuron fields, and a model without usable cells answers from the SOM alone
         self._usable = snapshot.som is None and snapshot.has_cells
+        # the compiled entry point checks dtypes only: the centres passed on every call must be (K, d) C float64
+        centres = snapshot.centres
+        self._direct = centres.ndim == 2 and centres.dtype == np.float64 and centres.flags.c_contiguous
 
-    def answer(self, q: wire.LocalizeQuery) -> bytes | None:
+    def answer(self, q: wire.AnyLocalizeQuery) -> bytes | None:
         """``q``'s :class:`wire.Estimate` as JSON bytes (those of the engine's general path), or ``None`` when
         this path does not answer it (see the module docstring): the general path then answers or refuses."""
         bearings = q.bearings
@@ -98,8 +101,8 @@ class OneQueryAnswerer:
         answer ``metric`` (a SOM part, or a measure the classifier refuses: the general path words the error)."""
         if not self._usable or metric not in wire.MEASURES:
             return None
-        try:
-            locate = self.snapshot.classifier.all_seen_locator(metric, self._level)
+        try:  # direct: answer() builds every argument with the kernel's exact types (2-D C float64 rows and output)
+            locate = self.snapshot.classifier.all_seen_locator(metric, self._level, direct=self._direct)
         except BearlocError:
             return None
         self._locators[metric] = locate

@@ -18,7 +18,7 @@ otherwise lose good data with the bad.  Only a batch whose envelope is wrong
 from __future__ import annotations
 
 import json
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import Any, TypeVar
 
 from pydantic import BaseModel, ValidationError
@@ -28,8 +28,6 @@ from service.core.errors import InvalidInputError, LabelMismatchError
 from service.core.world import World
 
 _M = TypeVar("_M", bound=BaseModel)
-#: ``LocalizeQuery.model_validate_json`` without its Python wrapper (one frame and a keyword parse less per query)
-_validate_localize_json: Callable[[bytes], wire.LocalizeQuery] = wire.LocalizeQuery.__pydantic_validator__.validate_json
 
 
 class RejectedInputError(Exception):
@@ -96,17 +94,17 @@ def validate(model: type[_M], doc: Any) -> _M:
         raise from_validation_error(e) from None
 
 
-def read_localize(payload: bytes | None) -> wire.LocalizeQuery | wire.LocalizeBatch:
-    """A localize body: a ``LocalizeBatch`` when it is an object with ``queries``, else one ``LocalizeQuery``.
+def read_localize(payload: bytes | None) -> wire.AnyLocalizeQuery | wire.LocalizeBatch:
+    """A localize body: a ``LocalizeBatch`` when it is an object with ``queries``, else one localize query.
 
     A body that cannot be a batch (no ``"queries"`` in it) is parsed and validated
-    in one pass by pydantic's JSON parser (a third faster than ``json.loads``
-    plus validation, for the most common request); the rest go through
-    :func:`load_json` first.
+    in one pass by pydantic's JSON parser (:func:`wire.read_localize_query`: a
+    third faster than ``json.loads`` plus validation, for the most common
+    request); the rest go through :func:`load_json` first.
     """
     if payload and len(payload) <= wire.MAX_PAYLOAD_BYTES and not wire.may_be_batch(payload):
         try:
-            return _validate_localize_json(payload)
+            return wire.read_localize_query(payload)
         except ValidationError as e:
             first = e.errors(include_url=False)[0]
             if first["type"] == "json_invalid":

@@ -351,10 +351,10 @@ class ZenohNode:
             return _send(query, self._answer_alone(_read_localize(query)), reply_key)
         answers: list[bytes | wire.ErrorReply] = []
         singles: list[int] = []  # where the single queries' answers go
-        requests: list[wire.LocalizeQuery] = []
+        requests: list[wire.AnyLocalizeQuery] = []
         for query in queries:
             request = _read_localize(query)
-            if isinstance(request, wire.LocalizeQuery):
+            if isinstance(request, wire.AnyLocalizeQuery):
                 singles.append(len(answers))
                 answers.append(b"")  # filled in below
                 requests.append(request)
@@ -369,7 +369,7 @@ class ZenohNode:
         return ok
 
     def _answer_alone(
-        self, request: wire.LocalizeQuery | wire.LocalizeBatch | wire.ErrorReply
+        self, request: wire.AnyLocalizeQuery | wire.LocalizeBatch | wire.ErrorReply
     ) -> bytes | wire.ErrorReply:
         """The reply body to one request read by :func:`_read_localize` (a refusal stays as it is); never raises."""
         if isinstance(request, wire.ErrorReply):
@@ -378,7 +378,7 @@ class ZenohNode:
             return _compute(partial(self._engine.localize_batch, request))
         return _compute(partial(self._engine.localize_json, request))
 
-    def _localize_each(self, requests: list[wire.LocalizeQuery]) -> list[bytes | wire.ErrorReply]:
+    def _localize_each(self, requests: list[wire.AnyLocalizeQuery]) -> list[bytes | wire.ErrorReply]:
         """``engine.localize_each_json`` as reply bodies; never raises (a bug answers each query 500)."""
         try:
             bodies = self._engine.localize_each_json(requests)
@@ -443,7 +443,7 @@ def _send(query: zenoh.Query, answer: bytes | wire.ErrorReply, key: zenoh.KeyExp
     return ok
 
 
-def _read_localize(query: zenoh.Query) -> wire.LocalizeQuery | wire.LocalizeBatch | wire.ErrorReply:
+def _read_localize(query: zenoh.Query) -> wire.AnyLocalizeQuery | wire.LocalizeBatch | wire.ErrorReply:
     """The request in a localize query's payload, or the reply that refuses it.  Never raises: a bug reading it
     is logged and answered 500 (:data:`INTERNAL_ERROR`), the rest of its group as ever."""
     try:

@@ -71,6 +71,21 @@ _LOCATE_SIGNATURE = types.intp(*_PATTERN_ARGS, _F8_1D_RO, _F8_2D, _B1_1D, _F8_2D
 _HEADER = 7
 
 
+def direct_entry(kernel: Any) -> Any:
+    """The compiled code of ``kernel`` (a kernel of this module: one explicit signature), called without numba's
+    dispatcher.
+
+    On every call the dispatcher types each argument to choose a signature; for a
+    one-query answer that costs about as much as the kernel's own work
+    (``bench/zenoh_footprint.py``).  The entry point only unboxes the arguments,
+    and it checks their dtypes but NOT their number of dimensions or their layout:
+    only a caller that builds every argument itself with the signature's exact
+    types may call it (``service.one_query``).
+    """
+    (compiled,) = kernel.overloads.values()
+    return compiled.entry_point
+
+
 def pack_pattern(
     idx: NDArray[np.intp],
     centre: NDArray[np.float64],

@@ -241,7 +241,7 @@ class CellClassifier:
         # unknown_thresholds per (level, n_landmarks_), made on first use
         self._thresholds: dict[tuple[float, int], NDArray[np.float64]] = {}
         # the compiled all-seen locate call per (metric, level) of the current fit, made on first use
-        self._locators: dict[tuple[str, float], Locate] = {}
+        self._locators: dict[tuple[str, float, bool], Locate] = {}
 
     def _unknown_thresholds(self, level: float) -> NDArray[np.float64]:
         """:func:`unknown_thresholds` of ``level`` for this classifier's landmarks ``(L + 1,)``, computed once per
@@ -479,16 +479,18 @@ class CellClassifier:
             self.fitted_.fused[metric].locate_pattern_rows(raw, deg, rows, centres, thresholds, out)
         return out
 
-    def all_seen_locator(self, metric: str, level: float) -> Locate:
+    def all_seen_locator(self, metric: str, level: float, *, direct: bool = False) -> Locate:
         """The compiled call that locates vectors seeing every landmark under ``metric`` at ``level`` (checked once,
         then kept for the next queries): :meth:`FusedScorer.all_seen_locator
-        <service.core.metrics.FusedScorer.all_seen_locator>` with this classifier's unknown-place thresholds.
+        <service.core.metrics.FusedScorer.all_seen_locator>` with this classifier's unknown-place thresholds
+        (``direct``: its unchecked entry point, for a caller that builds every argument with the exact types).
         Raises what :meth:`predict_proba_unknown` raises for an unknown metric, a bad level or no usable cell."""
-        locate = self._locators.get((metric, level))
+        locate = self._locators.get((metric, level, direct))
         if locate is not None:
             return locate
         if not (0.0 < level < 1.0):
             raise InvalidInputError(f"level must lie in (0, 1), got {level!r}", field="level")
-        locate = self._ready_model(metric).fused[metric].all_seen_locator(self._unknown_thresholds(level))
-        self._locators[(metric, level)] = locate
+        scorer = self._ready_model(metric).fused[metric]
+        locate = scorer.all_seen_locator(self._unknown_thresholds(level), direct=direct)
+        self._locators[(metric, level, direct)] = locate
         return locate

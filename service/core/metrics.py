@@ -38,7 +38,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .angles import TWO_PI, circular_mean, wrap
-from .chart_kernel import EXP_FLOOR, MODES, locate_rows, pack_pattern, score_rows
+from .chart_kernel import EXP_FLOOR, MODES, direct_entry, locate_rows, pack_pattern, score_rows
 
 LOG_2PI = math.log(2.0 * math.pi)
 
@@ -594,7 +594,7 @@ class FusedScorer:
             out[idx], best[idx], d2_best[idx] = self._kernel_block(sub, fm, output)
         return FusedScores(out, best, d2_best)
 
-    def all_seen_locator(self, thresholds: NDArray[np.float64]) -> Locate:
+    def all_seen_locator(self, thresholds: NDArray[np.float64], *, direct: bool = False) -> Locate:
         """The compiled call that writes what a localize answer needs of each row that sees every landmark.
 
         It is :func:`~service.core.chart_kernel.locate_rows` with this scorer's
@@ -614,8 +614,14 @@ class FusedScorer:
         ``centres`` ``(K, d)`` C-ordered cell centres, metres; ``out``
         ``(m, K + d + 2)``, written per row with the posterior, the weighted centre,
         the 0-based most probable cell and the unknown flag (1.0 / 0.0).
+
+        ``direct=True`` binds the kernel's compiled entry point instead of its
+        dispatcher (:func:`~service.core.chart_kernel.direct_entry`): no argument
+        typing per call, for a caller that builds every argument with exactly those
+        dtypes, dimensions and C order.
         """
-        return partial(locate_rows, *self._fused(self._all_seen_key).packed, thresholds)
+        kernel = direct_entry(locate_rows) if direct else locate_rows
+        return partial(kernel, *self._fused(self._all_seen_key).packed, thresholds)
 
     def locate_pattern_rows(
         self,

@@ -5,8 +5,9 @@ room (cells only).  ``tests/api/test_localize_json.py`` holds
 ``Engine.localize_json`` (this pass first) byte-identical to the vectorised
 path for any query; this module checks that the pass really is the one
 answering the common query (it could decline everything and still agree), that
-it declines what it must, and that a new active model is never answered from
-the old one.
+it declines what it must, that a new active model is never answered from the
+old one, and that ``wire.AllSeenRadQuery`` (the reader the common body takes)
+accepts nothing ``LocalizeQuery`` refuses and reads what it accepts the same.
 """
 
 from __future__ import annotations
@@ -17,8 +18,9 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
+from pydantic import ValidationError
 
 from service import wire
 from service.core.world import paper_world
@@ -111,3 +113,58 @@ def test_a_new_active_model_is_answered_from_itself(engine: Engine) -> None:
     second = json.loads(engine.localize_json(q))
     assert (first["model_version"], second["model_version"]) == (trained.version - 1, trained.version)
     assert engine.localize_json(q) == _vectorised_json(engine, q)
+
+
+_ANY_JSON_NUMBER = st.one_of(
+    st.floats(allow_nan=False, allow_infinity=False, width=64),
+    st.floats(-7.0, 7.0),
+    st.integers(-400, 400),
+    st.sampled_from([2.0 * math.pi, -2.0 * math.pi, math.nextafter(2.0 * math.pi, 9.0), -0.0, 360.0, 360.5]),
+)
+_BEARING_ITEM = st.one_of(_ANY_JSON_NUMBER, st.none(), st.booleans(), st.just("1.5"))
+_BODY = st.fixed_dictionaries(
+    {
+        "bearings": st.one_of(
+            st.lists(st.floats(-6.3, 6.3), min_size=1, max_size=6),  # mostly what robots send
+            st.lists(st.one_of(st.floats(-400.0, 400.0), st.none()), min_size=1, max_size=6),
+            st.lists(_BEARING_ITEM, min_size=0, max_size=6),
+        )
+    },
+    optional={
+        "unit": st.sampled_from(["rad", "deg", "grad", None]),
+        "metric": st.sampled_from(["auto", *wire.MEASURES, "cosine"]),
+        "robot_id": st.one_of(st.none(), st.sampled_from(["r1", "robot_7.b", "", "a b", "x" * 65])),
+        "extra": st.just(1),
+    },
+)
+
+
+@settings(max_examples=400, deadline=None)
+@given(doc=_BODY)
+def test_the_all_seen_reader_accepts_only_what_localize_query_accepts_and_reads_it_the_same(doc: dict) -> None:
+    body = json.dumps(doc).encode()
+    try:
+        full = wire.LocalizeQuery.model_validate_json(body)
+    except ValidationError as refused:
+        event("refused")
+        with pytest.raises(ValidationError):
+            wire.AllSeenRadQuery.model_validate_json(body)
+        with pytest.raises(ValidationError) as read:
+            wire.read_localize_query(body)
+        assert read.value.errors() == refused.errors()  # the caller sees LocalizeQuery's own reasons
+        return
+    got = wire.read_localize_query(body)
+    common = full.unit == "rad" and None not in full.bearings
+    event("common" if common else "accepted, not common")
+    assert isinstance(got, wire.AllSeenRadQuery) == common  # the common body takes the Python-free reader
+    assert got.model_dump() == full.model_dump()
+    assert got.radians().tobytes() == full.radians().tobytes()
+
+
+def test_a_common_body_is_answered_through_the_all_seen_reader_as_a_localize_query_is(engine: Engine) -> None:
+    body = json.dumps({"bearings": [0.1, -2.0, 3.0, 6.2], "robot_id": "r1", "metric": "naive_bayes"}).encode()
+    quick = wire.read_localize_query(body)
+    assert isinstance(quick, wire.AllSeenRadQuery)
+    full = wire.LocalizeQuery.model_validate_json(body)
+    assert engine.localize_json(quick) == engine.localize_json(full) == _vectorised_json(engine, full)
+    assert _answerer(engine).answer(quick) is not None

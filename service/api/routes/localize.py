@@ -59,7 +59,7 @@ def answer_one(engine: Engine, raw: bytes) -> bytes:
     """
     if wire.may_be_batch(raw):
         raise ValueError("a batch: answered by the route")
-    return engine.localize_json(wire.LocalizeQuery.model_validate_json(raw))
+    return engine.localize_json(wire.read_localize_query(raw))
 
 
 @router.post(
