@@ -51,15 +51,14 @@ class OneQueryAnswerer:
         self._auto = auto_metric
         self._level = level
         self._n = snapshot.world.n_landmarks
-        self._centres = snapshot.centres
-        K, d = snapshot.centres.shape
+        centres = self._centres = snapshot.centres
+        K, d = centres.shape
         self._K = K
         self._out_shape = (1, K + d + 2)
-        self._locators: dict[str, Locate | None] = {}
+        self._locators: dict[str, Locate] = {}
         # a SOM part adds neuron fields, and a model without usable cells answers from the SOM alone
         self._usable = snapshot.som is None and snapshot.has_cells
         # the compiled entry point checks dtypes only: the centres passed on every call must be (K, d) C float64
-        centres = snapshot.centres
         self._direct = centres.ndim == 2 and centres.dtype == np.float64 and centres.flags.c_contiguous
 
     def answer(self, q: wire.AnyLocalizeQuery) -> bytes | None:

@@ -210,12 +210,16 @@ def read_localize_query(body: bytes) -> AnyLocalizeQuery:
     :class:`LocalizeQuery`; raises ``LocalizeQuery``'s ``ValidationError`` for a body that is neither.
 
     The validators are called directly (``model_validate_json`` adds a Python
-    frame and a keyword parse per call).
+    frame and a keyword parse per call).  A body that says ``null`` (an unseen
+    landmark) or ``"deg"`` goes straight to ``LocalizeQuery``: a refusal by the
+    first reader costs more than it saves (its ``ValidationError``).
     """
-    try:
-        return _read_all_seen_rad(body)
-    except ValidationError:
-        return _read_localize_query(body)
+    if body.find(b"null") < 0 and body.find(b'"deg"') < 0:  # bytes.find: see may_be_batch
+        try:
+            return _read_all_seen_rad(body)
+        except ValidationError:
+            pass
+    return _read_localize_query(body)
 
 
 def first_complaint(err: ValidationError) -> tuple[str | None, str]:

@@ -12,6 +12,8 @@ import signal
 import subprocess
 import sys
 import threading
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Self
 
@@ -19,10 +21,13 @@ import numpy as np
 import uvicorn
 
 from client.local import free_port, stop_process, wait_healthy
+from service import wire
 from service.api.app import create_app
 from service.bootstrap import Runtime, build
 from service.core.world import World, noisy_bearings, paper_world
+from service.engine import Engine
 from service.settings import Settings
+from service.store import Store
 from sim_robot.survey import survey_observations
 
 DEADLINE_S = 30.0
@@ -135,3 +140,32 @@ def walk(
     rng = np.random.default_rng(seed)
     X = noisy_bearings(w, random_walk(w, n, step, rng), noise, rng)
     return [{"robot_id": robot, "t": float(i), "bearings": list(map(float, X[i]))} for i in range(n)]
+
+
+@contextmanager
+def cells_engine(db: Path, **model: Any) -> Iterator[Engine]:
+    """A started engine (no server) over a real SQLite file at ``db``, trained on a noisy survey of the paper's room
+    with graph and SOM off (a cells-only model: the one-query path's case); ``model`` overrides model settings."""
+    cfg = Settings(
+        store={"path": db},  # type: ignore[arg-type]
+        zenoh={"enabled": False},  # type: ignore[arg-type]
+        graph={"enabled": False},  # type: ignore[arg-type]
+        model=model,  # type: ignore[arg-type]
+    )
+    store = Store(db)
+    engine = Engine(store, cfg)
+    engine.start()
+    try:
+        engine.observe_many(survey_observations(paper_world(), 30, noise_rad=0.02, seed=3, robot_id="survey"))
+        engine.train(wire.TrainRequest())
+        yield engine
+    finally:
+        engine.close()
+        store.close()
+
+
+def vectorised_json(engine: Engine, q: wire.AnyLocalizeQuery) -> bytes:
+    """``q`` answered through the engine's vectorised path (no one-query pass, no serialising shortcut), as JSON."""
+    snap = engine.snapshot
+    assert snap is not None
+    return engine._localize_one(snap, q).model_dump_json().encode()

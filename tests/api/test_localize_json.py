@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterator
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -23,9 +22,7 @@ from service.core.chart_kernel import _seen_radians
 from service.core.errors import InvalidInputError
 from service.core.world import paper_world
 from service.engine import Engine
-from service.settings import Settings
-from service.store import Store
-from sim_robot.survey import survey_observations
+from tests.api.servers import cells_engine, vectorised_json
 
 N_LANDMARKS = paper_world().n_landmarks
 
@@ -33,24 +30,8 @@ N_LANDMARKS = paper_world().n_landmarks
 @pytest.fixture(scope="module")
 def engine(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Engine]:
     """A started engine with a trained cells-only model (graph and SOM off)."""
-    db: Path = tmp_path_factory.mktemp("fast") / "bearloc.db"
-    cfg = Settings(store={"path": db}, zenoh={"enabled": False}, graph={"enabled": False})  # type: ignore[arg-type]
-    store = Store(db)
-    eng = Engine(store, cfg)
-    eng.start()
-    eng.observe_many(survey_observations(paper_world(), 30, noise_rad=0.02, seed=3, robot_id="survey"))
-    eng.train(wire.TrainRequest())
-    try:
+    with cells_engine(tmp_path_factory.mktemp("fast") / "bearloc.db") as eng:
         yield eng
-    finally:
-        eng.close()
-        store.close()
-
-
-def _vectorised_json(engine: Engine, q: wire.LocalizeQuery) -> bytes:
-    snap = engine.snapshot
-    assert snap is not None
-    return engine._localize_one(snap, q).model_dump_json().encode()
 
 
 def _query(draw: st.DrawFn) -> wire.LocalizeQuery:
@@ -74,7 +55,7 @@ queries = st.composite(_query)
 @settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(q=queries())
 def test_localize_json_is_byte_identical_to_the_vectorised_estimate(engine: Engine, q: wire.LocalizeQuery) -> None:
-    expected = _vectorised_json(engine, q)
+    expected = vectorised_json(engine, q)
     assert engine.localize_json(q) == expected
     assert engine.localize(q).model_dump_json().encode() == expected
 

@@ -26,45 +26,23 @@ from service import wire
 from service.core.world import paper_world
 from service.engine import Engine
 from service.one_query import OneQueryAnswerer
-from service.settings import Settings
-from service.store import Store
 from sim_robot.survey import survey_observations
+from tests.api.servers import cells_engine, vectorised_json
 
 N_LANDMARKS = paper_world().n_landmarks
 
 
 @pytest.fixture()
 def engine(tmp_path: Path) -> Iterator[Engine]:
-    """A started engine with a trained cells-only model (graph and SOM off), online updates published at once."""
-    db = tmp_path / "bearloc.db"
-    cfg = Settings(
-        store={"path": db},  # type: ignore[arg-type]
-        zenoh={"enabled": False},  # type: ignore[arg-type]
-        graph={"enabled": False},  # type: ignore[arg-type]
-        model={"snapshot_every_n": 1},  # type: ignore[arg-type]
-    )
-    store = Store(db)
-    eng = Engine(store, cfg)
-    eng.start()
-    eng.observe_many(survey_observations(paper_world(), 30, noise_rad=0.02, seed=3, robot_id="survey"))
-    eng.train(wire.TrainRequest())
-    try:
+    """A trained cells-only engine whose online updates are published at once."""
+    with cells_engine(tmp_path / "bearloc.db", snapshot_every_n=1) as eng:
         yield eng
-    finally:
-        eng.close()
-        store.close()
 
 
 def _answerer(engine: Engine) -> OneQueryAnswerer:
     snap = engine.snapshot
     assert snap is not None
     return OneQueryAnswerer(snap, engine._resolve_metric(snap, "auto"), engine.settings.model.unknown_level)
-
-
-def _vectorised_json(engine: Engine, q: wire.LocalizeQuery) -> bytes:
-    snap = engine.snapshot
-    assert snap is not None
-    return engine._localize_one(snap, q).model_dump_json().encode()
 
 
 def _all_seen(draw: st.DrawFn) -> wire.LocalizeQuery:
@@ -84,7 +62,7 @@ def _all_seen(draw: st.DrawFn) -> wire.LocalizeQuery:
 def test_it_answers_every_all_seen_query_with_the_vectorised_bytes(engine: Engine, q: wire.LocalizeQuery) -> None:
     body = _answerer(engine).answer(q)
     assert body is not None  # answered here, not declined to the general path
-    assert body == _vectorised_json(engine, q)
+    assert body == vectorised_json(engine, q)
 
 
 def test_it_declines_what_the_general_path_must_answer_or_refuse(engine: Engine) -> None:
@@ -99,7 +77,7 @@ def test_it_declines_what_the_general_path_must_answer_or_refuse(engine: Engine)
     infinite = wire.LocalizeQuery(bearings=[0.1, 0.2, 0.3, 0.4])
     infinite.__dict__["bearings"] = [0.1, math.inf, 0.3, 0.4]
     assert answerer.answer(infinite) is None
-    assert engine.localize_json(unseen) == _vectorised_json(engine, unseen)
+    assert engine.localize_json(unseen) == vectorised_json(engine, unseen)
 
 
 def test_a_new_active_model_is_answered_from_itself(engine: Engine) -> None:
@@ -108,11 +86,11 @@ def test_a_new_active_model_is_answered_from_itself(engine: Engine) -> None:
     before = engine.snapshot
     engine.observe_many(survey_observations(paper_world(), 2, noise_rad=0.3, seed=9, robot_id="survey"))
     assert engine.snapshot is not before  # an online update published a new snapshot of the same version
-    assert engine.localize_json(q) == _vectorised_json(engine, q)
+    assert engine.localize_json(q) == vectorised_json(engine, q)
     trained = engine.train(wire.TrainRequest())
     second = json.loads(engine.localize_json(q))
     assert (first["model_version"], second["model_version"]) == (trained.version - 1, trained.version)
-    assert engine.localize_json(q) == _vectorised_json(engine, q)
+    assert engine.localize_json(q) == vectorised_json(engine, q)
 
 
 _ANY_JSON_NUMBER = st.one_of(
@@ -156,7 +134,8 @@ def test_the_all_seen_reader_accepts_only_what_localize_query_accepts_and_reads_
     got = wire.read_localize_query(body)
     common = full.unit == "rad" and None not in full.bearings
     event("common" if common else "accepted, not common")
-    assert isinstance(got, wire.AllSeenRadQuery) == common  # the common body takes the Python-free reader
+    # the common body takes the Python-free reader, unless it says null (robot_id) or "deg" elsewhere
+    assert isinstance(got, wire.AllSeenRadQuery) == (common and b"null" not in body and b'"deg"' not in body)
     assert got.model_dump() == full.model_dump()
     assert got.radians().tobytes() == full.radians().tobytes()
 
@@ -166,5 +145,5 @@ def test_a_common_body_is_answered_through_the_all_seen_reader_as_a_localize_que
     quick = wire.read_localize_query(body)
     assert isinstance(quick, wire.AllSeenRadQuery)
     full = wire.LocalizeQuery.model_validate_json(body)
-    assert engine.localize_json(quick) == engine.localize_json(full) == _vectorised_json(engine, full)
+    assert engine.localize_json(quick) == engine.localize_json(full) == vectorised_json(engine, full)
     assert _answerer(engine).answer(quick) is not None
