@@ -739,8 +739,11 @@ class Engine:
         """Build the geodesic graph part from stored observations when allowed; ``(graph, why not, its rows)``.
 
         Vertices are the newest ``graph.max_observations`` observations that see
-        every landmark (labelled or not), grouped into one time-ordered stream
-        per robot; labelled positions give the metre scale when ``graph.step`` is unset.
+        every landmark (labelled or not), grouped into one stream per robot, in
+        the order of the robot's ``t`` when every one of its rows carries one
+        (ties and robots without ``t`` in the order the rows were stored: with
+        several ingest workers that order may differ from the robot's); labelled
+        positions give the metre scale when ``graph.step`` is unset.
         """
         gs = self.settings.graph
         if not gs.enabled:
@@ -762,7 +765,7 @@ class Engine:
         robots = sorted({data.robot_ids[i] for i in complete})
         index = {r: k for k, r in enumerate(robots)}
         segments = np.array([index[data.robot_ids[i]] for i in complete], dtype=np.int64)
-        order = np.lexsort((complete, segments))  # one contiguous stream per robot, in the order rows were stored
+        order = np.lexsort((complete, _stream_time(data.t[complete], segments), segments))  # one stream per robot
         rows = complete[order]
         try:
             graph = build_graph(
@@ -954,6 +957,13 @@ def _by_metric(metrics: list[str]) -> list[tuple[str, list[int]]]:
     if len(distinct) == 1:  # the usual case: one measure for the whole batch
         return [(metrics[0], list(range(len(metrics))))]
     return [(m, [i for i, q in enumerate(metrics) if q == m]) for m in sorted(distinct)]
+
+
+def _stream_time(t: NDArray[np.float64], segments: NDArray[np.int64]) -> NDArray[np.float64]:
+    """The key that orders each stream's rows (after its segment): the robot's ``t`` where every row of that
+    segment has a finite one, else 0 (the rows then keep the order they were stored in). ``(m,)`` seconds."""
+    timeless = np.unique(segments[~np.isfinite(t)])
+    return np.where(np.isin(segments, timeless), 0.0, t)
 
 
 def _rows(X: NDArray[np.float64], idx: list[int]) -> NDArray[np.float64]:

@@ -122,6 +122,7 @@ class ObservationArrays:
         cells: ``(m,)`` 1-based labels, 0 where unlabelled.
         positions: ``(m, 2)`` metres, NaN where unknown.
         robot_ids: ``m`` robot names, one per row.
+        t: ``(m,)`` robot time, seconds, NaN where the observation carried none.
     """
 
     ids: NDArray[np.int64]
@@ -129,6 +130,7 @@ class ObservationArrays:
     cells: NDArray[np.int64]
     positions: NDArray[np.float64]
     robot_ids: list[str]
+    t: NDArray[np.float64]
 
     def __len__(self) -> int:
         return int(self.ids.shape[0])
@@ -628,7 +630,7 @@ class Store:
             clauses.append("cell IS NOT NULL" if labelled else "cell IS NULL")
         if complete:
             clauses.append("bearings_complete(bearings)")
-        sql = "SELECT id, bearings, cell, x, y, robot_id FROM observations WHERE " + " AND ".join(clauses)
+        sql = "SELECT id, bearings, cell, x, y, robot_id, t FROM observations WHERE " + " AND ".join(clauses)
         if newest is not None:
             sql = f"SELECT * FROM ({sql} ORDER BY id DESC LIMIT {int(newest)}) ORDER BY id"
         elif oldest is not None:
@@ -644,7 +646,8 @@ class Store:
             [(np.nan, np.nan) if r[3] is None else (r[3], r[4]) for r in rows], dtype=np.float64
         ).reshape(m, 2)
         robot_ids = [r[5] for r in rows]
-        return ObservationArrays(ids=ids, X=X, cells=cells, positions=positions, robot_ids=robot_ids)
+        t = np.fromiter((np.nan if r[6] is None else r[6] for r in rows), dtype=np.float64, count=m)
+        return ObservationArrays(ids=ids, X=X, cells=cells, positions=positions, robot_ids=robot_ids, t=t)
 
     def iter_observation_arrays(
         self,
