@@ -9,9 +9,10 @@ and above the router:
   :class:`~service.api.middleware.BodyLimit` layer outside this one has
   already refused one over the limit); a chunked body goes to the route,
   whose exception handling turns the streamed limit into a 413;
-* :func:`~service.api.routes.localize.answer_one` validates it with
-  ``LocalizeQuery.model_validate_json`` and serialises
-  ``engine.localize_json`` — the same bytes and headers the route sends
+* :func:`~service.api.routes.localize.answer_one` reads it with
+  :func:`wire.read_localize_query <service.wire.read_localize_query>` (the
+  rules of ``LocalizeQuery``) and serialises ``engine.localize_json`` — the
+  same bytes and headers the route sends
   (``tests/api/test_localize_fast.py`` compares both paths);
 * anything else — a batch, a body only the route's lenient decoder accepts,
   invalid input, no model yet — goes to the app with the body replayed, so
