@@ -320,12 +320,7 @@ class Engine:
         :class:`~service.one_query.OneQueryAnswerer`'s flat pass, the same bytes.
         """
         snap = self._require_snapshot()
-        answerer = self._one_query
-        if answerer is None or answerer.snapshot is not snap:
-            answerer = self._one_query = OneQueryAnswerer(
-                snap, self._resolve_metric(snap, "auto"), self.settings.model.unknown_level
-            )
-        body = answerer.answer(q)
+        body = self._answerer(snap).answer(q)
         if body is not None:
             return body
         if snap.som is not None:
@@ -338,10 +333,39 @@ class Engine:
         For the zenoh worker, which answers the queries it finds waiting in one
         pass: one compiled scoring call for all of them instead of one each, and
         every caller still gets exactly its own answer (bit for bit what
-        :meth:`localize_json` returns for it) or its own reason.  Raises only
-        NotReadyError (no model yet), which concerns every query alike.
+        :meth:`localize_json` returns for it) or its own reason.  The common
+        queries take the flat pass (:meth:`OneQueryAnswerer.answer_each
+        <service.one_query.OneQueryAnswerer.answer_each>`); the ones it declines,
+        the general one.  Raises only NotReadyError (no model yet), which concerns
+        every query alike.
         """
         snap = self._require_snapshot()
+        answers: list[bytes | BearlocError] = []
+        declined: list[int] = []  # the queries the flat pass leaves to the general one
+        for i, body in enumerate(self._answerer(snap).answer_each(queries)):
+            if body is None:
+                declined.append(i)
+                body = b""  # filled in below
+            answers.append(body)
+        if declined:
+            rest = [queries[i] for i in declined]
+            for i, answer in zip(declined, self._general_each_json(snap, rest), strict=True):
+                answers[i] = answer
+        return answers
+
+    def _answerer(self, snap: Snapshot) -> OneQueryAnswerer:
+        """The flat pass of ``snap`` (the active snapshot), rebuilt when a new snapshot has replaced the last one's."""
+        answerer = self._one_query
+        if answerer is None or answerer.snapshot is not snap:
+            answerer = self._one_query = OneQueryAnswerer(
+                snap, self._resolve_metric(snap, "auto"), self.settings.model.unknown_level
+            )
+        return answerer
+
+    def _general_each_json(
+        self, snap: Snapshot, queries: Sequence[wire.AnyLocalizeQuery]
+    ) -> list[bytes | BearlocError]:
+        """:meth:`localize_each_json` without the flat pass: what answers the queries it declines."""
         if snap.som is not None:  # the neuron fields come from the vectorised path
             return [self._som_json_or_error(snap, q) for q in queries]
         return [

@@ -12,6 +12,10 @@ grouping, no per-row tags and no intermediate lists: one compiled call
 <service.core.classifier.CellClassifier.all_seen_locator>`) and one
 pydantic-core serialisation.
 
+The zenoh worker also answers the few queries it finds waiting together
+(:meth:`OneQueryAnswerer.answer_each`): the same pass over several rows, one
+compiled call for all of them.
+
 Its bytes are exactly those of the engine's general path for the same query
 (``tests/api/test_localize_json.py`` and ``tests/api/test_one_query.py`` hold
 the two to it); every other query (a landmark unseen, the wrong number of
@@ -20,6 +24,8 @@ the engine answers it the general way, with the same errors as ever.
 """
 
 from __future__ import annotations
+
+from collections.abc import Sequence
 
 import numpy as np
 from pydantic_core import to_json
@@ -77,23 +83,49 @@ class OneQueryAnswerer:
         # bearings as sent, None (unseen) -> NaN; a NaN or an infinity leaves the row unanswered (count 1)
         if locate(np.array([bearings], dtype=np.float64), _UNIT_IS_DEG[q.unit], self._centres, out):
             return None
-        row = out[0].tolist()
-        K = self._K
-        return to_json(
-            {
-                "cell": int(row[K + 2]) + 1,
-                "probabilities": row[:K],
-                "position": {"x": row[K], "y": row[K + 1]},
-                "unknown": row[K + 3] > 0.0,
-                "metric": metric,
-                "model_version": self.snapshot.version,
-                "robot_id": q.robot_id,
-                "t": None,
-                "neuron": None,
-                "neuron_probabilities": None,
-            },
-            inf_nan_mode="null",
-        )
+        return _estimate_json(out[0].tolist(), self._K, metric, self.snapshot.version, q.robot_id)
+
+    def answer_each(self, queries: Sequence[wire.AnyLocalizeQuery]) -> list[bytes | None]:
+        """Each query's :meth:`answer`, from one compiled call over all the rows this pass answers.
+
+        The pass takes the queries of the right length whose measure is that of
+        the first such query (the zenoh worker's group: one robot fleet, one
+        measure); each of the others, and each row the kernel leaves unanswered
+        (an unseen landmark, a NaN or an infinity), gets ``None`` for the general
+        path.  A row's answer does not depend on the other rows, so each query
+        gets the bytes it would get alone.
+        """
+        n = self._n
+        auto = self._auto
+        metric: str | None = None
+        rows: list[Sequence[float | None]] = []
+        deg: list[bool] = []
+        taken: list[int] = []  # index in queries of each row
+        for i, q in enumerate(queries):  # plain loop: this runs per group on the worker's hot path
+            if len(q.bearings) == n:
+                m = auto if q.metric == "auto" else q.metric
+                if metric is None:
+                    metric = m
+                if m == metric:
+                    rows.append(q.bearings)
+                    deg.append(q.unit == "deg")
+                    taken.append(i)
+        bodies: list[bytes | None] = [None] * len(queries)
+        if metric is None:
+            return bodies
+        locate = self._locators.get(metric)
+        if locate is None:
+            locate = self._locator(metric)
+            if locate is None:
+                return bodies
+        out = np.empty((len(rows), self._out_shape[1]))
+        # rows as sent, None (unseen) -> NaN: such a row, or one with an infinity, is left with cell -1
+        locate(np.array(rows, dtype=np.float64), np.array(deg, dtype=np.bool_), self._centres, out)
+        K, version = self._K, self.snapshot.version
+        for i, row in zip(taken, out.tolist(), strict=True):
+            if row[K + 2] >= 0.0:
+                bodies[i] = _estimate_json(row, K, metric, version, queries[i].robot_id)
+        return bodies
 
     def _locator(self, metric: str) -> Locate | None:
         """The compiled all-seen call of ``metric`` (kept for the next queries), or ``None`` when this path does not
@@ -106,3 +138,23 @@ class OneQueryAnswerer:
             return None
         self._locators[metric] = locate
         return locate
+
+
+def _estimate_json(row: list[float], K: int, metric: str, version: int, robot_id: str | None) -> bytes:
+    """The :class:`wire.Estimate` JSON of one answered row of the locate kernel's output (``K`` cells: the posterior,
+    the weighted centre x and y, the 0-based cell, the unknown flag), in the model's field order and float format."""
+    return to_json(
+        {
+            "cell": int(row[K + 2]) + 1,
+            "probabilities": row[:K],
+            "position": {"x": row[K], "y": row[K + 1]},
+            "unknown": row[K + 3] > 0.0,
+            "metric": metric,
+            "model_version": version,
+            "robot_id": robot_id,
+            "t": None,
+            "neuron": None,
+            "neuron_probabilities": None,
+        },
+        inf_nan_mode="null",
+    )

@@ -23,6 +23,7 @@ from hypothesis import strategies as st
 from pydantic import ValidationError
 
 from service import wire
+from service.core.errors import BearlocError
 from service.core.world import paper_world
 from service.engine import Engine
 from service.one_query import OneQueryAnswerer
@@ -91,6 +92,50 @@ def test_a_new_active_model_is_answered_from_itself(engine: Engine) -> None:
     second = json.loads(engine.localize_json(q))
     assert (first["model_version"], second["model_version"]) == (trained.version - 1, trained.version)
     assert engine.localize_json(q) == vectorised_json(engine, q)
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(
+    group=st.lists(st.composite(_all_seen)(), min_size=1, max_size=8),
+    metric=st.sampled_from(["auto", "mahalanobis"]),
+)
+def test_it_answers_a_group_of_one_measure_in_one_pass_with_each_query_s_own_bytes(
+    engine: Engine, group: list[wire.LocalizeQuery], metric: str
+) -> None:
+    group = [q.model_copy(update={"metric": metric}) for q in group]  # the worker's usual group: one measure
+    bodies = _answerer(engine).answer_each(group)
+    assert None not in bodies  # every one answered here, not declined
+    assert bodies == [vectorised_json(engine, q) for q in group]
+
+
+def test_in_a_group_it_declines_each_query_it_must_and_answers_the_rest(engine: Engine) -> None:
+    good = wire.LocalizeQuery(bearings=[0.1, 0.2, 0.3, 0.4], robot_id="r1")
+    degrees = wire.LocalizeQuery(bearings=[10.0, 20.0, 300.0, 40.0], unit="deg")
+    unseen = wire.LocalizeQuery(bearings=[0.1, None, 0.3, 0.4])
+    short = wire.LocalizeQuery(bearings=[0.1, 0.2])
+    other_measure = wire.LocalizeQuery(bearings=[0.1, 0.2, 0.3, 0.4], metric="naive_bayes")
+    infinite = wire.LocalizeQuery(bearings=[0.1, 0.2, 0.3, 0.4])
+    infinite.__dict__["bearings"] = [0.1, math.inf, 0.3, 0.4]
+    group = [short, good, unseen, degrees, other_measure, infinite, good]
+    bodies = _answerer(engine).answer_each(group)
+    assert [b is None for b in bodies] == [True, False, True, False, True, True, False]
+    for body, q in zip(bodies, group, strict=True):
+        if body is not None:
+            assert body == vectorised_json(engine, q)
+    # the engine answers the declined ones the general way: each as if alone
+    answers = engine.localize_each_json(group)
+    assert (answers[2], answers[4]) == (engine.localize_json(unseen), engine.localize_json(other_measure))
+    assert all(isinstance(answers[i], BearlocError) for i in (0, 5))
+
+
+def test_a_group_on_a_new_active_model_is_answered_from_it(engine: Engine) -> None:
+    group = [wire.LocalizeQuery(bearings=[0.1, 0.2, 0.3, 0.4]), wire.LocalizeQuery(bearings=[1.0, 2.0, -1.0, 0.5])]
+    before = [json.loads(b) for b in engine.localize_each_json(group)]  # type: ignore[arg-type]
+    trained = engine.train(wire.TrainRequest())
+    after = engine.localize_each_json(group)
+    assert after == [vectorised_json(engine, q) for q in group]
+    assert {b["model_version"] for b in before} == {trained.version - 1}
+    assert {json.loads(b)["model_version"] for b in after} == {trained.version}  # type: ignore[arg-type]
 
 
 _ANY_JSON_NUMBER = st.one_of(
