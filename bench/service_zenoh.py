@@ -23,12 +23,17 @@ Three processes, as in ``bench/service_rest.py``:
 1. Queries/s: ``get`` on ``bearloc/localize`` versus ``get`` on the echo key,
    same single-query body, with each of ``--windows`` outstanding queries
    (default 1, 4, 16 and 64: one closed-loop caller up to a crowd of robots).
-   Each round lasts ``--seconds`` (0.5 s) whatever the server's speed, and rounds
-   are interleaved (echo, polled echo, service, echo, ...) so a change in
-   the machine's load lands on all; the median and the best round of each are
-   printed with their ratios.  Target: the service reaches at least 70 % of the
-   bare echo's rate at every window (its ratio to the polled echo is printed
-   too).
+   Each round lasts ``--seconds`` (1 s) whatever the server's speed, and
+   ``--rounds`` (9) rounds are interleaved (echo, service, polled echo, echo,
+   ...) so a change in the machine's load lands on all; the median and the best
+   round of each are printed with their ratios, and the quartiles of the
+   round-by-round ratios (each service round over the echo round just before
+   it) show how far one round's ratio strays.  Target: the median service rate
+   reaches at least 70 % of the median bare echo rate at every window (its ratio
+   to the polled echo is printed too).  On a shared 2-core VM one round's rate
+   moves by ±20 %: nine rounds of a second (about two minutes in all) narrow the
+   medians enough that a run's verdict no longer turns on one slow round, as it
+   did with five of half a second.
 2. Ingest: ``--observations`` unlabelled observations published on
    ``bearloc/robot/bench/observation`` through a reliable publisher with
    ``CongestionControl.BLOCK``; the rate counts from the first put until the
@@ -84,7 +89,9 @@ START_TIMEOUT_S = 60.0
 #: gets sent before each timed round (not timed)
 WARMUP = 50
 #: length of one timed round, seconds (every server, every window)
-ROUND_SECONDS = 0.5
+ROUND_SECONDS = 1.0
+#: interleaved timing rounds of every case by default
+ROUNDS = 9
 #: queries in flight timed by default: one closed-loop caller, then ever more concurrent callers
 WINDOWS = (1, 4, 16, 64)
 
@@ -147,6 +154,13 @@ class ZenohBenchResult:
     def ratios_to_polled(self) -> dict[int, float]:
         """Median localize rate over median polled echo rate, per window (context)."""
         return {w: self.localize[w].median / self.echo_polled[w].median for w in self.localize}
+
+    def round_ratios(self) -> dict[int, list[float]]:
+        """Each localize round over the echo round just before it, per window (how far one round's ratio strays)."""
+        return {
+            w: [svc / echo for svc, echo in zip(self.localize[w].rounds, self.echo[w].rounds, strict=True)]
+            for w in self.localize
+        }
 
     def ok(self) -> bool:
         """Whether every target is met."""
@@ -294,7 +308,7 @@ def measure(
     seconds: float = ROUND_SECONDS,
     windows: tuple[int, ...] = WINDOWS,
     observations: int = 30_000,
-    rounds: int = 5,
+    rounds: int = ROUNDS,
     synchronous: str = "FULL",
 ) -> ZenohBenchResult:
     """Start both servers, time the interleaved query rounds, then the ingest; see the module docstring."""
@@ -327,10 +341,10 @@ def measure(
             zenoh.open(_client_config(echo_port)) as to_echo,
             zenoh.open(_client_config(polled_port)) as to_polled,
         ):
-            servers = {
+            servers = {  # in this order: each service round follows an echo round, its pair
                 "echo": (to_echo, ECHO_KEY, echo),
-                "echo_polled": (to_polled, ECHO_KEY, polled),
                 "localize": (to_service, localize_key, service),
+                "echo_polled": (to_polled, ECHO_KEY, polled),
             }
             for session, key, proc in servers.values():
                 _wait_answering(session, key, body, proc)
@@ -376,12 +390,15 @@ def report(r: ZenohBenchResult) -> str:
     """The printed summary: rates, ratios against the echo baseline, targets."""
     mark = {True: "ok", False: "BELOW TARGET"}
 
-    def line(label: str, svc: Rates, echo: Rates, polled: Rates) -> str:
+    def line(label: str, svc: Rates, echo: Rates, polled: Rates, paired: list[float]) -> str:
         ratio = svc.median / echo.median
+        q1, q2, q3 = statistics.quantiles(paired, n=4, method="inclusive") if len(paired) > 1 else paired * 3
         return (
             f"  {label:13s} localize {svc.median:7.0f}/s (best {svc.best:7.0f})  "
             f"echo {echo.median:7.0f}/s (best {echo.best:7.0f})  ratio {ratio:.2f} (best/best "
             f"{svc.best / echo.best:.2f})  [{mark[ratio >= QUERY_TARGET]}, target >= {QUERY_TARGET:.2f}]\n"
+            f"  {'':13s} round by round (service / the echo round before it): quartiles "
+            f"{q1:.2f} / {q2:.2f} / {q3:.2f}\n"
             f"  {'':13s} polled echo {polled.median:7.0f}/s (best {polled.best:7.0f}): "
             f"localize / polled echo {svc.median / polled.median:.2f}\n"
             f"  {'':13s} server CPU per query (all threads, median): localize {svc.cpu_us_median:5.0f} us, "
@@ -397,7 +414,10 @@ def report(r: ZenohBenchResult) -> str:
             f"  (the service's query workers poll {ECHO_POLL_US} us before blocking, as does the polled echo;",
             "  the bare echo blocks at once);",
             f"  median of {rounds} interleaved rounds of {r.seconds:g} s each:",
-            *(line(f"{w} in flight:", r.localize[w], r.echo[w], r.echo_polled[w]) for w in r.localize),
+            *(
+                line(f"{w} in flight:", r.localize[w], r.echo[w], r.echo_polled[w], paired)
+                for w, paired in r.round_ratios().items()
+            ),
             f"zenoh ingest (reliable, CongestionControl.BLOCK, SQLite synchronous={r.synchronous}):",
             f"  sent {r.sent}, stored {r.stored}, lost {r.lost}; published {r.publish_rate:.0f}/s, "
             f"stored {r.ingest_rate:.0f}/s  [{mark[r.ingest_rate >= INGEST_TARGET and r.lost == 0]}, "
@@ -412,7 +432,7 @@ def run(
     seconds: float = ROUND_SECONDS,
     windows: tuple[int, ...] = WINDOWS,
     observations: int = 30_000,
-    rounds: int = 5,
+    rounds: int = ROUNDS,
     synchronous: str = "FULL",
 ) -> dict[str, object]:
     """Measure in a temporary folder, print the report, return every figure (ratios and ``ok`` included)."""
@@ -430,6 +450,7 @@ def run(
         **asdict(result),
         "ratios": result.ratios(),
         "ratios_to_polled": result.ratios_to_polled(),
+        "round_ratios": result.round_ratios(),
         "ok": result.ok(),
     }
 
@@ -446,7 +467,7 @@ def main(argv: list[str] | None = None) -> int:
         help=f"queries in flight, comma-separated (default {','.join(map(str, WINDOWS))})",
     )
     parser.add_argument("--observations", type=int, default=30_000, help="observations published (default 30000)")
-    parser.add_argument("--rounds", type=int, default=5, help="interleaved timing rounds (default 5)")
+    parser.add_argument("--rounds", type=int, default=ROUNDS, help=f"interleaved timing rounds (default {ROUNDS})")
     parser.add_argument("--synchronous", choices=["FULL", "NORMAL"], default="FULL", help="SQLite synchronous")
     parser.add_argument("--json", action="store_true", help="also print the figures as one JSON line")
     args = parser.parse_args(argv)
