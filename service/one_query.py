@@ -74,7 +74,7 @@ class OneQueryAnswerer:
         if len(bearings) != self._n:
             return None
         metric = self._auto if q.metric == "auto" else q.metric
-        locate = self._locators.get(metric)
+        locate = self._locators.get(metric)  # the cache read inline: this runs once per query
         if locate is None:
             locate = self._locator(metric)
             if locate is None:
@@ -113,11 +113,9 @@ class OneQueryAnswerer:
         bodies: list[bytes | None] = [None] * len(queries)
         if metric is None:
             return bodies
-        locate = self._locators.get(metric)
+        locate = self._locator(metric)
         if locate is None:
-            locate = self._locator(metric)
-            if locate is None:
-                return bodies
+            return bodies
         out = np.empty((len(rows), self._out_shape[1]))
         # rows as sent, None (unseen) -> NaN: such a row, or one with an infinity, is left with cell -1
         locate(np.array(rows, dtype=np.float64), np.array(deg, dtype=np.bool_), self._centres, out)
@@ -128,11 +126,16 @@ class OneQueryAnswerer:
         return bodies
 
     def _locator(self, metric: str) -> Locate | None:
-        """The compiled all-seen call of ``metric`` (kept for the next queries), or ``None`` when this path does not
+        """The compiled all-seen call of ``metric`` (made once, then kept), or ``None`` when this path does not
         answer ``metric`` (a SOM part, or a measure the classifier refuses: the general path words the error)."""
+        locate = self._locators.get(metric)
+        if locate is not None:
+            return locate
         if not self._usable or metric not in wire.MEASURES:
             return None
-        try:  # direct: answer() builds every argument with the kernel's exact types (2-D C float64 rows and output)
+        # direct: answer() and answer_each() build every argument with the kernel's exact types
+        # (2-D C float64 rows and output, 1-D bool units)
+        try:
             locate = self.snapshot.classifier.all_seen_locator(metric, self._level, direct=self._direct)
         except BearlocError:
             return None
