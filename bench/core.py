@@ -61,8 +61,8 @@ def main() -> int:
 
     # The same comparison without the exp() of predict_proba (scikit-learn's exp() of very negative
     # log-probabilities runs into slow subnormal results; this line shows the ratio without that effect).
-    joint_ours = best_of(lambda: ours.joint_log_likelihood(X_batch, "mahalanobis"), args.repeat, 3)
-    joint_qda = best_of(lambda: qda.decision_function(X_batch), args.repeat, 1)
+    log_ours = best_of(lambda: ours.predict_log_proba(X_batch, "mahalanobis"), args.repeat, 3)
+    log_qda = best_of(lambda: qda.predict_log_proba(X_batch), args.repeat, 1)
 
     single_ratio = single_qda / single_ours
     batch_ratio = batch_qda / batch_ours
@@ -75,9 +75,7 @@ def main() -> int:
         f"sklearn QDA {X_batch.shape[0] / batch_qda:12,.0f} vec/s"
     )
     print(f"   ratio {batch_ratio:6.1f}x  (target >= {TARGET:g}x)")
-    print(
-        f"batch, log-likelihoods only (joint_log_likelihood vs decision_function): ratio {joint_qda / joint_ours:6.1f}x"
-    )
+    print(f"batch, log posteriors (predict_log_proba, no exp of the posterior): ratio {log_qda / log_ours:6.1f}x")
     return 0
 
 

@@ -1,30 +1,26 @@
-"""Compiled scoring of a few bearing vectors under one missing pattern (numba).
+"""The compiled per-query path (numba): everything a localize answer needs of a few bearing vectors.
 
 A localize query is one vector of a handful of bearings.  Scored with numpy it
-costs a dozen calls on 4-element arrays; on Python floats about 15 us warm and
-three times that with the cold caches a query meets between network requests.
-These kernels do the same arithmetic in one compiled call of about a
-microsecond per vector: :func:`score_rows` for what
-:class:`~service.core.metrics.FusedScorer` computes (the measure's scores, the
-Mahalanobis best cell and its squared distance), :func:`weighted_rows` for
-the probability-weighted cell centres, and :func:`locate_rows` for everything a
-localize answer needs in one call, from the bearings as they were sent (the
-conversion to radians, the posterior, its best cell, its weighted centre and
-the unknown-place test).  Each call from Python costs numba's dispatcher a type
-check per argument (about 0.3 us, three times that with cold caches), so a
-pattern's dozen weight arrays travel packed in two flat arrays
-(:func:`pack_pattern`, read back as views by :func:`_unpack`), and the
-localize path makes one call, not five.
+costs a dozen calls on 4-element arrays (15 us warm, three times that with the
+cold caches a query meets between network requests).  :func:`locate_rows` does
+the whole answer in one compiled call of about a microsecond per vector, from
+the bearings as they were sent: the conversion to radians, the measure's
+posterior, its most probable cell, the probability-weighted cell centre and the
+unknown-place test.  :func:`weighted_rows` gives the weighted centres alone.
+Each call from Python costs numba's dispatcher a type check per argument (about
+0.3 us, three times that with cold caches), so a pattern's dozen weight arrays
+travel packed in two flat arrays (:func:`pack_pattern`, read back as views by
+:func:`_unpack`).  :class:`service.core.locate.Locator` is the one caller.
 
-The operations are those of the vectorised numpy path (``wire.to_radians``,
-``metrics._chart_features``, ``metrics._normalise``,
-``GaussianCells._joint_direct``): a row whose chart coordinates lie inside the
-safe band takes the quadratic-feature product, any other row wraps each
-residual; ``np.rint`` rounds half to even; log-likelihoods are clipped at
-:data:`EXP_FLOOR` before ``exp``.  Products and sums run in a fixed order per
-row, so a row's answer does not depend on the other rows of its call (a query
-answered in a group equals the same query answered alone, bit for bit), and
-equals the numpy path's up to floating-point rounding.
+The operations are those of the numpy reference path, :mod:`service.core.metrics`
+(``wire.to_radians``, ``GaussianCells._joint``, ``metrics._normalise``): a row
+whose chart coordinates lie inside the safe band takes the quadratic-feature
+product, any other row wraps each residual; ``np.rint`` rounds half to even;
+log-likelihoods are clipped at :data:`EXP_FLOOR` before ``exp``.  Products and
+sums run in a fixed order per row, so a row's answer does not depend on the
+other rows of its call (a query answered in a group equals the same query
+answered alone, bit for bit), and equals the numpy path's up to floating-point
+rounding.
 
 Each kernel is compiled once, at import, for the signatures it is called
 with, and cached on disk (``$NUMBA_CACHE_DIR`` when set, else ``__pycache__``
@@ -44,18 +40,13 @@ import numpy as np
 from numba import njit, types
 from numpy.typing import NDArray
 
-#: ``output`` of the scorer -> the kernel's ``mode`` argument
-MODES = {"joint": 0, "log_proba": 1, "proba": 2}
-
 #: log-probabilities are clipped here before exp(): below about -708 exp() is subnormal and slow
 EXP_FLOOR = -700.0
 
 _TWO_PI = 2.0 * math.pi
 #: the factor numpy's ``deg2rad`` multiplies by (so degrees convert bit for bit as :func:`service.wire.to_radians`)
 _DEG_TO_RAD = math.pi / 180.0
-_F8_1D = types.float64[::1]
 _F8_2D = types.float64[:, ::1]
-_I8_1D = types.intp[::1]
 _B1_1D = types.boolean[::1]
 #: read-only C-ordered float arrays: numba passes writable arrays to such an argument too
 _F8_1D_RO = types.Array(types.float64, 1, "C", readonly=True)
@@ -64,26 +55,10 @@ _I8_1D_RO = types.Array(types.intp, 1, "C", readonly=True)
 #: a missing pattern's weights, packed by :func:`pack_pattern` (two arguments instead of a dozen: each
 #: argument costs numba's dispatcher a type check on every call)
 _PATTERN_ARGS = (_F8_1D_RO, _I8_1D_RO)
-_SCORE_SIGNATURE = types.void(_F8_2D, *_PATTERN_ARGS, types.intp, types.float64, _F8_2D, _I8_1D, _F8_1D)
-# the fixed arguments first (pattern weights, thresholds), so functools.partial can bind them once per model
+# the fixed arguments first (a pattern's weights, the thresholds), as the locator keeps them
 _LOCATE_SIGNATURE = types.intp(*_PATTERN_ARGS, _F8_1D_RO, _F8_2D, _B1_1D, _F8_2D_RO, _F8_2D)
 #: the header of a pattern's integer block: s, P, R, F, U, maha_start, K (then idx, pair_j, pair_k, cols)
 _HEADER = 7
-
-
-def direct_entry(kernel: Any) -> Any:
-    """The compiled code of ``kernel`` (a kernel of this module: one explicit signature), called without numba's
-    dispatcher.
-
-    On every call the dispatcher types each argument to choose a signature; for a
-    one-query answer that costs about as much as the kernel's own work
-    (``bench/zenoh_footprint.py``).  The entry point only unboxes the arguments,
-    and it checks their dtypes but NOT their number of dimensions or their layout:
-    only a caller that builds every argument itself with the signature's exact
-    types may call it (``service.one_query``).
-    """
-    (compiled,) = kernel.overloads.values()
-    return compiled.entry_point
 
 
 def pack_pattern(
@@ -152,10 +127,12 @@ def _unpack(f: NDArray[np.float64], i: NDArray[np.intp]) -> tuple[Any, ...]:  # 
 
 
 @njit(cache=True, nogil=True)
-def _normalise_row(z: NDArray[np.float64], n: int, mode: int) -> None:  # pragma: no cover - compiled
-    """Turn the first ``n`` joint log-likelihoods of ``z`` into ``mode`` in place (see :func:`score_rows`)."""
-    if mode == 0:
-        return
+def _posterior_row(z: NDArray[np.float64], n: int) -> None:  # pragma: no cover - compiled
+    """Turn the first ``n`` joint log-likelihoods of ``z`` into posterior probabilities in place.
+
+    The operations of ``metrics._normalise`` in ``proba`` mode, on one row: subtract the
+    maximum, clip at :data:`EXP_FLOOR`, ``exp``, multiply by the reciprocal of the sum.
+    """
     top = z[0]
     for r in range(1, n):
         if z[r] > top:
@@ -165,20 +142,12 @@ def _normalise_row(z: NDArray[np.float64], n: int, mode: int) -> None:  # pragma
         v = z[r] - top
         if not v > EXP_FLOOR:
             v = EXP_FLOOR
-        if mode == 2:
-            v = math.exp(v)
-            total += v
-        else:
-            total += math.exp(v)
+        v = math.exp(v)
+        total += v
         z[r] = v
-    if mode == 2:
-        inv = 1.0 / total
-        for r in range(n):
-            z[r] *= inv
-    else:
-        log_total = math.log(total)
-        for r in range(n):
-            z[r] -= log_total
+    inv = 1.0 / total
+    for r in range(n):
+        z[r] *= inv
 
 
 @njit(cache=True, nogil=True)
@@ -269,46 +238,6 @@ def _weighted_row(
         out[c] = acc
 
 
-@njit(_SCORE_SIGNATURE, cache=True, nogil=True)
-def score_rows(
-    X: NDArray[np.float64],
-    floats: NDArray[np.float64],
-    ints: NDArray[np.intp],
-    mode: int,
-    fill: float,
-    out: NDArray[np.float64],
-    best: NDArray[np.intp],
-    d2: NDArray[np.float64],
-) -> None:  # pragma: no cover - compiled; exercised through FusedScorer
-    """Score ``B`` fully seen sub-vectors against the ``U`` usable cells of two stacked measures.
-
-    Rows ``0..U`` of the stacked weights belong to the measure scored, rows
-    ``maha_start..maha_start + U`` to the Mahalanobis measure (the same rows when
-    ``maha_start`` is 0).
-
-    Args:
-        X: ``(B, s)`` bearings of the pattern's seen landmarks, rad.
-        floats, ints: the pattern's weights (:func:`pack_pattern`).
-        mode: 0 joint log-likelihood, 1 log posterior, 2 posterior (see :data:`MODES`).
-        fill: the score of the cells that are not usable.
-        out: ``(B, K)`` written with the measure's scores in ``mode``.
-        best: ``(B,)`` written with the first Mahalanobis best cell (0-based among all ``K``).
-        d2: ``(B,)`` written with its squared Mahalanobis distance.
-    """
-    s, U, maha_start, _, _, centre, bound, pair_j, pair_k, weights_t, means, precisions, joint_const, cols = _unpack(
-        floats, ints
-    )
-    feats = np.empty(weights_t.shape[1])
-    resid = np.empty(s)
-    z = np.empty(weights_t.shape[0])
-    for i in range(X.shape[0]):
-        _joint_row(X[i], centre, bound, pair_j, pair_k, weights_t, means, precisions, joint_const, feats, resid, z)
-        b, d2[i] = _mahalanobis_best(z, U, maha_start, joint_const)
-        best[i] = cols[b]
-        _normalise_row(z, U, mode)
-        _write_row(z, U, cols, fill, out[i])
-
-
 @njit(cache=True, nogil=True)
 def _seen_radians(
     raw: NDArray[np.float64], deg: bool, idx: NDArray[np.intp], x: NDArray[np.float64]
@@ -339,15 +268,16 @@ def locate_rows(
     deg: NDArray[np.bool_],
     centres: NDArray[np.float64],
     out: NDArray[np.float64],
-) -> int:  # pragma: no cover - compiled; exercised through FusedScorer.all_seen_locator
+) -> int:  # pragma: no cover - compiled; exercised through service.core.locate.Locator
     """Everything a localize answer needs of ``B`` bearing vectors as they arrived, in one call.
 
     Each row's bearings of the pattern's seen landmarks go to radians (as
-    :func:`service.wire.to_radians`), then :func:`score_rows` in ``proba`` mode
-    (fill 0), the most probable cell (the first maximum, as ``numpy.argmax``), the
-    probability-weighted cell centre (as :func:`weighted_rows`) and the unknown-place
-    test (the squared Mahalanobis distance to the Mahalanobis best cell above
-    ``thresholds[s]``): bit for bit what those give, one dispatch instead of five.
+    :func:`service.wire.to_radians`), then the joint log-likelihoods of the usable
+    cells under the measure and the Mahalanobis measure (:func:`_joint_row`), the
+    posterior of the measure (probability 0 for the other cells), its most probable
+    cell (the first maximum, as ``numpy.argmax``), the probability-weighted cell
+    centre (as :func:`weighted_rows`) and the unknown-place test (the squared
+    Mahalanobis distance to the Mahalanobis best cell above ``thresholds[s]``).
 
     Args:
         floats, ints: the pattern's weights (:func:`pack_pattern`).
@@ -380,7 +310,7 @@ def locate_rows(
             continue
         _joint_row(x, centre, bound, pair_j, pair_k, weights_t, means, precisions, joint_const, feats, resid, z)
         _, d2 = _mahalanobis_best(z, U, maha_start, joint_const)
-        _normalise_row(z, U, 2)
+        _posterior_row(z, U)
         proba = row[:K]
         _write_row(z, U, cols, 0.0, proba)
         top = 0

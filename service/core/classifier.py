@@ -34,12 +34,17 @@ Rules, decided here and documented once:
 * **Unknown place.**  :meth:`CellClassifier.unknown` flags a vector whose squared
   Mahalanobis distance to its best cell is improbable under the chi-square law
   with as many degrees of freedom as seen landmarks.
+
+Inference is scikit-learn's (``predict``, ``predict_proba``, ``predict_log_proba``,
+all through the numpy reference path of :mod:`service.core.metrics`) plus
+``unknown`` and one compiled per-query path, :meth:`CellClassifier.locator`
+(:mod:`service.core.locate`), which answers both at once from bearings as sent.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Literal, Self
 
 import numpy as np
@@ -47,7 +52,8 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.special import chdtri
 
 from .errors import InvalidInputError, NotReadyError
-from .metrics import FusedScorer, GaussianCells, Locate
+from .locate import Locator
+from .metrics import GaussianCells, Output
 from .stats import CellStats, validate_bearings
 
 MEASURES: tuple[str, ...] = ("euclidean", "naive_bayes", "mahalanobis")
@@ -63,6 +69,13 @@ def check_metric(metric: str) -> str:
     if metric not in MEASURES:
         raise InvalidInputError(f"unknown metric {metric!r}; choose one of {list(MEASURES)}", field="metric")
     return metric
+
+
+def check_level(level: float) -> float:
+    """``level`` if it is a false-alarm rate in ``(0, 1)``, else :class:`InvalidInputError` (field ``level``)."""
+    if not (0.0 < level < 1.0):
+        raise InvalidInputError(f"level must lie in (0, 1), got {level!r}", field="level")
+    return level
 
 
 def check_query(X: ArrayLike, n_landmarks: int) -> tuple[NDArray[np.float64], bool]:
@@ -103,41 +116,9 @@ def unknown_thresholds(level: float, n_landmarks: int) -> tuple[float, ...]:
     return (math.inf, *(float(chdtri(s, level)) for s in range(1, n_landmarks + 1)))
 
 
-def single_vector(X: ArrayLike, n_landmarks: int) -> tuple[list[float], int] | None:
-    """A single float64 query vector (``(L,)`` or ``(1, L)`` array) as validated plain floats, else ``None``.
-
-    Returns ``(bearings, seen landmarks)`` and raises what :func:`check_query` raises,
-    with its messages, for the same faults; ``None`` for anything else (which then
-    takes :func:`check_query` and the vectorised path).
-    """
-    if not (isinstance(X, np.ndarray) and X.dtype == np.float64 and X.ndim in (1, 2) and X.size == X.shape[-1]):
-        return None
-    x: list[float] = X.ravel().tolist()
-    if len(x) != n_landmarks:
-        return None  # check_query words the error
-    return x, count_seen(x)
-
-
-def count_seen(x: list[float]) -> int:
-    """How many of the plain-float bearings ``x`` are seen (not NaN), refusing what :func:`check_query` refuses.
-
-    Raises :class:`InvalidInputError` (field ``bearings``) with :func:`check_query`'s
-    messages for an infinity or a vector with no landmark seen.
-    """
-    seen = 0
-    for v in x:
-        if v == v:
-            if v in (math.inf, -math.inf):
-                raise InvalidInputError("bearings must be finite (use NaN for an unseen landmark)", field="bearings")
-            seen += 1
-    if not seen:
-        raise InvalidInputError("every bearing vector must see at least one landmark", field="bearings")
-    return seen
-
-
 @dataclass(frozen=True)
 class FittedCells:
-    """The immutable snapshot derived from statistics: one scorer per measure, plus priors.
+    """The immutable snapshot derived from statistics: one scorer per measure, plus priors (read-only for callers).
 
     Attributes (``K`` cells, ``L`` landmarks):
         means: ``(K, L)`` circular mean bearings, radians (NaN for unusable cells).
@@ -147,8 +128,6 @@ class FittedCells:
         usable: ``(K,)`` cells with enough samples.
         log_prior: ``(K,)`` log prior probability of each cell (``-inf`` where unusable).
         scorers: measure name -> its :class:`GaussianCells`.
-        fused: measure name -> a :class:`FusedScorer` of it with the Mahalanobis measure
-            (the posterior and the unknown-place test in one pass).
     """
 
     means: NDArray[np.float64]
@@ -158,11 +137,6 @@ class FittedCells:
     usable: NDArray[np.bool_]
     log_prior: NDArray[np.float64]
     scorers: dict[str, GaussianCells]
-    fused: dict[str, FusedScorer] = field(init=False, repr=False)
-
-    def __post_init__(self) -> None:
-        maha = self.scorers["mahalanobis"]
-        object.__setattr__(self, "fused", {name: FusedScorer(sc, maha) for name, sc in self.scorers.items()})
 
     @property
     def any_usable(self) -> bool:
@@ -240,8 +214,8 @@ class CellClassifier:
         self._fitted: FittedCells | None = None
         # unknown_thresholds per (level, n_landmarks_), made on first use
         self._thresholds: dict[tuple[float, int], NDArray[np.float64]] = {}
-        # the compiled all-seen locate call per (metric, level) of the current fit, made on first use
-        self._locators: dict[tuple[str, float, bool], Locate] = {}
+        # the locator per (metric, level) of the current fit, made on first use
+        self._locators: dict[tuple[str, float], Locator] = {}
 
     def _unknown_thresholds(self, level: float) -> NDArray[np.float64]:
         """:func:`unknown_thresholds` of ``level`` for this classifier's landmarks ``(L + 1,)``, computed once per
@@ -253,10 +227,6 @@ class CellClassifier:
             table.flags.writeable = False
             self._thresholds[key] = table
         return table
-
-    def _unknown_mask(self, d2: NDArray[np.float64], dof: NDArray[np.int64], level: float) -> NDArray[np.bool_]:
-        """Whether each of the squared distances ``d2`` ``(m,)`` over ``dof`` ``(m,)`` seen landmarks is unknown."""
-        return np.asarray(d2 > self._unknown_thresholds(level)[dof], dtype=np.bool_)
 
     # -- learning -------------------------------------------------------------------
 
@@ -339,158 +309,82 @@ class CellClassifier:
 
     # -- inference -----------------------------------------------------------------
 
-    def _ready(self, X: ArrayLike, metric: str = "mahalanobis") -> tuple[FittedCells, NDArray[np.float64], bool]:
-        """The snapshot, validated bearings ``(m, n_landmarks)`` and whether any is NaN; or a typed error."""
-        fitted = self._ready_model(metric)
-        Xv, has_nan = check_query(X, self.n_landmarks_)
-        return fitted, Xv, has_nan
-
-    def _ready_model(self, metric: str) -> FittedCells:
+    def _ready(self, metric: str) -> FittedCells:
         """The snapshot, or a typed error for an unknown metric or no usable cell."""
-        if metric not in MEASURES:
-            check_metric(metric)
-        fitted = self._fitted if self._fitted is not None else self.fitted_
+        check_metric(metric)
+        fitted = self.fitted_
         if not fitted.any_usable:
             raise NotReadyError(f"no cell has the {self.min_samples} samples it needs yet", field="model")
         return fitted
 
-    def joint_log_likelihood(self, X: ArrayLike, metric: str) -> NDArray[np.float64]:
-        """``log p(x | cell) + log prior`` under ``metric``: ``(m, n_cells)``; ``-inf`` for unusable cells."""
-        fitted, Xv, has_nan = self._ready(X, metric)
-        return fitted.scorers[metric].score(Xv, "joint", has_nan)
+    def _score(self, X: ArrayLike, metric: str, output: Output) -> NDArray[np.float64]:
+        """``output`` of ``metric`` for the bearing vectors ``X`` ``(m, n_cells)``, the numpy reference path."""
+        scorer = self._ready(metric).scorers[metric]
+        Xv, has_nan = check_query(X, self.n_landmarks_)
+        return scorer.score(Xv, output, has_nan)
 
     def predict_log_proba(self, X: ArrayLike, metric: str) -> NDArray[np.float64]:
-        """Log posterior of each cell, ``(m, n_cells)``, for bearing vectors ``X`` ``(m, n_landmarks)``."""
-        fitted, Xv, has_nan = self._ready(X, metric)
-        return fitted.scorers[metric].score(Xv, "log_proba", has_nan)
+        """Log posterior of each cell, ``(m, n_cells)`` (``-inf`` for unusable cells).
+
+        Args:
+            X: ``(m, n_landmarks)`` (or one ``(n_landmarks,)``) bearings, radians, NaN = unseen.
+            metric: one of :data:`MEASURES`.
+        """
+        return self._score(X, metric, "log_proba")
 
     def predict_proba(self, X: ArrayLike, metric: str) -> NDArray[np.float64]:
-        """Posterior probability of each cell, ``(m, n_cells)``; rows sum to 1."""
-        fitted, Xv, has_nan = self._ready(X, metric)
-        return fitted.scorers[metric].score(Xv, "proba", has_nan)
+        """Posterior probability of each cell, ``(m, n_cells)``; rows sum to 1 (``X``, ``metric`` as for
+        :meth:`predict_log_proba`)."""
+        return self._score(X, metric, "proba")
 
     def predict(self, X: ArrayLike, metric: str) -> NDArray[np.int64]:
-        """Most probable cell (1-based) of each vector, ``(m,)``."""
-        return (np.argmax(self.joint_log_likelihood(X, metric), axis=1) + 1).astype(np.int64)
-
-    def mahalanobis_sq(self, X: ArrayLike) -> NDArray[np.float64]:
-        """Squared Mahalanobis distance of each vector to each cell (over its seen landmarks), ``(m, n_cells)``.
-
-        Unusable cells get ``inf``.
-        """
-        fitted, Xv, _ = self._ready(X)
-        d2, _ = fitted.scorers["mahalanobis"].squared_distances(Xv)
-        d2[:, ~fitted.usable] = np.inf
-        return d2
+        """Most probable cell (1-based) of each vector, ``(m,)`` (``X``, ``metric`` as for
+        :meth:`predict_log_proba`; ties go to the lower cell)."""
+        return (np.argmax(self._score(X, metric, "joint"), axis=1) + 1).astype(np.int64)
 
     def unknown(self, X: ArrayLike, level: float = 1e-3) -> NDArray[np.bool_]:
         """Whether each vector is from no known place: ``(m,)`` bool.
 
         The best cell is the Mahalanobis prediction; the vector is *unknown*
         when ``P(chi2_s >= d²) < level``, ``d²`` its squared Mahalanobis
-        distance to that cell and ``s`` the number of landmarks it sees.
-        ``level`` is the false-alarm rate for vectors truly drawn from a cell's
-        Gaussian.
-        """
-        if not (0.0 < level < 1.0):
-            raise InvalidInputError(f"level must lie in (0, 1), got {level!r}", field="level")
-        fitted, Xv, has_nan = self._ready(X)
-        scorer = fitted.scorers["mahalanobis"]
-        d2, _ = scorer.squared_distances(Xv)
-        best = np.argmax(scorer.score(Xv, "joint", has_nan), axis=1)
-        d2_best = d2[np.arange(d2.shape[0]), best]
-        dof = np.sum(~np.isnan(Xv), axis=1)
-        return self._unknown_mask(d2_best, dof, level)
-
-    def predict_proba_distance(
-        self, X: ArrayLike, metric: str
-    ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int64]]:
-        """Posteriors under ``metric`` and the unknown test's inputs, in one scoring pass.
-
-        Returns ``(proba (m, n_cells), d2 (m,), dof (m,))``: :meth:`predict_proba`,
-        the squared Mahalanobis distance of each vector to its Mahalanobis best cell
-        (what :meth:`unknown` tests) and the number of landmarks each vector sees.
-        Equal to the separate calls up to rounding.
-        """
-        fitted = self._ready_model(metric)
-        one = single_vector(X, self.n_landmarks_)
-        if one is not None:  # no numpy scan of one vector: see FusedScorer.score_rows
-            scores = fitted.fused[metric].score_rows([one[0]], "proba")
-            return scores.scores, scores.d2_best, np.array([one[1]], dtype=np.int64)
-        Xv, has_nan = check_query(X, self.n_landmarks_)
-        fused = fitted.fused[metric].score(Xv, "proba", has_nan)
-        n = Xv.shape[1]
-        dof = np.sum(~np.isnan(Xv), axis=1) if has_nan else np.full(Xv.shape[0], n, dtype=np.int64)
-        return fused.scores, fused.d2_best, dof
-
-    def predict_proba_unknown(
-        self, X: ArrayLike, metric: str, level: float = 1e-3
-    ) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
-        """:meth:`predict_proba` under ``metric`` and :meth:`unknown` at ``level``, in one scoring pass.
-
-        Returns ``(proba (m, n_cells), unknown (m,) bool)``, equal to the two separate
-        calls up to rounding (see :class:`~service.core.metrics.FusedScorer`).
-        """
-        if not (0.0 < level < 1.0):
-            raise InvalidInputError(f"level must lie in (0, 1), got {level!r}", field="level")
-        fitted = self._ready_model(metric)
-        one = single_vector(X, self.n_landmarks_)
-        if one is not None:  # no numpy scan of one vector: see FusedScorer.score_rows
-            scores = fitted.fused[metric].score_rows([one[0]], "proba")
-            return scores.scores, np.array([scores.d2_best[0] > self._unknown_thresholds(level)[one[1]]])
-        proba, d2, dof = self.predict_proba_distance(X, metric)
-        return proba, self._unknown_mask(d2, dof, level)
-
-    def locate_rows(
-        self,
-        raw: NDArray[np.float64],
-        deg: NDArray[np.bool_],
-        metric: str,
-        level: float,
-        centres: NDArray[np.float64],
-    ) -> NDArray[np.float64]:
-        """:meth:`predict_proba_unknown` of a few vectors as they arrived, with each one's cell and position.
+        distance to that cell (over its seen landmarks) and ``s`` the number of
+        landmarks it sees.  ``level`` is the false-alarm rate for vectors truly
+        drawn from a cell's Gaussian.
 
         Args:
-            raw: ``(m, n_landmarks)`` C-ordered float bearings as sent, NaN = unseen.
-            deg: ``(m,)`` whether each row is in degrees (else radians); both are wrapped as
-                :func:`service.wire.to_radians` does.
-            metric, level: as for :meth:`predict_proba_unknown`.
-            centres: ``(n_cells, d)`` C-ordered cell centres (metres).
-
-        Returns ``(m, n_cells + d + 2)``: per row the posterior, ``posterior @ centres``,
-        the 0-based most probable cell and the unknown flag (1.0 / 0.0); see
-        :meth:`FusedScorer.all_seen_locator <service.core.metrics.FusedScorer.all_seen_locator>`.
-        One compiled call when every row sees every landmark (one per missing pattern
-        otherwise) and no numpy scan of the batch, so a row's answer does not depend
-        on the other rows and equals what it gets alone bit for bit (and
-        :meth:`predict_proba_unknown` of its radians up to rounding).  Raises what
-        :meth:`predict_proba_unknown` raises for the first row at fault.
+            X: as for :meth:`predict_log_proba`.
+            level: the false-alarm rate, in ``(0, 1)``.
         """
-        locate = self.all_seen_locator(metric, level)
-        n = self.n_landmarks_
-        if raw.ndim != 2 or raw.shape[1] != n:
-            raise InvalidInputError(f"expected {n} bearings per vector, got {raw.shape[-1]}", field="bearings")
-        out = np.empty((raw.shape[0], centres.shape[0] + centres.shape[1] + 2))
-        if locate(raw, deg, centres, out):
-            rows = np.flatnonzero(out[:, -2] < 0)
-            check_query(raw[rows], n)  # an infinity, or a row seeing nothing: the error predict_proba gives
-            thresholds = self._unknown_thresholds(level)
-            self.fitted_.fused[metric].locate_pattern_rows(raw, deg, rows, centres, thresholds, out)
-        return out
+        check_level(level)
+        scorer = self._ready("mahalanobis").scorers["mahalanobis"]
+        Xv, has_nan = check_query(X, self.n_landmarks_)
+        _, d2 = scorer.best_distance(Xv, has_nan)
+        seen = np.count_nonzero(~np.isnan(Xv), axis=1) if has_nan else np.full(Xv.shape[0], self.n_landmarks_)
+        return np.asarray(d2 > self._unknown_thresholds(level)[seen], dtype=np.bool_)
 
-    def all_seen_locator(self, metric: str, level: float, *, direct: bool = False) -> Locate:
-        """The compiled call that locates vectors seeing every landmark under ``metric`` at ``level`` (checked once,
-        then kept for the next queries): :meth:`FusedScorer.all_seen_locator
-        <service.core.metrics.FusedScorer.all_seen_locator>` with this classifier's unknown-place thresholds
-        (``direct``: its unchecked entry point, for a caller that builds every argument with the exact types).
-        Raises what :meth:`predict_proba_unknown` raises for an unknown metric, a bad level or no usable cell."""
-        locate = self._locators.get((metric, level, direct))
-        if locate is not None:
-            return locate
-        if not (0.0 < level < 1.0):
-            raise InvalidInputError(f"level must lie in (0, 1), got {level!r}", field="level")
-        scorer = self._ready_model(metric).fused[metric]
-        locate = scorer.all_seen_locator(self._unknown_thresholds(level), direct=direct)
-        self._locators[(metric, level, direct)] = locate
+    def locator(self, metric: str, level: float) -> Locator:
+        """The compiled per-query call answering under ``metric`` with the unknown test at ``level``.
+
+        ``locate(raw, deg, centres) -> out``: ``raw`` ``(m, n_landmarks)`` C-ordered
+        float64 bearings as sent (NaN = unseen), ``deg`` ``(m,)`` bool (each row in
+        degrees, else radians; converted as :func:`service.wire.to_radians`),
+        ``centres`` ``(n_cells, d)`` C-ordered cell centres in metres; ``out``
+        ``(m, n_cells + d + 2)`` holds per row the posterior, ``posterior @ centres``,
+        the 0-based most probable cell and the unknown flag (1.0 / 0.0).  See
+        :class:`~service.core.locate.Locator`: a row's answer does not depend on the
+        other rows, bit for bit, and equals :meth:`predict_proba`, its argmax and
+        :meth:`unknown` of its radians up to rounding.
+
+        Made once per ``(metric, level)`` of the current fit and kept.  Raises
+        :class:`InvalidInputError` (field ``metric`` or ``level``) for an unknown
+        measure or a level outside ``(0, 1)``, :class:`NotReadyError` when no cell
+        is usable.
+        """
+        key = (metric, level)
+        locate = self._locators.get(key)
+        if locate is None:
+            check_level(level)
+            scorers = self._ready(metric).scorers
+            locate = Locator(scorers[metric], scorers["mahalanobis"], self._unknown_thresholds(level))
+            self._locators[key] = locate
         return locate

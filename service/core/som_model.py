@@ -32,7 +32,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .classifier import CellClassifier
+from .classifier import CellClassifier, check_level
 from .errors import InvalidInputError
 from .graph import GeodesicGraph
 from .som import GeodesicSOM
@@ -157,8 +157,13 @@ class SomModel:
     # -- answers ----------------------------------------------------------------------------
 
     def neuron_proba(self, X: ArrayLike, metric: str, level: float) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
-        """``(P (m, K), unknown (m,))``: neuron probabilities under ``metric`` and the chi-square unknown test."""
-        return self.classifier.predict_proba_unknown(X, metric, level)
+        """``(P (m, K), unknown (m,))``: neuron probabilities under ``metric`` and the chi-square unknown test.
+
+        ``X`` ``(m, L)`` (or ``(L,)``) bearings, radians, NaN = unseen; ``level`` the unknown test's
+        false-alarm rate in ``(0, 1)`` (checked first, then ``metric``, then ``X``).
+        """
+        check_level(level)
+        return self.classifier.predict_proba(X, metric), self.classifier.unknown(X, level)
 
     def cell_estimate(self, P: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64] | None]:
         """World-cell probabilities ``(m, n_cells)`` and positions ``(m, 2)`` (or ``None``) from neuron ones ``P``.

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from numpy.typing import NDArray
+from scipy.special import logsumexp
 from scipy.stats import chi2, multivariate_normal
 from sklearn.discriminant_analysis import QuadraticDiscriminantAnalysis
 from sklearn.naive_bayes import GaussianNB
@@ -20,6 +21,15 @@ Data = tuple[NDArray[np.float64], NDArray[np.int64]]
 
 def equal_priors(n: int) -> NDArray[np.float64]:
     return np.full(n, 1.0 / n)
+
+
+def squared_distance(clf: CellClassifier, x: NDArray[np.float64], cell: int) -> float:
+    """Squared Mahalanobis distance of ``x`` ``(L,)`` (NaN = unseen) to the 0-based ``cell``, over its seen landmarks,
+    from the learned means and covariances (plus the ridge)."""
+    seen = ~np.isnan(x)
+    r = wrap(x[seen] - clf.means_[cell, seen])
+    cov = clf.covariances_[cell][np.ix_(seen, seen)] + clf.reg * np.eye(int(seen.sum()))
+    return float(r @ np.linalg.solve(cov, r))
 
 
 def test_naive_bayes_equals_sklearn_gaussian_nb(paper_train: Data, paper_test: Data) -> None:
@@ -136,21 +146,29 @@ def test_mixed_missing_patterns_in_one_batch_match_row_by_row(paper_train: Data,
         np.testing.assert_allclose(batch[::17], rows, atol=1e-9)
 
 
-def test_fast_and_direct_paths_agree_with_scipy_densities(paper_train: Data) -> None:
-    X, cells = paper_train
-    clf = CellClassifier(15, ddof=1).fit(X, cells)
+def test_chart_and_wrapping_rows_agree_with_scipy_densities(paper: World) -> None:
+    """Posteriors equal scipy's wrapped-residual Gaussian densities, normalised, whether or not residuals wrap."""
     rng = np.random.default_rng(3)
-    # Uniform bearings on the whole circle: many rows take the direct (wrapping) path.
+    positions, cells = paper.random_positions(100, rng)
+    X = wrap(paper.bearings(positions) + rng.normal(0.0, 0.4, size=(positions.shape[0], 4)))
+    clf = CellClassifier(15, ddof=1).fit(X, cells)
+    # Uniform bearings on the whole circle: many rows lie outside the chart's no-wrap band.
     probes = rng.uniform(-np.pi, np.pi, size=(300, 4))
-    got = clf.joint_log_likelihood(probes, "mahalanobis") - np.log(1 / 15)
-    one_by_one = np.vstack([clf.joint_log_likelihood(p, "mahalanobis") for p in probes[:40]]) - np.log(1 / 15)
+    got = clf.predict_log_proba(probes, "mahalanobis")
+    one_by_one = np.vstack([clf.predict_log_proba(p, "mahalanobis") for p in probes[:40]])
     np.testing.assert_allclose(one_by_one, got[:40], rtol=1e-9, atol=1e-7)
-    for k in range(15):
-        mean, cov = clf.means_[k], clf.covariances_[k] + clf.reg * np.eye(4)
-        residual = wrap(probes - mean)
-        np.testing.assert_allclose(
-            got[:, k], multivariate_normal(np.zeros(4), cov).logpdf(residual), rtol=1e-7, atol=1e-6
-        )
+    log_pdf = np.column_stack(
+        [
+            multivariate_normal(np.zeros(4), clf.covariances_[k] + clf.reg * np.eye(4)).logpdf(
+                wrap(probes - clf.means_[k])
+            )
+            for k in range(15)
+        ]
+    )
+    expected = log_pdf - logsumexp(log_pdf, axis=1, keepdims=True)
+    shown = expected > -600.0  # log posteriors below -700 are clipped (see metrics._normalise)
+    assert shown.mean() > 0.9
+    np.testing.assert_allclose(got[shown], expected[shown], rtol=1e-7, atol=1e-6)
 
 
 def test_probabilities_are_normalised_and_consistent(paper_train: Data, paper_test: Data) -> None:
@@ -229,9 +247,9 @@ def test_unknown_flags_far_away_vectors_and_keeps_in_room_ones(paper: World) -> 
     # The rule itself: chi-square tail of d² to the Mahalanobis prediction, dof = seen landmarks.
     probes = np.vstack([inside[:50], outside])
     probes[::7, 1] = np.nan
-    d2 = clf.mahalanobis_sq(probes)
-    best = clf.predict(probes, "mahalanobis")
-    tail = chi2.sf(d2[np.arange(probes.shape[0]), best - 1], np.sum(~np.isnan(probes), axis=1))
+    best = clf.predict(probes, "mahalanobis") - 1
+    d2 = np.array([squared_distance(clf, x, k) for x, k in zip(probes, best, strict=True)])
+    tail = chi2.sf(d2, np.sum(~np.isnan(probes), axis=1))
     np.testing.assert_array_equal(clf.unknown(probes, level=0.01), tail < 0.01)
     # A stricter level flags no more than a looser one.
     assert clf.unknown(inside, level=1e-6).sum() <= clf.unknown(inside, level=1e-1).sum()
@@ -267,7 +285,7 @@ def test_bad_input_raises_typed_errors(paper_train: Data) -> None:
     assert err.value.field == "bearings"
     for bad in ({"reg": -1.0}, {"reg": float("nan")}, {"min_samples": 1}, {"priors": "flat"}, {"ddof": 3}):
         with pytest.raises(InvalidInputError):
-            CellClassifier(15, **bad)  # type: ignore[arg-type]
+            CellClassifier(15, **bad)
     with pytest.raises(InvalidInputError):
         CellClassifier(0)
 
@@ -285,6 +303,9 @@ def test_degenerate_covariances_are_factored_by_the_jitter_rule() -> None:
     rng = np.random.default_rng(0)
     base = rng.normal(0.0, 0.1, size=(30, 1))
     X = np.hstack([base, base, base + 0.5])  # rank-1 covariance
-    clf = CellClassifier(1, reg=0.0).fit(X, np.ones(30, dtype=int))
-    scores = clf.joint_log_likelihood(X, "mahalanobis")
-    assert np.all(np.isfinite(scores))
+    other = rng.normal(0.0, 0.1, size=(30, 3)) + 1.0
+    clf = CellClassifier(2, reg=0.0).fit(np.vstack([X, other]), np.repeat([1, 2], 30))
+    scores = clf.predict_log_proba(X, "mahalanobis")
+    assert np.all(np.isfinite(scores[:, 0]))
+    np.testing.assert_array_equal(clf.predict(X, "mahalanobis"), 1)
+    assert not clf.unknown(X, level=1e-3).any()  # its own rows lie in the degenerate cell's span

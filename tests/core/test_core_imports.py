@@ -17,7 +17,7 @@ def loaded_roots(imports: str, roots: tuple[str, ...]) -> list[str]:
 
 def test_importing_the_core_loads_neither_zenoh_nor_fastapi() -> None:
     imports = (
-        "import service.core, service.core.classifier, service.core.stats, service.core.metrics, "
+        "import service.core, service.core.classifier, service.core.stats, service.core.metrics, service.core.locate, "
         "service.core.evaluate, service.core.world, service.core.angles"
     )
     assert loaded_roots(imports, ("zenoh", "fastapi", "uvicorn", "starlette", "matplotlib")) == []
