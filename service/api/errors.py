@@ -18,7 +18,6 @@ from __future__ import annotations
 import json
 import math
 import re
-import sqlite3
 from typing import Any
 
 from fastapi import FastAPI, Request
@@ -29,13 +28,15 @@ from pydantic import ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service.core.errors import BearlocError
-from service.store import StoreReadOnlyError
 
 _CAMEL = re.compile(r"(?<!^)(?=[A-Z])")
 
 
 #: ``type`` of the error item for a Starlette refusal whose detail is plain text, by status
 _HTTP_TYPES = {404: "not_found", 405: "method_not_allowed"}
+
+#: headers of a 503 (the store cannot write now): try again in a few seconds
+_RETRY_AFTER = {"Retry-After": "5"}
 
 
 class ErrorResponse(JSONResponse):
@@ -105,30 +106,17 @@ async def internal_error_handler(request: Request, exc: Exception) -> JSONRespon
 
 
 async def bearloc_error_handler(request: Request, exc: Exception) -> JSONResponse:
-    """A core error -> its status hint (422 / 404 / 409) with the field at fault."""
-    assert isinstance(exc, BearlocError)
-    return ErrorResponse(detail(field_loc(exc.field, request), exc.message, error_type(exc)), status_code=exc.status)
+    """A core error -> its status hint (422 / 404 / 409 / 503) with the field at fault; 503 says when to retry.
 
-
-async def store_error_handler(request: Request, exc: Exception) -> JSONResponse:
-    """The store cannot write (disk full, read-only file, I/O error) -> 503 saying so; the client may retry."""
-    return ErrorResponse(
-        detail(["body"], f"store unavailable: {exc}", "store_unavailable"),
-        status_code=503,
-        headers={"Retry-After": "5"},
-    )
-
-
-async def store_read_only_handler(request: Request, exc: Exception) -> JSONResponse:
-    """The store is in read-only mode (file, folder or file system not writable) -> 503 ``store_read_only``.
-
-    Reads keep working; the write was refused before SQLite was asked, so
-    nothing changed.  ``Retry-After``: the store looks for write access again every second or so.
+    The store's errors are of this family too: ``store_unavailable`` (disk full,
+    I/O error) and ``store_read_only`` (file, folder or file system not
+    writable; reads keep working and nothing changed), both 503 with
+    ``Retry-After``: the store looks for write access again every second or so.
     """
+    assert isinstance(exc, BearlocError)
+    headers = _RETRY_AFTER if exc.status == 503 else None
     return ErrorResponse(
-        detail(["body"], str(exc), "store_read_only"),
-        status_code=503,
-        headers={"Retry-After": "5"},
+        detail(field_loc(exc.field, request), exc.message, error_type(exc)), status_code=exc.status, headers=headers
     )
 
 
@@ -138,5 +126,3 @@ def install(app: FastAPI) -> None:
     app.add_exception_handler(StarletteHTTPException, http_error_handler)
     app.add_exception_handler(Exception, internal_error_handler)
     app.add_exception_handler(BearlocError, bearloc_error_handler)
-    app.add_exception_handler(sqlite3.Error, store_error_handler)
-    app.add_exception_handler(StoreReadOnlyError, store_read_only_handler)
