@@ -3,32 +3,91 @@
 from __future__ import annotations
 
 import io
+import sqlite3
 import zipfile
 from pathlib import Path
 
+import httpx
 import numpy as np
 import pytest
 
 from service import wire
-from service.core.errors import InvalidInputError, NotFoundError
+from service.core.errors import BearlocError, InvalidInputError, NotFoundError
 from service.engine import Engine
 from service.snapshot import Snapshot
-from service.store import NewObservation, Store
-from tests.api.servers import settings_for, survey, walk
+from service.store import NewObservation, Store, StoreOpenError, StoreUnavailableError, WriterPragmas
+from tests.api.servers import ThreadServer, settings_for, survey, walk
 
 
 def _obs(i: int, cell: int | None = None) -> NewObservation:
     return NewObservation("r", float(i), np.array([0.1, np.nan, -3.0, 3.1]), None, cell, "test")
 
 
-def test_wal_and_synchronous(tmp_path: Path) -> None:
-    store = Store(tmp_path / "a" / "b.db", synchronous="FULL")
-    assert store.pragma("journal_mode") == "wal"
-    assert store.pragma("synchronous") == 2  # FULL
-    store.close()
-    store = Store(tmp_path / "a" / "b.db", synchronous="NORMAL")
-    assert store.pragma("synchronous") == 1
-    store.close()
+@pytest.mark.parametrize("synchronous", ["FULL", "NORMAL"])
+def test_the_writer_runs_wal_with_the_configured_synchronous(tmp_path: Path, synchronous: str) -> None:
+    """The WRITE connection's durability (the only one that commits): WAL, and FULL or NORMAL as configured.
+
+    A writer opened with ``synchronous = OFF`` would lose acknowledged rows on
+    power loss; this fails on it even when the read connections are right.
+    """
+    store = Store(tmp_path / "a" / "b.db", synchronous=synchronous)
+    try:
+        store.add_observations([_obs(0)])  # the writer has committed: its settings are the ones in use
+        assert store.pragmas() == WriterPragmas(journal_mode="wal", synchronous=synchronous)
+        assert store.pragma("journal_mode") == "wal"  # the readers read the same WAL database
+    finally:
+        store.close()
+
+
+def test_a_sqlite_failure_is_a_store_unavailable_error_and_readiness_recovers(tmp_path: Path) -> None:
+    """A write that SQLite refuses (the file locked by another process) comes out as the core's 503 error
+    with SQLite's reason, not as ``sqlite3``; readiness stays false until a write goes through again."""
+    db = tmp_path / "s.db"
+    store = Store(db, busy_timeout_ms=50)
+    other = sqlite3.connect(db, isolation_level=None)
+    try:
+        other.execute("BEGIN IMMEDIATE")  # another process holds the write lock
+        with pytest.raises(StoreUnavailableError) as refused:
+            store.add_observations([_obs(0)])
+        assert isinstance(refused.value, BearlocError) and refused.value.status == 503
+        assert refused.value.reason == "database is locked"
+        assert str(refused.value) == "store unavailable: database is locked"
+        with pytest.raises(StoreUnavailableError):
+            store.check_writable()
+        assert store.count_observations() == 0  # reads go on meanwhile
+        other.execute("ROLLBACK")
+        store.check_writable()  # the lock is gone: ready again, by itself
+        assert store.add_observations([_obs(1)]) == [1]
+    finally:
+        other.close()
+        store.close()
+
+
+def test_a_file_that_is_not_a_store_refuses_to_open_with_one_clear_line(tmp_path: Path) -> None:
+    db = tmp_path / "s.db"
+    db.write_bytes(b"this is not an SQLite database, not even close" * 100)
+    with pytest.raises(StoreOpenError) as refused:
+        Store(db)
+    assert str(refused.value).startswith(f"cannot open the store {db}: ")
+    assert refused.value.status == 503 and refused.value.path == db
+
+
+def test_a_store_failure_answers_rest_503_store_unavailable_with_retry_after(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The REST edge has one translation for the store's errors: the core family's status, type and message."""
+    with ThreadServer(settings_for(tmp_path / "bearloc.db")) as server:
+
+        def broken() -> object:
+            raise StoreUnavailableError("disk I/O error")
+
+        monkeypatch.setattr(server.runtime.engine, "list_models", broken)
+        with httpx.Client(base_url=server.base_url, timeout=30.0) as c:
+            r = c.get("/models")
+    assert r.status_code == 503 and r.headers["retry-after"] == "5"
+    assert r.json() == {
+        "detail": [{"loc": ["body"], "msg": "store unavailable: disk I/O error", "type": "store_unavailable"}]
+    }
 
 
 def test_observations_round_trip_with_ids(tmp_path: Path) -> None:
@@ -48,9 +107,8 @@ def test_observations_round_trip_with_ids(tmp_path: Path) -> None:
 
 def test_a_failing_batch_stores_nothing(tmp_path: Path) -> None:
     store = Store(tmp_path / "s.db")
-    bad = NewObservation("r", None, np.zeros(4), None, None, "test")
-    object.__setattr__(bad, "robot_id", None)  # violates NOT NULL inside the transaction
-    with pytest.raises(Exception, match="NOT NULL"):
+    bad = NewObservation(None, None, np.zeros(4), None, None, "test")  # type: ignore[arg-type]  # NOT NULL
+    with pytest.raises(StoreUnavailableError, match="NOT NULL"):
         store.add_observations([_obs(0), _obs(1), bad])
     assert store.count_observations() == 0
     store.close()
@@ -79,7 +137,7 @@ def test_snapshot_npz_round_trip_without_pickle(tmp_path: Path) -> None:
     engine = Engine(store, settings)
     engine.start()
     try:
-        engine.observe_many([wire.Observation(**o) for o in survey(15) + walk(150)])  # type: ignore[arg-type]
+        engine.observe_many([wire.Observation(**o) for o in survey(15) + walk(150)])
         engine.train(wire.TrainRequest())
         snap = engine.snapshot
         assert snap is not None and snap.graph is not None
