@@ -12,7 +12,7 @@ default settings: 3 x 5 neurons, graph of the newest 2000 observations):
 * **5 % surveyed** -- the same walk with every 20th observation carrying its
   position (too few for a full labelled cell model): the SOM calibrated to the
   room answers ``cell`` and ``position`` for fresh queries;
-* **hot path** -- ``localize_batch`` of 200 queries with the SOM part against the
+* **hot path** -- a localize call of 200 queries with the SOM part against the
   same snapshot without it (the ratio is the cost of the ``neuron`` fields).
 
 Run with ``.venv/bin/python -m bench.som_service`` from the repository root (``--seeds N``).
@@ -30,11 +30,14 @@ import numpy as np
 from numpy.typing import NDArray
 
 from service import wire
+from service.core.errors import BearlocError
+from service.core.stats import CellStats
 from service.core.walk import random_walk
 from service.core.world import noisy_bearings, paper_world
 from service.engine import Engine
+from service.localize import Localizer, estimate_model
 from service.settings import Settings
-from service.som_answers import som_estimates
+from service.snapshot import Snapshot
 from service.store import Store
 
 WORLD = paper_world()
@@ -71,7 +74,7 @@ def run_seed(seed: int, folder: Path) -> dict[str, float]:
     X = noisy_bearings(WORLD, P, NOISE, rng)
     Pq = rng.uniform((0, 0), (WORLD.width, WORLD.height), size=(200, 2))
     Q = noisy_bearings(WORLD, Pq, NOISE, rng)
-    queries = wire.LocalizeBatch(queries=[wire.LocalizeQuery(bearings=list(map(float, q))) for q in Q])
+    queries = [wire.LocalizeQuery(bearings=list(map(float, q))) for q in Q]
     cells, q_cells = WORLD.cell_of(P), WORLD.cell_of(Pq)
     out: dict[str, float] = {}
     for name, every in (("unlabelled", None), ("surveyed", 20)):
@@ -88,7 +91,7 @@ def run_seed(seed: int, folder: Path) -> dict[str, float]:
             assert snap is not None and snap.som is not None
             labels = snap.som.som.labels_
             # the SOM's own answers (a survey this sparse may still make a cell or two usable for the cell model)
-            est = som_estimates(snap, Q, "mahalanobis", [(None, None)] * len(Q), settings.model.unknown_level)
+            est = _som_answers(snap, queries, settings.model.unknown_level)
             out[f"{name}_has_cells"] = float("cells" in trained.parts)
             answered = np.array([e.neuron for e in est], dtype=np.int64)
             majority = np.array(
@@ -119,15 +122,25 @@ def run_seed(seed: int, folder: Path) -> dict[str, float]:
         engine.train(wire.TrainRequest())
         snap = engine.snapshot
         assert snap is not None and snap.som is not None
-        with_som = _timed(lambda: engine.localize_batch(queries))
-        engine._snapshot = dataclasses.replace(snap, som=None)  # the same model without its SOM part
-        without = _timed(lambda: engine.localize_batch(queries))
-        engine._snapshot = snap
-        out["batch_ms_with_som"], out["batch_ms_without"] = 1e3 * with_som, 1e3 * without
+        level = settings.model.unknown_level
+        with_som = Localizer(snap, "mahalanobis", level)
+        without = Localizer(dataclasses.replace(snap, som=None), "mahalanobis", level)  # the same model, no SOM part
+        with_som_s, without_s = _timed(lambda: with_som.answer(queries)), _timed(lambda: without.answer(queries))
+        out["batch_ms_with_som"], out["batch_ms_without"] = 1e3 * with_som_s, 1e3 * without_s
     finally:
         engine.close()
         store.close()
     return out
+
+
+def _som_answers(snap: Snapshot, queries: list[wire.LocalizeQuery], level: float) -> list[wire.Estimate]:
+    """The SOM part's own answers to ``queries``: those of the same model without its cell statistics."""
+    w = snap.world
+    som_only = Snapshot.build(
+        w, CellStats.empty(w.n_cells, w.n_landmarks), snap.options, graph=snap.graph, som=snap.som, meta=snap.meta
+    )
+    answers = Localizer(som_only, "mahalanobis", level).answer(queries)
+    return [estimate_model(a) for a in answers if not isinstance(a, BearlocError)]
 
 
 def main() -> None:
@@ -140,7 +153,7 @@ def main() -> None:
         values = [r[key] for r in rows]
         print(f"{key:>20}: {np.mean(values):.3f}  (per walk: {', '.join(f'{v:.3f}' for v in values)})")
     ratio = np.mean([r["batch_ms_with_som"] / r["batch_ms_without"] for r in rows])
-    print(f"{'hot-path ratio':>20}: {ratio:.2f}x  (localize_batch of 200 with the SOM part / without)")
+    print(f"{'hot-path ratio':>20}: {ratio:.2f}x  (200 queries answered with the SOM part / without)")
 
 
 if __name__ == "__main__":

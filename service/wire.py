@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, ClassVar, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -151,6 +151,9 @@ class Observation(_Bearings):
     position: Position | None = Field(default=None, description="true position when known (survey)")
     cell: int | None = Field(default=None, ge=1, strict=True, description="true 1-based cell when known")
 
+    #: the measure an observation's estimate is made with (the model's best one)
+    metric: ClassVar[str] = "auto"
+
 
 class ObservationBatch(_Model):
     """Several observations in one message."""
@@ -170,56 +173,8 @@ class LocalizeQuery(_Bearings):
     metric: Metric = "auto"
     robot_id: RobotId | None = None
 
-
-#: a bearing of an :class:`AllSeenRadQuery`: seen, finite, within ``[-2pi, 2pi]`` rad (checked by pydantic-core)
-_SeenRadBearing = Annotated[float, Field(allow_inf_nan=False, strict=True, ge=-_LIMITS["rad"], le=_LIMITS["rad"])]
-
-
-class AllSeenRadQuery(_Model):
-    """The most common :class:`LocalizeQuery` (radians, every landmark seen), read without a Python call.
-
-    ``LocalizeQuery`` checks its bearings in Python after pydantic-core has
-    parsed them (``model_post_init``: the range depends on the unit, and at least
-    one must be seen), and on a loaded machine that call costs more than the rest
-    of reading a small body.  This model states the same rules for its narrower
-    case as field constraints, so pydantic-core checks them alone.  It is not a
-    message of its own: :func:`read_localize_query` tries it first, whatever it
-    accepts ``LocalizeQuery`` accepts with the same values (``tests/api/test_one_query.py``
-    holds it to that), and a body it refuses is read as a ``LocalizeQuery``, whose
-    errors are the ones callers see.
-    """
-
-    bearings: Annotated[list[_SeenRadBearing], Field(min_length=1, max_length=MAX_LANDMARKS)]
-    unit: Literal["rad"] = "rad"
-    metric: Metric = "auto"
-    robot_id: RobotId | None = None
-
-    def radians(self) -> NDArray[np.float64]:
-        """Bearings in radians wrapped to ``[-pi, pi)``; shape ``(n_landmarks,)`` (as ``LocalizeQuery.radians``)."""
-        return to_radians(self.bearings, self.unit)
-
-
-#: one localize query as the engine takes it
-AnyLocalizeQuery = LocalizeQuery | AllSeenRadQuery
-_read_all_seen_rad = AllSeenRadQuery.__pydantic_validator__.validate_json
-_read_localize_query = LocalizeQuery.__pydantic_validator__.validate_json
-
-
-def read_localize_query(body: bytes) -> AnyLocalizeQuery:
-    """One localize query from its JSON body: an :class:`AllSeenRadQuery` when it is one, else a
-    :class:`LocalizeQuery`; raises ``LocalizeQuery``'s ``ValidationError`` for a body that is neither.
-
-    The validators are called directly (``model_validate_json`` adds a Python
-    frame and a keyword parse per call).  A body that says ``null`` (an unseen
-    landmark) or ``"deg"`` goes straight to ``LocalizeQuery``: a refusal by the
-    first reader costs more than it saves (its ``ValidationError``).
-    """
-    if body.find(b"null") < 0 and body.find(b'"deg"') < 0:  # bytes.find: see may_be_batch
-        try:
-            return _read_all_seen_rad(body)
-        except ValidationError:
-            pass
-    return _read_localize_query(body)
+    #: a query carries no robot time (its estimate's ``t`` is null)
+    t: ClassVar[None] = None
 
 
 def first_complaint(err: ValidationError) -> tuple[str | None, str]:

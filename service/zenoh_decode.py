@@ -94,17 +94,17 @@ def validate(model: type[_M], doc: Any) -> _M:
         raise from_validation_error(e) from None
 
 
-def read_localize(payload: bytes | None) -> wire.AnyLocalizeQuery | wire.LocalizeBatch:
+def read_localize(payload: bytes | None) -> wire.LocalizeQuery | wire.LocalizeBatch:
     """A localize body: a ``LocalizeBatch`` when it is an object with ``queries``, else one localize query.
 
     A body that cannot be a batch (no ``"queries"`` in it) is parsed and validated
-    in one pass by pydantic's JSON parser (:func:`wire.read_localize_query`: a
-    third faster than ``json.loads`` plus validation, for the most common
-    request); the rest go through :func:`load_json` first.
+    in one pass by pydantic's JSON parser (a third faster than ``json.loads`` plus
+    validation, for the most common request); the rest go through
+    :func:`load_json` first.
     """
     if payload and len(payload) <= wire.MAX_PAYLOAD_BYTES and not wire.may_be_batch(payload):
         try:
-            return wire.read_localize_query(payload)
+            return wire.LocalizeQuery.model_validate_json(payload)
         except ValidationError as e:
             first = e.errors(include_url=False)[0]
             if first["type"] == "json_invalid":

@@ -46,9 +46,11 @@ from pydantic import BaseModel
 from service import wire
 from service.channel_poll import PollingReceiver
 from service.core.errors import BearlocError
+from service.localize import EstimateFields, batch_json, estimate_json
 from service.settings import ZenohSettings
 from service.zenoh_config import build_config, config_dict, redacted
 from service.zenoh_decode import RejectedInputError, decode_observations, load_json, read_localize, validate
+from service.zenoh_replies import INTERNAL_ERROR, JSON, DropLog, compute, from_bearloc, payload, send
 
 if TYPE_CHECKING:
     from types import TracebackType
@@ -60,35 +62,11 @@ log = logging.getLogger("bearloc.zenoh")
 
 #: telemetry ``source`` label of everything that arrives through this node
 SOURCE = "zenoh"
-#: most waiting localize queries the worker answers as one group (scored together: ``engine.localize_each_json``)
+#: most waiting localize queries the worker answers as one group (scored together: ``engine.localize_json``)
 LOCALIZE_COALESCE = 64
-#: the answer to a query that failed on a bug: no internals leak to the caller
-INTERNAL_ERROR = wire.ErrorReply(error="internal error", status=500)
 #: how long :meth:`ZenohNode.close` waits for each worker thread, seconds
 JOIN_TIMEOUT_S = 10.0
-_JSON = zenoh.Encoding.APPLICATION_JSON
 _ROBOT_ID = re.compile(wire.ROBOT_ID_PATTERN)
-
-
-class _DropLog:
-    """Logs dropped samples at WARNING, at most once per ``every_s`` per reason, with a count of the rest."""
-
-    def __init__(self, every_s: float = 5.0) -> None:
-        self._every_s = every_s
-        self._last: dict[str, float] = {}
-        self._suppressed: dict[str, int] = {}
-        self._lock = threading.Lock()
-
-    def __call__(self, key: str, rejected: RejectedInputError) -> None:
-        now = time.monotonic()
-        with self._lock:
-            if now - self._last.get(rejected.reason, -1e9) < self._every_s:
-                self._suppressed[rejected.reason] = self._suppressed.get(rejected.reason, 0) + 1
-                return
-            self._last[rejected.reason] = now
-            more = self._suppressed.pop(rejected.reason, 0)
-        tail = f" ({more} more {rejected.reason} drops since the last message)" if more else ""
-        log.warning("dropped sample on %s: %s: %s%s", key, rejected.reason, rejected, tail)
 
 
 # -- the node ------------------------------------------------------------------------------
@@ -114,7 +92,7 @@ class ZenohNode:
         self._threads: list[threading.Thread] = []
         self._closed = False
         self._world: World | None = None  # the engine's, for checking observations as they arrive
-        self._log_drop = _DropLog()
+        self._log_drop = DropLog()
 
     # lifecycle ------------------------------------------------------------------------
 
@@ -249,7 +227,7 @@ class ZenohNode:
             if est is not None:
                 self._publish_estimate(obs.robot_id, est)
 
-    def _store(self, observations: list[wire.Observation]) -> list[wire.Estimate | None]:
+    def _store(self, observations: list[wire.Observation]) -> list[EstimateFields | None]:
         """``engine.observe_many`` in one transaction; anything the engine still refuses it skips and counts.
 
         A read-only store still answers (estimates from the active model are
@@ -257,15 +235,15 @@ class ZenohNode:
         """
         return self._engine.observe_many(observations, source=SOURCE, on_invalid="skip", on_read_only="answer")
 
-    def _publish_estimate(self, robot_id: str, estimate: wire.Estimate) -> None:
+    def _publish_estimate(self, robot_id: str, estimate: EstimateFields) -> None:
         session = self._session
         if session is None:
             return
         try:
             session.put(
                 wire.estimate_key(robot_id, self._prefix),
-                estimate.model_dump_json(),
-                encoding=_JSON,
+                estimate_json(estimate),
+                encoding=JSON,
                 congestion_control=zenoh.CongestionControl.DROP,
             )
         except zenoh.ZError as e:
@@ -306,20 +284,19 @@ class ZenohNode:
             except zenoh.ZError:
                 return
             started = time.perf_counter()
-            ok = _send(query, _compute(partial(answer, _payload(query))), reply_key)
+            ok = send(query, compute(partial(answer, payload(query))), reply_key)
             self._count(key, int(ok), int(not ok), started)
 
     def _localize_loop(self, channel: zenoh.handlers.Handler[zenoh.Query], key: str) -> None:
         """Answer localize queries; the ones already waiting in the channel are answered as a group.
 
         The worker takes up to :data:`LOCALIZE_COALESCE` waiting queries at once
-        (one when it keeps up) and answers them in phases: parse all, score every
-        single ``LocalizeQuery`` body in one ``engine.localize_each_json`` call
-        (one compiled pass over the same snapshot), then reply to each.  Every
-        caller gets exactly its own answer, bit for bit what it would get alone,
-        or its own reason (``reply_err``); a ``LocalizeBatch`` body is answered by
-        ``engine.localize_batch``.  The group is counted in the metrics once,
-        after its last reply.
+        (one when it keeps up) and answers them in phases: parse all, answer every
+        single query in one ``engine.localize_json`` call (one scoring pass over
+        the same snapshot), then reply to each.  Every caller gets exactly its own
+        answer, the same as alone, or its own reason (``reply_err``); a
+        ``LocalizeBatch`` body is answered whole.  The group is counted in the
+        metrics once, after its last reply.
         """
         receiver = self._query_receiver(channel)
         reply_key = zenoh.KeyExpr(key)
@@ -341,55 +318,45 @@ class ZenohNode:
         return PollingReceiver(channel, self._settings.query_poll_us / 1e6)
 
     def _answer_localize(self, queries: list[zenoh.Query], reply_key: zenoh.KeyExpr) -> int:
-        """Parse every query, score the single ones together, reply to each on ``reply_key``; the count of ok
-        answers.  Plain loops (no comprehension or generator): this runs once per group on the hot path.
-
-        A group of one (a worker that keeps up) is answered alone: a single query by
-        ``engine.localize_json`` (its one-query pass), the same bytes as the group's path gives it."""
-        if len(queries) == 1:
-            query = queries[0]
-            return _send(query, self._answer_alone(_read_localize(query)), reply_key)
+        """Parse every query, answer the single ones together, reply to each on ``reply_key``; the count of ok
+        answers.  Plain loops (no comprehension or generator): this runs once per group on the hot path."""
         answers: list[bytes | wire.ErrorReply] = []
         singles: list[int] = []  # where the single queries' answers go
-        requests: list[wire.AnyLocalizeQuery] = []
+        requests: list[wire.LocalizeQuery] = []
         for query in queries:
             request = _read_localize(query)
-            if isinstance(request, wire.AnyLocalizeQuery):
+            if isinstance(request, wire.LocalizeQuery):
                 singles.append(len(answers))
                 answers.append(b"")  # filled in below
                 requests.append(request)
+            elif isinstance(request, wire.LocalizeBatch):
+                answers.append(compute(partial(self._batch, request)))
             else:
-                answers.append(self._answer_alone(request))
+                answers.append(request)
         if requests:
-            for i, body in zip(singles, self._localize_each(requests), strict=True):
+            for i, body in zip(singles, self._localize(requests), strict=True):
                 answers[i] = body
         ok = 0
         for query, answer in zip(queries, answers, strict=True):
-            ok += _send(query, answer, reply_key)
+            ok += send(query, answer, reply_key)
         return ok
 
-    def _answer_alone(
-        self, request: wire.AnyLocalizeQuery | wire.LocalizeBatch | wire.ErrorReply
-    ) -> bytes | wire.ErrorReply:
-        """The reply body to one request read by :func:`_read_localize` (a refusal stays as it is); never raises."""
-        if isinstance(request, wire.ErrorReply):
-            return request
-        if isinstance(request, wire.LocalizeBatch):
-            return _compute(partial(self._engine.localize_batch, request))
-        return _compute(partial(self._engine.localize_json, request))
+    def _batch(self, request: wire.LocalizeBatch) -> bytes:
+        """A ``LocalizeBatch``'s reply body: every estimate, or the first query's error."""
+        return batch_json(self._engine.localize_json(request.queries))
 
-    def _localize_each(self, requests: list[wire.AnyLocalizeQuery]) -> list[bytes | wire.ErrorReply]:
-        """``engine.localize_each_json`` as reply bodies; never raises (a bug answers each query 500)."""
+    def _localize(self, requests: list[wire.LocalizeQuery]) -> list[bytes | wire.ErrorReply]:
+        """``engine.localize_json`` as reply bodies; never raises (a bug answers each query 500)."""
         try:
-            bodies = self._engine.localize_each_json(requests)
+            bodies = self._engine.localize_json(requests)
         except BearlocError as e:  # no model yet: the same reason for every one
-            return [_from_bearloc(e, "rejected").reply()] * len(requests)
+            return [from_bearloc(e, "rejected").reply()] * len(requests)
         except Exception:
             log.exception("zenoh: localize of %d queries failed", len(requests))
             return [INTERNAL_ERROR] * len(requests)
         answers: list[bytes | wire.ErrorReply] = []
         for body in bodies:
-            answers.append(body if isinstance(body, bytes) else _from_bearloc(body, "rejected").reply())
+            answers.append(body if isinstance(body, bytes) else from_bearloc(body, "rejected").reply())
         return answers
 
     def _count(self, key: str, ok: int, failed: int, started: float) -> None:
@@ -417,70 +384,16 @@ class ZenohNode:
         return self._engine.list_models()
 
 
-def _send(query: zenoh.Query, answer: bytes | wire.ErrorReply, key: zenoh.KeyExpr) -> bool:
-    """Reply to ``query`` (bytes with ``reply`` on ``key``, an ``ErrorReply`` with ``reply_err``), then finalise it.
-
-    ``key`` is the queryable's own key: a ``get`` on a wildcard (``bearloc/*``) then
-    gets each answer under the name of the queryable that sent it, not the
-    wildcard it asked for.
-
-    Whether the answer was not an error.  Never raises.  The final message follows
-    the reply with nothing in between, so zenoh can send both in one batch; the
-    caller's ``get()`` ends with it.
-    """
-    ok = isinstance(answer, bytes)
-    try:
-        if isinstance(answer, bytes):
-            query.reply(key, answer, encoding=_JSON)
-        else:
-            query.reply_err(answer.model_dump_json(), encoding=_JSON)
-    except zenoh.ZError as e:
-        log.debug("zenoh: reply on %s not sent: %s", query.key_expr, e)
-    try:
-        query.drop()
-    except Exception as e:  # as _quietly, without its call on every query
-        log.debug("zenoh: ignoring error while finalising a query: %s", e)
-    return ok
-
-
-def _read_localize(query: zenoh.Query) -> wire.AnyLocalizeQuery | wire.LocalizeBatch | wire.ErrorReply:
+def _read_localize(query: zenoh.Query) -> wire.LocalizeQuery | wire.LocalizeBatch | wire.ErrorReply:
     """The request in a localize query's payload, or the reply that refuses it.  Never raises: a bug reading it
     is logged and answered 500 (:data:`INTERNAL_ERROR`), the rest of its group as ever."""
     try:
-        return read_localize(_payload(query))
+        return read_localize(payload(query))
     except RejectedInputError as r:
         return r.reply()
     except Exception:
         log.exception("zenoh: reading a localize query failed")
         return INTERNAL_ERROR
-
-
-def _payload(query: zenoh.Query) -> bytes | None:
-    payload = query.payload
-    return payload.to_bytes() if payload is not None else None
-
-
-def _compute(fn: Callable[[], BaseModel | bytes]) -> bytes | wire.ErrorReply:
-    """``fn()`` as a reply body (a model serialised, bytes as they are), or the ``ErrorReply`` for its failure.
-
-    Never raises: an unexpected exception is logged and answered as a 500
-    without its details.
-    """
-    try:
-        answer = fn()
-        return answer if isinstance(answer, bytes) else answer.model_dump_json().encode()
-    except RejectedInputError as r:
-        return r.reply()
-    except BearlocError as e:
-        return _from_bearloc(e, "rejected").reply()
-    except Exception:
-        log.exception("zenoh: query failed")
-        return INTERNAL_ERROR
-
-
-def _from_bearloc(e: BearlocError, reason: str) -> RejectedInputError:
-    """A core error as a :class:`RejectedInputError` keeping its status hint and field."""
-    return RejectedInputError(reason, e.message, field=e.field, status=e.status)
 
 
 def _quietly(fn: Callable[[], object]) -> None:

@@ -36,13 +36,13 @@ from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, HTTPException, Request, Response
 from fastapi.responses import FileResponse, StreamingResponse
-from pydantic import BaseModel
 from starlette.concurrency import run_in_threadpool
 
 from service import wire
 from service.api.deps import get_engine
 from service.core.errors import BearlocError
 from service.engine import Engine
+from service.localize import Answer, EstimateFields
 
 router = APIRouter(tags=["dashboard"])
 
@@ -76,7 +76,7 @@ MAX_ROBOTS = 100
 class _RobotView:
     """What the dashboard knows of one robot."""
 
-    estimate: wire.Estimate | None = None
+    estimate: EstimateFields | None = None
     truth: tuple[float, float, int] | None = None
     hits: deque[bool] = field(default_factory=lambda: deque(maxlen=ROBOT_WINDOW))
 
@@ -103,11 +103,11 @@ class DashboardHub:
         self._encoded = ""  # the newest state document as JSON, for the streams
         engine.add_listener(self.on_event)
 
-    def on_event(self, kind: str, message: BaseModel) -> None:
+    def on_event(self, kind: str, message: object) -> None:
         """Engine listener: keep the newest estimate per robot, and the newest model."""
         with self._lock:
-            if kind == "estimate" and isinstance(message, wire.Estimate) and message.robot_id is not None:
-                self._robots.setdefault(message.robot_id, _RobotView()).estimate = message
+            if kind == "estimate" and isinstance(message, dict) and message.get("robot_id") is not None:
+                self._robots.setdefault(message["robot_id"], _RobotView()).estimate = message  # type: ignore[assignment]
             elif kind == "model" and isinstance(message, wire.ModelInfo):
                 self._model = message
 
@@ -155,7 +155,7 @@ class DashboardHub:
         if not queries:
             return
         try:
-            estimates = self._engine.localize_batch(wire.LocalizeBatch(queries=queries)).estimates
+            estimates = self._engine.localize(queries)
         except BearlocError:
             return  # the model went away or cannot score yet: no running accuracy this time
         k = len(wire.MEASURES) + 1
@@ -164,9 +164,9 @@ class DashboardHub:
                 truth = int(arrays.cells[i])
                 group = estimates[j * k : (j + 1) * k]
                 for measure, est in zip(wire.MEASURES, group, strict=False):
-                    self._running[measure].append(est.cell == truth)
+                    self._running[measure].append(_cell(est) == truth)
                 auto = group[-1]
-                self._robots.setdefault(arrays.robot_ids[i], _RobotView()).hits.append(auto.cell == truth)
+                self._robots.setdefault(arrays.robot_ids[i], _RobotView()).hits.append(_cell(auto) == truth)
 
     def _build_state(self, robots: wire.RobotList) -> dict[str, Any]:
         """The document a ``state`` event carries (caller holds ``_lock``)."""
@@ -184,7 +184,7 @@ class DashboardHub:
                     "truth": None
                     if view.truth is None
                     else {"x": view.truth[0], "y": view.truth[1], "cell": view.truth[2]},
-                    "estimate": None if est is None else est.model_dump(),
+                    "estimate": est,
                     "running": _share(view.hits),
                 }
             )
@@ -202,6 +202,11 @@ class DashboardHub:
         """``(version, the document as JSON)``: encoded once per version for every stream ("" before the first)."""
         with self._lock:
             return self.version, self._encoded
+
+
+def _cell(answer: Answer) -> int | None:
+    """The most probable cell of an answer (``None`` for a refusal)."""
+    return None if isinstance(answer, BearlocError) else answer["cell"]
 
 
 def _share(hits: deque[bool]) -> dict[str, float | int | None]:

@@ -162,10 +162,3 @@ def cells_engine(db: Path, **model: Any) -> Iterator[Engine]:
     finally:
         engine.close()
         store.close()
-
-
-def vectorised_json(engine: Engine, q: wire.AnyLocalizeQuery) -> bytes:
-    """``q`` answered through the engine's vectorised path (no one-query pass, no serialising shortcut), as JSON."""
-    snap = engine.snapshot
-    assert snap is not None
-    return engine._localize_one(snap, q).model_dump_json().encode()

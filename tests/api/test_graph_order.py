@@ -51,8 +51,8 @@ def test_a_stream_stored_out_of_order_is_ordered_by_its_time(tmp_path: Path) -> 
 
 
 def test_a_robot_with_a_row_without_time_keeps_its_stored_order() -> None:
-    from service.engine import _stream_time
+    from service.training import stream_time
 
     segments = np.array([0, 0, 1, 1, 1])
     t = np.array([2.0, 1.0, 7.0, np.nan, 5.0])  # robot 1 has a row without t: its rows keep the stored order
-    assert _stream_time(t, segments).tolist() == [2.0, 1.0, 0.0, 0.0, 0.0]
+    assert stream_time(t, segments).tolist() == [2.0, 1.0, 0.0, 0.0, 0.0]

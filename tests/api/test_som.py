@@ -27,6 +27,7 @@ from service.core.world import noisy_bearings, paper_world
 from service.engine import Engine
 from service.settings import Settings
 from service.store import Store
+from tests.answers import localize_all, localize_one
 from tests.api.servers import ThreadServer, settings_for, survey
 
 WORLD = paper_world()
@@ -104,16 +105,16 @@ def test_unlabelled_walk_gets_a_som_model_and_rebuilds_in_the_background_while_q
         first = engine.list_models()
         assert [m.version for m in first.models] == [1] and first.active == 1
         assert first.models[0].parts == ["graph", "som"]  # no labels: no cell model
-        est = engine.localize(wire.LocalizeQuery(bearings=obs[10].bearings))
+        est = localize_one(engine, wire.LocalizeQuery(bearings=obs[10].bearings))
         assert est.neuron is not None and 1 <= est.neuron <= 9
         assert est.neuron_probabilities is not None and len(est.neuron_probabilities) == 9
         assert abs(sum(est.neuron_probabilities) - 1.0) < 1e-9
         assert est.neuron == int(np.argmax(est.neuron_probabilities)) + 1
         assert (est.cell, est.probabilities, est.position) == (None, None, None)  # nothing maps neurons to the room
         assert est.metric == "mahalanobis" and est.model_version == 1
-        som_only = wire.LocalizeBatch(queries=[wire.LocalizeQuery(bearings=o.bearings) for o in obs[:5]])
-        dumped = [e.model_dump_json().encode() for e in engine.localize_batch(som_only).estimates]
-        assert engine.localize_each_json(som_only.queries) == dumped  # the serialised path of a SOM-only model
+        som_only = [wire.LocalizeQuery(bearings=o.bearings) for o in obs[:5]]
+        dumped = [e.model_dump_json().encode() for e in localize_all(engine, som_only)]
+        assert engine.localize_json(som_only) == dumped  # the serialised answers of a SOM-only model
 
         # queries keep answering (from version 1) while version 2 is trained in the background
         answers: list[wire.Estimate] = []
@@ -126,15 +127,13 @@ def test_unlabelled_walk_gets_a_som_model_and_rebuilds_in_the_background_while_q
             while not stop.is_set():
                 try:
                     busy = engine.retraining
-                    batch = engine.localize_batch(
-                        wire.LocalizeBatch(queries=[wire.LocalizeQuery(bearings=list(r)) for r in query_rows])
-                    )
-                    answers.extend(batch.estimates)
+                    batch = localize_all(engine, [wire.LocalizeQuery(bearings=list(r)) for r in query_rows])
+                    answers.extend(batch)
                     answers.append(
-                        engine.localize(wire.LocalizeQuery(bearings=list(query_rows[0]), metric="euclidean"))
+                        localize_one(engine, wire.LocalizeQuery(bearings=list(query_rows[0]), metric="euclidean"))
                     )
                     if busy and engine.retraining:
-                        during.append(batch.estimates[0].model_version)
+                        during.append(batch[0].model_version)
                 except BaseException as exc:  # every failure is a test failure
                     errors.append(exc)
 
@@ -154,7 +153,7 @@ def test_unlabelled_walk_gets_a_som_model_and_rebuilds_in_the_background_while_q
         report = engine.report(2)
         assert report["parts"] == ["graph", "som"] and report["watermark"] == 600
         assert report["som"]["n_neurons"] == 9 and report["som"]["calibrated"] is False
-        assert engine.localize(wire.LocalizeQuery(bearings=obs[0].bearings)).model_version == 2
+        assert localize_one(engine, wire.LocalizeQuery(bearings=obs[0].bearings)).model_version == 2
 
         # the unsupervised cells are places on the ground: most rows of a neuron lie in one world cell
         snap = engine.snapshot
@@ -168,17 +167,17 @@ def test_som_model_is_restored_exactly_after_a_restart(tmp_path: Path) -> None:
     settings = settings_for(tmp_path / "db.sqlite", graph=GRAPH)
     _, X = walk_data(300, seed=5)
     _, Q = walk_data(20, seed=6)
-    queries = wire.LocalizeBatch(queries=[wire.LocalizeQuery(bearings=list(q), metric="naive_bayes") for q in Q])
+    queries = [wire.LocalizeQuery(bearings=list(q), metric="naive_bayes") for q in Q]
     with running_engine(settings) as engine:
         engine.observe_many(observations(X))
         trained = engine.train(wire.TrainRequest())
         assert trained.parts == ["graph", "som"] and trained.n_observations == 0
-        before = engine.localize_batch(queries)
+        before = localize_all(engine, queries)
         info = engine.som_info(trained.version)
     with running_engine(settings) as engine:
         snap = engine.snapshot
         assert snap is not None and snap.som is not None and snap.parts == ["graph", "som"]
-        after = engine.localize_batch(queries)
+        after = localize_all(engine, queries)
         assert after == before  # same neuron probabilities to the last bit, same unknown flags
         assert engine.som_info(trained.version) == info
     assert info.n_neurons == 9 and (info.rows, info.cols) == (3, 3)
@@ -197,8 +196,7 @@ def test_a_few_surveyed_positions_calibrate_the_som_to_cells_and_positions(tmp_p
         info = engine.som_info(trained.version)
         assert info.calibrated and info.purity is not None
         truth, Q = walk_data(200, seed=22)
-        batch = engine.localize_batch(wire.LocalizeBatch(queries=[wire.LocalizeQuery(bearings=list(q)) for q in Q]))
-        est = batch.estimates
+        est = localize_all(engine, [wire.LocalizeQuery(bearings=list(q)) for q in Q])
         assert all(e.cell is not None and e.position is not None and e.probabilities is not None for e in est)
         assert all(abs(sum(e.probabilities or []) - 1.0) < 1e-9 for e in est)
         error = np.array(
@@ -217,16 +215,14 @@ def test_cell_model_answers_carry_the_neuron_too(tmp_path: Path) -> None:
         assert trained.parts == ["cells", "graph", "som"]
         q = survey(1, seed=9)[0]["bearings"]
         for metric in ("auto", *wire.MEASURES):
-            est = engine.localize(wire.LocalizeQuery(bearings=q, metric=metric))  # type: ignore[arg-type]
+            est = localize_one(engine, wire.LocalizeQuery(bearings=q, metric=metric))  # type: ignore[arg-type]
             assert est.cell is not None and est.neuron is not None and est.neuron_probabilities is not None
             snap = engine.snapshot
             assert snap is not None and snap.som is not None
             P, _ = snap.som.neuron_proba(np.asarray([q]), est.metric, settings.model.unknown_level)
             assert est.neuron_probabilities == P[0].tolist()  # the same measure as the cell estimate
-            b = wire.LocalizeBatch(queries=[wire.LocalizeQuery(bearings=q, metric=metric)] * 3)  # type: ignore[arg-type]
-            assert engine.localize_each_json(b.queries) == [
-                e.model_dump_json().encode() for e in engine.localize_batch(b).estimates
-            ]
+            three = [wire.LocalizeQuery(bearings=q, metric=metric)] * 3  # type: ignore[arg-type]
+            assert engine.localize_json(three) == [e.model_dump_json().encode() for e in localize_all(engine, three)]
         assert engine.som_info(trained.version).calibrated  # survey rows are labelled
 
 
@@ -240,7 +236,7 @@ def test_no_som_when_disabled_and_409_without_labels(tmp_path: Path) -> None:
         engine.observe_many([wire.Observation(**o) for o in survey(15)])  # type: ignore[arg-type]
         trained = engine.train(wire.TrainRequest())
         assert trained.parts == ["cells", "graph"]
-        est = engine.localize(wire.LocalizeQuery(bearings=list(X[0])))
+        est = localize_one(engine, wire.LocalizeQuery(bearings=list(X[0])))
         assert est.neuron is None and est.neuron_probabilities is None
         assert engine.report(trained.version)["som"] == {"note": "SOM disabled in settings (graph.som=false)"}
 

@@ -15,6 +15,7 @@ from service import wire, zenoh_node
 from service.core.errors import BearlocError
 from service.engine import Engine
 from service.zenoh_node import LOCALIZE_COALESCE
+from tests.answers import localize_all, localize_one
 
 from .conftest import (
     DEADLINE_S,
@@ -38,7 +39,7 @@ GOOD = {"bearings": BEARINGS}
 def test_localize_answers_the_same_estimate_as_the_engine(trained: Service, client: zenoh.Session) -> None:
     reply = ask(client, wire.localize_key(), json.dumps({**GOOD, "robot_id": "r1"}))
     got = wire.Estimate.model_validate(ok_json(reply))
-    assert got == trained.engine.localize(wire.LocalizeQuery(bearings=BEARINGS, robot_id="r1"))
+    assert got == localize_one(trained.engine, wire.LocalizeQuery(bearings=BEARINGS, robot_id="r1"))
     assert 1 <= got.cell <= 15
     assert sum(got.probabilities) == pytest.approx(1.0)
     assert got.model_version == trained.engine.list_models().active
@@ -50,7 +51,9 @@ def test_localize_batch_answers_in_order(trained: Service, client: zenoh.Session
         {"bearings": o.bearings, "metric": m} for o, m in zip(survey(1, seed=5)[:6], wire.MEASURES * 2, strict=True)
     ]
     got = wire.EstimateBatch.model_validate(ok_json(ask(client, wire.localize_key(), json.dumps({"queries": queries}))))
-    assert got == trained.engine.localize_batch(wire.LocalizeBatch.model_validate({"queries": queries}))
+    assert got.estimates == localize_all(
+        trained.engine, wire.LocalizeBatch.model_validate({"queries": queries}).queries
+    )
     assert [e.metric for e in got.estimates] == list(wire.MEASURES * 2)
 
 
@@ -89,7 +92,7 @@ def test_query_workers_answer_whether_they_poll_or_block(tmp_path: Path, poll_us
                 got = wire.Estimate.model_validate(
                     ok_json(ask(session, wire.localize_key(), json.dumps({"bearings": bearings})))
                 )
-                assert got == svc.engine.localize(wire.LocalizeQuery(bearings=bearings))
+                assert got == localize_one(svc.engine, wire.LocalizeQuery(bearings=bearings))
             listed = wire.ModelList.model_validate(ok_json(ask(session, wire.models_key())))
             assert listed.active == svc.engine.list_models().active
     finally:
@@ -166,26 +169,23 @@ def _hold_then_pile_up(
     The first query, answered alone, waits on a gate in ``engine.localize_json``,
     so every later query piles up in the worker's channel; a ``bearloc/models``
     query answered afterwards proves they have all arrived (one link, in order).
-    The group sizes are those of the worker's ``engine.localize_each_json`` calls.
+    The group sizes are those of the worker's later ``engine.localize_json`` calls.
     """
     gate, first_in = threading.Event(), threading.Event()
-    real_one, real_each = engine.localize_json, engine.localize_each_json
+    real = engine.localize_json
     group_sizes: list[int] = []
 
-    def held(query: wire.LocalizeQuery) -> bytes:
-        first_in.set()
-        gate.wait(DEADLINE_S)  # hold the worker so the next queries pile up in its channel
-        return real_one(query)
-
     def spy(queries: list[wire.LocalizeQuery]) -> list[bytes | BearlocError]:
-        group_sizes.append(len(queries))
-        return real_each(queries)
+        if not first_in.is_set():
+            first_in.set()
+            gate.wait(DEADLINE_S)  # hold the worker so the next queries pile up in its channel
+        else:
+            group_sizes.append(len(queries))
+        return real(queries)
 
-    monkeypatch.setattr(engine, "localize_json", held)
-    monkeypatch.setattr(engine, "localize_each_json", spy)
+    monkeypatch.setattr(engine, "localize_json", spy)
     first = client.get(wire.localize_key(), payload=json.dumps(GOOD), timeout=DEADLINE_S)
     assert first_in.wait(DEADLINE_S)
-    monkeypatch.setattr(engine, "localize_json", real_one)
     pending = [client.get(wire.localize_key(), payload=b, timeout=DEADLINE_S) for b in bodies]
     ask(client, wire.models_key())
     gate.set()
@@ -217,7 +217,8 @@ def test_waiting_queries_are_scored_together_each_with_exactly_its_own_answer(
         elif with_bad and i == 5:
             assert "not JSON" in err_json(reply).error
         else:  # scored among the others, yet bit for bit the engine's answer to it alone
-            assert ok_json(reply) == trained.engine.localize(wire.LocalizeQuery.model_validate_json(body)).model_dump()
+            expected = localize_one(trained.engine, wire.LocalizeQuery.model_validate_json(body))
+            assert ok_json(reply) == expected.model_dump()
     # one scoring call per group the worker took (at most LOCALIZE_COALESCE), holding every parseable query
     assert sum(group_sizes) == n - int(with_bad) and max(group_sizes) <= LOCALIZE_COALESCE
     assert len(group_sizes) == (1 if n <= LOCALIZE_COALESCE else 2)
@@ -243,7 +244,8 @@ def test_unreadable_json_in_a_group_is_refused_alone_and_the_others_answered(
             err = err_json(reply)
             assert (err.status, "not JSON" in err.error) == (422, True)
         else:
-            assert ok_json(reply) == trained.engine.localize(wire.LocalizeQuery.model_validate_json(body)).model_dump()
+            expected = localize_one(trained.engine, wire.LocalizeQuery.model_validate_json(body))
+            assert ok_json(reply) == expected.model_dump()
 
 
 def test_a_query_that_fails_to_parse_on_a_bug_is_answered_500_alone(
@@ -273,17 +275,23 @@ def test_distance_refuses_unreadable_json_as_not_json(trained: Service, client: 
 def test_a_localize_failure_answers_500_and_the_worker_goes_on(
     trained: Service, client: zenoh.Session, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    expected = json.loads(trained.engine.localize_json(wire.LocalizeQuery(bearings=BEARINGS)))
+    expected = localize_one(trained.engine, wire.LocalizeQuery(bearings=BEARINGS)).model_dump()
+    real = trained.engine.localize_json
 
     def broken(*args: object) -> NoReturn:
         raise RuntimeError("a bug")
 
-    monkeypatch.setattr(trained.engine, "localize_json", broken)  # a lone query is answered by localize_json
+    monkeypatch.setattr(trained.engine, "localize_json", broken)
     err = err_json(ask(client, wire.localize_key(), json.dumps(GOOD)))
     assert (err.status, err.error) == (500, "internal error")  # no internals leak to the caller
-    monkeypatch.undo()
-    # a group is answered by localize_each_json: every query of it gets the 500
-    monkeypatch.setattr(trained.engine, "localize_each_json", broken)
+    # a group: every query of it gets the 500
+    calls: list[int] = []
+
+    def broken_after_the_first(queries: list[wire.LocalizeQuery]) -> list[bytes | BearlocError]:
+        calls.append(len(queries))
+        return broken() if len(calls) > 1 else real(queries)
+
+    monkeypatch.setattr(trained.engine, "localize_json", broken_after_the_first)
     replies, group_sizes = _hold_then_pile_up(trained.engine, client, monkeypatch, _bodies(3))
     assert group_sizes == [3]
     assert [(err_json(r).status, err_json(r).error) for (r,) in replies] == [(500, "internal error")] * 3
@@ -314,5 +322,5 @@ def test_a_wildcard_get_gets_each_answer_on_its_queryables_own_key(trained: Serv
     answers = {str(r.ok.key_expr): r.ok.payload.to_bytes() for r in replies if r.ok is not None}
     assert set(answers) == {wire.localize_key(), wire.models_key()}
     estimate = wire.Estimate.model_validate_json(answers[wire.localize_key()])
-    assert estimate == trained.engine.localize(wire.LocalizeQuery(bearings=BEARINGS))
+    assert estimate == localize_one(trained.engine, wire.LocalizeQuery(bearings=BEARINGS))
     assert sum(r.err is not None for r in replies) == 1  # distance: not a DistanceQuery

@@ -11,7 +11,7 @@ from service import wire
 from service.api.deps import get_engine, json_response
 from service.api.openapi import STORE_UNAVAILABLE
 from service.engine import Engine
-from service.store import StoreReadOnlyError
+from service.store import StoreReadOnlyError, StoreUnavailableError
 from service.telemetry import CONTENT_TYPE
 
 router = APIRouter(tags=["service"])
@@ -62,8 +62,8 @@ def readyz(engine: EngineDep) -> Response:
         serving = "no model active" if snap is None else f"serving reads from model version {snap.version}"
         reply = wire.ErrorReply(error=f"store read-only: {exc}; {serving}", field="store", status=503)
         return json_response(reply, status_code=503)
-    except Exception as exc:  # any store failure means "not ready", with its kind
-        reply = wire.ErrorReply(error=f"store unavailable: {type(exc).__name__}: {exc}", status=503)
+    except StoreUnavailableError as exc:  # any other store failure means "not ready", with its reason
+        reply = wire.ErrorReply(error=exc.message, field="store", status=503)
         return json_response(reply, status_code=503)
     snap = engine.snapshot
     body = {"ready": True, "model_version": None if snap is None else snap.version}

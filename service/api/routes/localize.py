@@ -11,7 +11,9 @@ from service import wire
 from service.api.body import parse_model, parse_one_or_batch
 from service.api.deps import get_engine, json_response
 from service.api.openapi import body_of
+from service.core.errors import BearlocError
 from service.engine import Engine
+from service.localize import batch_json
 
 router = APIRouter(tags=["localize"])
 
@@ -41,25 +43,15 @@ async def localize(request: Request) -> Response:
     engine: Engine = runtime.engine
     q = parse_one_or_batch(await request.body(), wire.LocalizeQuery, wire.LocalizeBatch, "queries")
     if isinstance(q, wire.LocalizeBatch):
-        limit = runtime.settings.api.inline_localize_max
-        if len(q.queries) > limit:
-            return json_response(await run_in_threadpool(engine.localize_batch, q))
-        return json_response(engine.localize_batch(q))
-    return Response(content=engine.localize_json(q), media_type="application/json")
-
-
-def answer_one(engine: Engine, raw: bytes) -> bytes:
-    """The JSON answer to a body holding ONE strict-JSON ``LocalizeQuery``, as :func:`localize` answers it.
-
-    The fast path :class:`~service.api.fast_localize.LocalizeFastPath` calls this for a
-    ``POST /localize`` without the routing stack.  It raises for everything else
-    (a batch, a body :func:`parse_one_or_batch` decodes leniently, any invalid
-    input, no model); the caller then hands the request to the app, whose route
-    answers it as before, errors included.
-    """
-    if wire.may_be_batch(raw):
-        raise ValueError("a batch: answered by the route")
-    return engine.localize_json(wire.read_localize_query(raw))
+        if len(q.queries) > runtime.settings.api.inline_localize_max:  # a large batch leaves the event loop free
+            body = await run_in_threadpool(lambda: batch_json(engine.localize_json(q.queries)))
+        else:
+            body = batch_json(engine.localize_json(q.queries))
+        return Response(content=body, media_type="application/json")
+    (answer,) = engine.localize_json([q])
+    if isinstance(answer, BearlocError):
+        raise answer
+    return Response(content=answer, media_type="application/json")
 
 
 @router.post(

@@ -1,0 +1,261 @@
+"""Training: build a new model version of the world from the stored observations (no threads, no state).
+
+:meth:`Trainer.build` reads the store up to its newest observation and builds
+every part the data allows: ``cells`` (per-cell statistics of the labelled
+observations, streamed in chunks so memory stays bounded by one chunk),
+``graph`` (the geodesic graph over observations that see every landmark, one
+stream per robot) and ``som`` (a SOM with the graph's metric).  It returns an
+unstored :class:`~service.snapshot.Snapshot` whose metadata holds the report
+(held-out accuracy and confusion per measure, counts per cell, why a part is
+missing); storing and activating it is the engine's job.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+from collections.abc import Iterator
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from service import wire
+from service.core.classifier import CellClassifier
+from service.core.errors import BearlocError, InvalidInputError, NotReadyError
+from service.core.graph import GeodesicGraph, build_graph
+from service.core.som_model import SomModel
+from service.core.world import World
+from service.settings import Settings
+from service.snapshot import ClassifierOptions, Snapshot
+from service.som_summary import som_summary
+from service.store import ObservationArrays, Store
+from service.streamed_training import LabelledPass, accumulate, held_out_confusion
+
+#: when accuracies tie, the simpler measure wins
+_MEASURE_ORDER: tuple[str, ...] = wire.MEASURES
+
+#: fewest rows a robot needs among the graph's observations for its stream to count (the walk metric learns its
+#: step statistics from consecutive rows)
+MIN_STREAM_ROWS = 3
+
+
+@dataclass(frozen=True)
+class _GraphRows:
+    """The stored rows a graph was built from, in vertex order: raw bearings ``(n, L)``, cells ``(n,)`` (0 = none),
+    positions ``(n, 2)`` (NaN = none)."""
+
+    X: NDArray[np.float64]
+    cells: NDArray[np.int64]
+    positions: NDArray[np.float64]
+
+
+def warm_graph(graph: GeodesicGraph) -> None:
+    """Compute a graph's lazily cached all-pairs distances now, before readers share it."""
+    _ = graph.distances_
+
+
+class Trainer:
+    """Builds model versions of ``world`` from ``store`` under ``settings``."""
+
+    def __init__(self, store: Store, settings: Settings, world: World, options: ClassifierOptions) -> None:
+        self.store = store
+        self.settings = settings
+        self.world = world
+        self.options = options
+
+    def labelled_chunks(self, *, after_id: int = 0, upto_id: int | None = None) -> Iterator[ObservationArrays]:
+        """Labelled rows of this world, ``after_id < id <= upto_id``, oldest first, ``model.read_chunk_rows`` a time."""
+        return self.store.iter_observation_arrays(
+            self.world.n_landmarks,
+            chunk_rows=self.settings.model.read_chunk_rows,
+            after_id=after_id,
+            upto_id=upto_id,
+            labelled=True,
+        )
+
+    def build(self) -> Snapshot:
+        """A new, unstored version from every stored observation (watermark = the newest one's id).
+
+        NotReadyError (409) when neither a cell model nor a SOM can be built, saying why.
+        """
+        upto = self.store.max_observation_id()
+        labelled = self._labelled_pass(upto)  # streamed: memory bounded by one chunk, whatever is stored
+        stats, n_labelled = labelled.stats, labelled.n_rows
+        cells_ok = n_labelled > 0 and bool(self.options.build(stats).usable_.any())
+        graph, graph_note, rows = self._graph(upto)
+        som, som_note = self._som(graph, rows)
+        if not cells_ok and som is None:
+            raise self._not_enough(labelled, graph_note or som_note)
+        if cells_ok:
+            report = self._held_out_report(labelled, upto)
+        else:
+            report = {"n_train": 0, "n_held_out": 0, "note": "no cell model (too few labelled rows): SOM only"}
+        accuracy: dict[str, float] = report.get("accuracy", {})
+        # auto: the cell model's best measure; a SOM-only model uses Mahalanobis on its neurons
+        best: str = self.settings.model.default_metric if cells_ok else "mahalanobis"
+        if accuracy:
+            best = max(_MEASURE_ORDER, key=lambda m: (accuracy.get(m, -1.0), -_MEASURE_ORDER.index(m)))
+        report["counts"] = stats.counts.astype(int).tolist()
+        if graph_note:
+            report["graph"] = graph_note
+        if som is not None:
+            report["som"] = {k: v for k, v in som_summary(som).items() if k != "neurons"}
+        elif som_note and graph is not None:
+            report["som"] = {"note": som_note}
+        meta: dict[str, Any] = {
+            "created": time.time(),
+            "n_observations": n_labelled,
+            "accuracy": accuracy,
+            "best_metric": best,
+            "watermark": upto,
+            "world": self.world.name,
+            "report": report,
+        }
+        if som is not None:
+            meta["som"] = som_summary(som)
+        return Snapshot.build(self.world, stats, self.options, graph=graph, som=som, meta=meta)
+
+    def _not_enough(self, labelled: LabelledPass, no_som: str | None) -> NotReadyError:
+        """Why no version can be built: too few labelled rows (which landmarks are never seen), and no SOM."""
+        stats, n_labelled = labelled.stats, labelled.n_rows
+        why_no_som = f"; no SOM either ({no_som})"
+        if n_labelled == 0:
+            return NotReadyError(
+                "no labelled observations stored yet (send observations with a position or cell)" + why_no_som
+            )
+        never = [j + 1 for j in range(stats.n_landmarks) if not stats.seen_counts[:, j].any()]
+        blind = f"; landmark {', '.join(map(str, never))} is seen in none of them" if never else ""
+        return NotReadyError(
+            f"not enough labelled observations: no cell has model.min_samples={self.options.min_samples} "
+            f"of every landmark and landmark pair yet; {n_labelled} labelled rows stored{blind}" + why_no_som
+        )
+
+    def _labelled_pass(self, upto: int) -> LabelledPass:
+        """Statistics of every labelled row up to ``upto`` and of the training side of the held-out split.
+
+        A row is held out when a seeded hash of its row id falls below
+        ``model.holdout_fraction`` (:func:`service.streamed_training.held_out_mask`,
+        seed ``model.holdout_seed``): reproducible, and decidable chunk by chunk.
+        """
+        m = self.settings.model
+        return accumulate(
+            self.labelled_chunks(upto_id=upto),
+            self.world.n_cells,
+            self.world.n_landmarks,
+            fraction=m.holdout_fraction,
+            seed=m.holdout_seed,
+        )
+
+    def _held_out_report(self, labelled: LabelledPass, upto: int) -> dict[str, Any]:
+        """Accuracy per measure and confusion matrices on the held-out split (empty when too little data).
+
+        The classifier trained on the training side scores the held-out rows
+        in a second streamed pass; accuracy is the confusion matrix's trace over its total.
+        """
+        if not labelled.has_split:
+            return {"n_train": labelled.n_rows, "n_held_out": 0}
+        n_hold = labelled.n_held_out
+        report: dict[str, Any] = {"n_train": labelled.n_rows - n_hold, "n_held_out": n_hold}
+        o = self.options
+        clf = CellClassifier.from_stats(labelled.train_stats, reg=o.reg, min_samples=o.min_samples, priors=o.priors)
+        m = self.settings.model
+        try:
+            matrices = held_out_confusion(
+                clf,
+                self.labelled_chunks(upto_id=upto),
+                wire.MEASURES,
+                fraction=m.holdout_fraction,
+                seed=m.holdout_seed,
+            )
+        except NotReadyError as exc:  # no cell has enough training rows in the split
+            report["note"] = f"no held-out accuracy: {exc.message}"
+            return report
+        report["accuracy"] = {metric: float(np.trace(c)) / n_hold for metric, c in matrices.items()}
+        report["confusion"] = {metric: c.astype(int).tolist() for metric, c in matrices.items()}
+        return report
+
+    def _graph(self, upto: int) -> tuple[GeodesicGraph | None, str | None, _GraphRows | None]:
+        """Build the geodesic graph part from stored observations when allowed; ``(graph, why not, its rows)``.
+
+        Vertices are the newest ``graph.max_observations`` observations that see
+        every landmark (labelled or not), grouped into one stream per robot, in
+        the order of the robot's ``t`` when every one of its rows carries one
+        (ties and robots without ``t`` in the order the rows were stored: with
+        several ingest workers that order may differ from the robot's); labelled
+        positions give the metre scale when ``graph.step`` is unset.
+        """
+        gs = self.settings.graph
+        if not gs.enabled:
+            return None, "graph disabled in settings", None
+        # only the rows used: SQLite filters complete rows and stops after the newest max_observations
+        data = self.store.observation_arrays(
+            self.world.n_landmarks, upto_id=upto, complete=True, newest=gs.max_observations
+        )
+        per_robot = Counter(data.robot_ids)
+        # a robot with fewer than MIN_STREAM_ROWS rows here has no walk to learn steps from: its rows are left out
+        complete = np.array(
+            [i for i, r in enumerate(data.robot_ids) if per_robot[r] >= MIN_STREAM_ROWS], dtype=np.int64
+        )
+        if complete.size < gs.min_observations:
+            short = len(data) - complete.size
+            why = f" ({short} of them from robots with fewer than {MIN_STREAM_ROWS} rows, left out)" if short else ""
+            note = f"{complete.size} complete observations{why} < graph.min_observations={gs.min_observations}"
+            return None, note, None
+        robots = sorted({data.robot_ids[i] for i in complete})
+        index = {r: k for k, r in enumerate(robots)}
+        segments = np.array([index[data.robot_ids[i]] for i in complete], dtype=np.int64)
+        order = np.lexsort((complete, stream_time(data.t[complete], segments), segments))  # one stream per robot
+        rows = complete[order]
+        try:
+            graph = build_graph(
+                data.X[rows], segments=segments[order], positions=data.positions[rows], method=gs.method, step=gs.step
+            )
+        except InvalidInputError as exc:  # data the graph method cannot use: the other parts still train
+            return None, f"no graph: {exc.message}", None
+        warm_graph(graph)
+        return graph, None, _GraphRows(data.X[rows], data.cells[rows], data.positions[rows])
+
+    def _som(self, graph: GeodesicGraph | None, rows: _GraphRows | None) -> tuple[SomModel | None, str | None]:
+        """Fit the SOM part on ``graph`` when allowed; ``(som, why not)``.
+
+        The grid is ``graph.som_rows x graph.som_cols`` (the world's cell grid
+        by default); labelled rows among the graph's calibrate neurons to cells.
+        """
+        gs = self.settings.graph
+        if graph is None or rows is None:
+            return None, "no graph to fit a SOM on"
+        if not gs.som:
+            return None, "SOM disabled in settings (graph.som=false)"
+        n_rows, n_cols = gs.som_rows or self.world.rows, gs.som_cols or self.world.cols
+        if graph.n_vertices < n_rows * n_cols:
+            return None, f"{graph.n_vertices} graph vertices < {n_rows * n_cols} SOM neurons"
+        o = self.options
+        try:
+            som = SomModel.fit(
+                graph,
+                rows.X,
+                rows=n_rows,
+                cols=n_cols,
+                n_cells=self.world.n_cells,
+                cells=rows.cells,
+                positions=rows.positions,
+                epochs=gs.som_epochs,
+                random_seed=gs.som_seed,
+                reg=o.reg,
+                min_samples=o.min_samples,
+                priors=o.priors,
+            )
+        except BearlocError as exc:
+            return None, f"no SOM: {exc.message}"
+        if not som.classifier.fitted_.any_usable:
+            return None, f"no SOM neuron has model.min_samples={o.min_samples} training rows"
+        return som, None
+
+
+def stream_time(t: NDArray[np.float64], segments: NDArray[np.int64]) -> NDArray[np.float64]:
+    """The key that orders each stream's rows (after its segment): the robot's ``t`` where every row of that
+    segment has a finite one, else 0 (the rows then keep the order they were stored in). ``(m,)`` seconds."""
+    timeless = np.unique(segments[~np.isfinite(t)])
+    return np.where(np.isin(segments, timeless), 0.0, t)
