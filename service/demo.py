@@ -310,8 +310,20 @@ class Demo:
                 f"last trained model v{m.version} on {m.n_observations} observations; held-out accuracy: {acc}"
             )
         lines.append(f"observations ingested: {self.n_observations}")
-        lines.append("exit statuses: " + ", ".join(f"{name} {code}" for name, code in codes))
+        lines.append(_stop_line(codes))
         return "\n".join(lines)
+
+
+def _stopped_cleanly(code: int) -> bool:
+    """Whether a child's exit status is a clean stop: 0, or ended by the demo's own SIGTERM / SIGINT."""
+    return code in (0, -signal.SIGTERM, -signal.SIGINT)
+
+
+def _stop_line(codes: Sequence[tuple[str, int]]) -> str:
+    """The summary's last line: ``stopped cleanly: ...`` naming every process, or which ones failed and how."""
+    names = ", ".join(name for name, _ in codes)
+    failed = [f"{name} (exit status {code})" for name, code in codes if not _stopped_cleanly(code)]
+    return f"failed to stop cleanly: {', '.join(failed)}" if failed else f"stopped cleanly: {names}"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -372,8 +384,7 @@ def run(args: argparse.Namespace) -> int:
             codes = demo.stop_all()
     print()
     print(demo.summary(codes), flush=True)
-    clean = all(code in (0, -signal.SIGTERM, -signal.SIGINT) for _, code in codes)
-    return 0 if clean else 1
+    return 0 if all(_stopped_cleanly(code) for _, code in codes) else 1
 
 
 def main() -> int:

@@ -66,7 +66,7 @@ def _leaf_fields(model: type[BaseModel], prefix: str = "") -> Iterator[tuple[str
 
 
 def _documented_default(cell: str, default: object) -> object:
-    """The README's rendering of a default (``null``, ``true``, JSON lists, plain text), as a comparable value."""
+    """The settings doc's rendering of a default (``null``, ``true``, JSON lists, plain text), as a comparable value."""
     if cell == "null":
         return None
     if isinstance(default, bool):
@@ -80,19 +80,19 @@ def _documented_default(cell: str, default: object) -> object:
     return cell
 
 
-def test_the_readme_documents_every_setting_with_its_environment_variable_and_default() -> None:
-    readme = (Path(__file__).resolve().parents[2] / "README.md").read_text()
+def test_the_settings_doc_documents_every_setting_with_its_environment_variable_and_default() -> None:
+    doc = (Path(__file__).resolve().parents[2] / "docs" / "settings.md").read_text()
     rows = {
         m[1]: (m[2], m[3])
-        for m in re.finditer(r"^\| `([a-z_.]+)` \| `(BEARLOC_[A-Z_]+)` \| `([^`]*)` \|", readme, re.M)
+        for m in re.finditer(r"^\| `([a-z_.]+)` \| `(BEARLOC_[A-Z_]+)` \| `([^`]*)` \|", doc, re.M)
     }
     for name, field in _leaf_fields(Settings):
-        assert name in rows, f"README settings table lacks {name}"
+        assert name in rows, f"docs/settings.md lacks {name}"
         env, cell = rows[name]
         assert env == "BEARLOC_" + name.upper().replace(".", "__")
         default = field.get_default(call_default_factory=True)
         assert _documented_default(cell, default) == default, (
-            f"{name}: README says {cell!r}, the default is {default!r}"
+            f"{name}: docs/settings.md says {cell!r}, the default is {default!r}"
         )
 
 

@@ -62,7 +62,7 @@ def test_demo_seconds_ends_by_itself_with_a_summary_table(tmp_path: Path) -> Non
     rows = summary_rows(text)
     assert set(rows) == {"s1", "s2", "l1", "l2"}
     assert [rows[r][1] for r in ("s1", "s2", "l1", "l2")] == ["survey", "survey", "localize", "localize"]
-    assert re.search(r"exit statuses: s1 0, s2 0, l1 0, l2 0, service (0|-15)", text)
+    assert text.rstrip().splitlines()[-1] == "stopped cleanly: s1, s2, l1, l2, service"
     pids = started_pids(text)
     assert set(pids) == {"service", "s1", "s2", "l1", "l2"}
     assert all(gone(pid) for pid in pids.values())
