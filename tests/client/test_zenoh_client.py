@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import pytest
+import zenoh
 
 from client.errors import InvalidInputError, NotReadyError, TransportError
 from client.http import HttpClient
 from client.zenoh_client import ZenohClient
-from client.zenoh_config import config_dict
+from client.zenoh_config import config_dict, session_config
 from service import wire
 from sim_robot.publisher import RobotLink
 from tests.client.test_http_client import centre_bearings
@@ -70,9 +71,13 @@ def test_a_malformed_endpoint_is_a_transport_error() -> None:
 def test_zenohs_own_timeout_is_a_transport_error_not_a_refusal(fresh: ServiceThread) -> None:
     """A queryable that never answers: zenoh ends the get with its own error reply ("Timeout"), which is no
     answer from the service, so no ServiceError with a made-up status."""
-    with ZenohClient([fresh.zenoh_endpoint], prefix="silent", timeout=0.5) as zc:
+    silent = f"tcp/127.0.0.1:{free_port()}"
+    with (
+        zenoh.open(session_config([], [silent])) as other,
+        ZenohClient([fresh.zenoh_endpoint, silent], prefix="silent", timeout=0.5) as zc,
+    ):
         held: list[object] = []
-        queryable = zc._session.declare_queryable("silent/models", held.append)  # keeps every query, answers none
+        queryable = other.declare_queryable("silent/models", held.append)  # keeps every query, answers none
         try:
             with pytest.raises(TransportError) as err:
                 zc.models()
