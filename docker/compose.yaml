@@ -1,13 +1,23 @@
 # bearloc on a zenoh router:  docker compose -f docker/compose.yaml up --build
 # Dashboard: http://localhost:8000/   API docs: http://localhost:8000/docs
+# Host ports: BEARLOC_HTTP_PORT (REST, default 8000), BEARLOC_ZENOH_PORT (router, default 7447),
+# published on BEARLOC_BIND (default 0.0.0.0, every interface; 127.0.0.1 for this machine only).
 #
 # Every zenoh session here is a *client* of the router (mode client, one
 # explicit tcp endpoint, no multicast scouting), so all traffic goes through
 # the router and nothing depends on container-to-container peer links.
 
+# Every service of the bearloc image: `service` builds it, the others run it
+# with `pull_policy: never` (the image is local; Compose v2 would otherwise try
+# to pull bearloc:latest from a registry). The image has no HEALTHCHECK: only
+# `service` has one, below.
 x-bearloc: &bearloc
   image: bearloc:latest
   restart: unless-stopped
+
+x-bearloc-run: &bearloc-run
+  <<: *bearloc
+  pull_policy: never
 
 services:
   router:
@@ -17,7 +27,7 @@ services:
     volumes:
       - ./zenoh-router.json5:/etc/zenoh/router.json5:ro
     ports:
-      - "7447:7447"
+      - "${BEARLOC_BIND:-0.0.0.0}:${BEARLOC_ZENOH_PORT:-7447}:7447"
 
   service:
     <<: *bearloc
@@ -35,21 +45,28 @@ services:
     volumes:
       - bearloc-data:/data
     ports:
-      - "8000:8000"
+      - "${BEARLOC_BIND:-0.0.0.0}:${BEARLOC_HTTP_PORT:-8000}:8000"
+    # Liveness of the REST front (/healthz); the trainer waits for it (service_healthy).
+    healthcheck:
+      test: ["CMD", "python", "-c", "import sys, urllib.request; sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=2).status == 200 else 1)"]
+      interval: 5s
+      timeout: 3s
+      start_period: 20s
+      retries: 3
     depends_on:
       - router
 
   # Trains the first model once the survey robot has sent enough data, then
   # prints a status line every few seconds (the same loop as `make demo`).
   trainer:
-    <<: *bearloc
+    <<: *bearloc-run
     command: ["python", "-m", "service.demo", "--attach", "http://service:8000", "--train-at", "100"]
     depends_on:
       service:
         condition: service_healthy
 
   robot-survey:
-    <<: *bearloc
+    <<: *bearloc-run
     command:
       ["bearloc", "robot", "--id", "r1", "--survey", "--rate", "10", "--mode", "client", "--connect", "tcp/router:7447", "--wait-service", "60"]
     depends_on:
@@ -57,7 +74,7 @@ services:
       - service
 
   robot-localize:
-    <<: *bearloc
+    <<: *bearloc-run
     command: ["bearloc", "robot", "--id", "r2", "--rate", "10", "--mode", "client", "--connect", "tcp/router:7447", "--wait-service", "60"]
     depends_on:
       - router

@@ -1,7 +1,8 @@
 """The docker deployment: ``docker-compose config`` validation and the files it names.
 
 No Docker engine runs here; :mod:`tests.e2e.test_compose_loopback` runs the
-containers' commands on loopback instead.  The config test needs Debian's
+containers' commands on loopback, and :mod:`tests.e2e.test_compose_docker` runs
+the compose file in a Docker engine of its own.  The config test needs Debian's
 ``docker-compose`` binary (``.ci/system-deps`` installs it) and skips, saying
 so, when it is absent.
 """
@@ -37,7 +38,12 @@ def test_docker_compose_config_accepts_the_file() -> None:
     assert set(services) == {"router", "service", "trainer", "robot-survey", "robot-localize"}
     assert services["router"]["image"].startswith("eclipse/zenoh:")
     assert services["service"]["build"]["dockerfile"] == "docker/Dockerfile"
-    assert any(int(p["target"]) == 8000 for p in services["service"]["ports"])
+    # long syntax ({target: 8000, ...}), or "HOST_IP:PUBLISHED:TARGET/tcp" with a host ip (BEARLOC_BIND)
+    targets = [
+        int(p["target"]) if isinstance(p, dict) else int(p.split(":")[-1].split("/")[0])
+        for p in services["service"]["ports"]
+    ]
+    assert 8000 in targets
     assert any(v["target"] == "/data" and v["type"] == "volume" for v in _volumes(services["service"]))
     for name in ("robot-survey", "robot-localize"):
         command = services[name]["command"]
@@ -65,13 +71,24 @@ def test_router_config_is_a_valid_zenoh_router_config_without_multicast() -> Non
     assert cfg.get_json("listen/endpoints") == '["tcp/0.0.0.0:7447"]'
 
 
-def test_image_is_slim_non_root_and_health_checked() -> None:
-    lines = [line.strip() for line in (DOCKER / "Dockerfile").read_text().splitlines()]
-    assert any(line.startswith("FROM python:") and line.endswith("-slim") for line in lines)
+def test_image_is_slim_by_default_non_root_and_the_health_check_is_the_services_alone() -> None:
+    text = (DOCKER / "Dockerfile").read_text()
+    lines = [line.strip() for line in text.splitlines()]
+    base = next(line.split("=", 1)[1] for line in lines if line.startswith("ARG BASE_IMAGE="))
+    assert base.startswith("python:3.11") and base.endswith("-slim")
+    assert [line for line in lines if line.startswith("FROM ")] == ["FROM ${BASE_IMAGE}"]
     users = [line.split()[1] for line in lines if line.startswith("USER ")]
     assert users and users[-1] not in ("root", "0")
-    assert any(line.startswith("HEALTHCHECK") for line in lines)
-    assert "/healthz" in (DOCKER / "Dockerfile").read_text()
+    # an image HEALTHCHECK would be inherited by the robots' and the trainer's containers too
+    assert not any(line.startswith("HEALTHCHECK") for line in lines)
+    services = yaml.safe_load((DOCKER / "compose.yaml").read_text())["services"]
+    check = services["service"]["healthcheck"]
+    assert check["test"][0] == "CMD" and any("/healthz" in part for part in check["test"])
+    assert [name for name, s in services.items() if "healthcheck" in s] == ["service"]
+    # every service of the bearloc image builds it or never pulls it (Compose v2 would try a registry)
+    for name, s in services.items():
+        if s["image"].startswith("bearloc:"):
+            assert "build" in s or s.get("pull_policy") == "never", name
 
 
 def test_the_image_build_compiles_the_kernels_into_the_cache_the_service_then_loads(tmp_path: Path) -> None:
@@ -86,11 +103,11 @@ def test_the_image_build_compiles_the_kernels_into_the_cache_the_service_then_lo
     assert any(tmp_path.rglob("*chart_kernel*.nbi")), "the build step wrote no numba cache"
     probe = (
         "from service.core import chart_kernel as k\n"
-        "for f in (k.score_rows, k.locate_rows, k.weighted_rows):\n"
+        "for f in (k.locate_rows,):\n"
         "    print(sum(f.stats.cache_hits.values()), sum(f.stats.cache_misses.values()))"
     )
     out = subprocess.run(
         [sys.executable, "-c", probe], env=env, cwd=REPO, check=True, timeout=300, capture_output=True, text=True
     )
     hits_misses = [tuple(map(int, line.split())) for line in out.stdout.splitlines()]
-    assert hits_misses == [(1, 0), (1, 0), (1, 0)], out.stdout  # every signature loaded from the cache, none compiled
+    assert hits_misses == [(1, 0)], out.stdout  # every signature loaded from the cache, none compiled

@@ -46,7 +46,8 @@ def dockerfile_env() -> dict[str, str]:
     for line in text.splitlines():
         if line.startswith("ENV "):
             env.update(dict(item.split("=", 1) for item in line[4:].split()))
-    return env
+    # the image's venv (PATH=/opt/bearloc/bin:$PATH) means nothing here: this test runs sys.executable
+    return {k: v for k, v in env.items() if k not in ("PATH", "VIRTUAL_ENV")}
 
 
 def localise(value: str, ports: dict[str, int], data: Path) -> str:
