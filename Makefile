@@ -91,3 +91,20 @@ mutate: $(STAMP)
 	  ran="$$ran $$m"; \
 	done; \
 	$(PY) -m tests.mutation_score --min $(MUTATE_MIN) $$ran
+
+# ---- docker images (docs/docker.md) ----------------------------------------------------------------
+# image:          docker build of docker/Dockerfile, dependencies from PyPI during the build
+# image-offline:  wheels of every dependency built here with `pip wheel` (Python 3.11, cached under
+#                 $(BEARLOC_DOCKER_CACHE) by a hash of pyproject.toml), the build installs from them, no network
+IMAGE      ?= bearloc:latest
+BASE_IMAGE ?= python:3.11-slim
+BEARLOC_DOCKER_CACHE ?= $(or $(XDG_CACHE_HOME),$(HOME)/.cache)/bearloc-docker
+
+.PHONY: image image-offline
+
+image:
+	IMAGE=$(IMAGE) BASE_IMAGE=$(BASE_IMAGE) bash docker/build-image.sh
+
+image-offline: $(STAMP)
+	IMAGE=$(IMAGE) BASE_IMAGE=$(BASE_IMAGE) PYTHON=$(PY) BEARLOC_DOCKER_CACHE=$(BEARLOC_DOCKER_CACHE) \
+	  bash docker/build-image.sh --offline
