@@ -53,23 +53,6 @@ fmt: $(STAMP)
 clean:
 	rm -rf $(VENV) .mypy_cache .ruff_cache .pytest_cache
 
-# ---- docker images (docs/docker.md) ----------------------------------------------------------------
-# image:          docker build of docker/Dockerfile, dependencies from PyPI during the build
-# image-offline:  wheels of every dependency built here with `pip wheel` (Python 3.11, cached under
-#                 $(BEARLOC_DOCKER_CACHE) by a hash of pyproject.toml), the build installs from them, no network
-IMAGE      ?= bearloc:latest
-BASE_IMAGE ?= python:3.11-slim
-BEARLOC_DOCKER_CACHE ?= $(or $(XDG_CACHE_HOME),$(HOME)/.cache)/bearloc-docker
-
-.PHONY: image image-offline
-
-image:
-	IMAGE=$(IMAGE) BASE_IMAGE=$(BASE_IMAGE) bash docker/build-image.sh
-
-image-offline: $(STAMP)
-	IMAGE=$(IMAGE) BASE_IMAGE=$(BASE_IMAGE) PYTHON=$(PY) BEARLOC_DOCKER_CACHE=$(BEARLOC_DOCKER_CACHE) \
-	  bash docker/build-image.sh --offline
-
 # Mutation testing (docs/mutation.md): mutmut over the core's statistics, angles and measures, the store and
 # the API-key check, each mutant against only the selected tests that reach it ([tool.mutmut] in pyproject.toml).
 # One module (or package) at a time, MUTATE=... to choose (those absent from the tree are skipped), with
