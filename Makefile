@@ -73,7 +73,7 @@ mutate: $(STAMP)
 	  $(VENV)/bin/mutmut run --max-children $(MUTATE_CHILDREN) "$$m.*" || exit 1; \
 	  ran="$$ran $$m"; \
 	done; \
-	$(PY) -m tests.mutation_score --min $(MUTATE_MIN) $$ran
+	$(PY) -m tests.mutation_score --equivalent docs/mutation.md --min $(MUTATE_MIN) $$ran
 
 # ---- docker images (docs/docker.md) ----------------------------------------------------------------
 # image:          docker build of docker/Dockerfile, dependencies from PyPI during the build
