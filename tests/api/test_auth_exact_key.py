@@ -18,6 +18,10 @@ from tests.api.servers import ThreadServer, settings_for, survey
 
 KEY = "Exact-Key-0123456789"
 OBS = survey(1)[0]
+#: the one error shape of the API (docs/api.md): where, what, and a machine-readable type
+REFUSED = {
+    "detail": [{"loc": ["header", "authorization"], "msg": "missing or wrong bearer key", "type": "unauthorized"}]
+}
 
 
 @pytest.fixture(scope="module")
@@ -52,7 +56,13 @@ def test_anything_but_the_exact_key_is_refused(keyed: httpx.Client, authorizatio
     r = keyed.post("/observations", json=OBS, headers={"Authorization": authorization})
     assert r.status_code == 401, (authorization, r.status_code, r.text)
     assert r.headers["www-authenticate"] == "Bearer"
+    assert r.json() == REFUSED
     assert len(keyed.get("/observations").json()["observations"]) == before  # nothing was stored
+
+
+def test_no_authorization_header_is_refused_in_the_same_words(keyed: httpx.Client) -> None:
+    r = keyed.post("/models/train", json={})
+    assert (r.status_code, r.headers["www-authenticate"], r.json()) == (401, "Bearer", REFUSED)
 
 
 @pytest.mark.parametrize(
