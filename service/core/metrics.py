@@ -45,8 +45,10 @@ from .chart_kernel import EXP_FLOOR
 
 LOG_2PI = math.log(2.0 * math.pi)
 
-#: rows scored per block: large enough that numpy's per-call cost is spread, small enough to stay in cache
-BLOCK_ROWS = 4096
+#: rows scored per block: large enough that numpy's per-call cost is spread, small enough that a block's
+#: features and scores stay in cache.  Of 768-8192, 2048 measured fastest here (bench.core); 8192 was up to
+#: 3x slower on a loaded machine, its (U, F) @ (F, B) product being split over OpenBLAS threads
+BLOCK_ROWS = 2048
 
 Output = Literal["joint", "log_proba", "proba"]
 
@@ -101,7 +103,8 @@ class Pattern:
         precision: ``(K, s, s)`` inverse marginal covariances, rad⁻².
         joint_weights_t: ``(U, F)``: ``joint_weights_t @ features`` is ``log p(x | cell) + log prior``.
         joint_const: ``(U,)`` log-normaliser plus log prior of the usable cells (the joint at zero distance).
-        pairs: the ``(s (s + 1) / 2,)`` upper-triangle landmark pairs of the quadratic features, twice.
+        pairs: the ``(s (s + 1) / 2,)`` landmark pairs ``j <= l`` of the quadratic features, twice: the
+            ``s`` squares first, then the products ``j < l`` (features ``[y_j y_l, y_j, 1]`` in that order).
         centre: ``(s,)`` chart centre of the seen landmarks, rad.
         bound: ``(s,)`` while every ``|wrap(x_j - centre_j)|`` stays below this, no residual wraps.
     """
@@ -115,24 +118,34 @@ class Pattern:
     pairs: tuple[NDArray[np.intp], NDArray[np.intp]]
     centre: NDArray[np.float64]
     bound: NDArray[np.float64]
+    centre_col: NDArray[np.float64] = field(init=False, repr=False)  # (s, 1) view of centre
+    bound_sq_col: NDArray[np.float64] = field(init=False, repr=False)  # (s, 1) squared bound (0 where none)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "centre_col", self.centre[:, None])
+        object.__setattr__(self, "bound_sq_col", np.square(np.maximum(self.bound, 0.0))[:, None])
 
 
-def _normalise(z: NDArray[np.float64], output: Output) -> None:
-    """Turn joint log-likelihoods ``z`` ``(U, B)`` (cells along axis 0) into ``output``, in place.
+def _normalise(z: NDArray[np.float64], output: Output, out: NDArray[np.float64]) -> None:
+    """Write ``output`` of the joint log-likelihoods ``z`` ``(U, B)`` (cells along axis 0) into ``out`` ``(B, U)``.
 
-    Log-probabilities are clipped at :data:`~service.core.chart_kernel.EXP_FLOOR` before
-    ``exp`` (below about -708 ``exp`` is subnormal and slow); that changes a
-    probability below 1e-304 by less than 1e-304.
+    ``z`` is overwritten.  The last step writes the transpose, so the result costs
+    no separate transposing copy.  Log-probabilities are clipped at
+    :data:`~service.core.chart_kernel.EXP_FLOOR` before ``exp`` (below about -708
+    ``exp`` is subnormal and several times slower); that changes a probability
+    below 1e-304 by less than 1e-304.
     """
+    dest = out.T  # (U, B) view: numpy then walks z in its own order, which is faster than walking out's
     if output == "joint":
+        np.copyto(dest, z)
         return
     z -= z.max(axis=0)
     np.maximum(z, EXP_FLOOR, out=z)
     if output == "proba":
         np.exp(z, out=z)
-        z *= np.reciprocal(z.sum(axis=0))
+        np.multiply(z, np.reciprocal(z.sum(axis=0)), out=dest)
     else:
-        z -= np.log(np.exp(z).sum(axis=0))
+        np.subtract(z, np.log(np.exp(z).sum(axis=0)), out=dest)
 
 
 @dataclass(frozen=True)
@@ -160,6 +173,7 @@ class GaussianCells:
     centre: NDArray[np.float64] = field(init=False, repr=False)
     cols: NDArray[np.intp] = field(init=False, repr=False)
     _cache: dict[bytes, Pattern] = field(init=False, repr=False, default_factory=dict)
+    _all_seen: Pattern = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         usable = self.usable & np.isfinite(self.log_prior)
@@ -173,6 +187,7 @@ class GaussianCells:
         safe_cov = np.where(usable[:, None, None], np.nan_to_num(self.cov), np.eye(L))
         object.__setattr__(self, "mean", safe_mean)
         object.__setattr__(self, "cov", safe_cov)
+        object.__setattr__(self, "_all_seen", self.marginal(np.ones(L, dtype=np.bool_)))
 
     @property
     def n_cells(self) -> int:
@@ -193,7 +208,9 @@ class GaussianCells:
         log_norm = -0.5 * (s * LOG_2PI + logdet)
         centre = self.centre[idx]
         delta = wrap(mean - centre)  # (K, s)
-        iu = np.triu_indices(s)
+        # the squares first (features[:s] = y_j², which the no-wrap test reads), then the products j < l
+        upper = np.triu_indices(s, 1)
+        iu = (np.concatenate([np.arange(s), upper[0]]), np.concatenate([np.arange(s), upper[1]]))
         twice_off = np.where(iu[0] == iu[1], 1.0, 2.0)
         p_delta = np.einsum("kij,kj->ki", precision, delta)
         # features @ d2_weights = squared Mahalanobis distance, (F, K)
@@ -225,7 +242,7 @@ class GaussianCells:
         ``has_nan=False`` (the caller's validation found no NaN) skips the scan.
         """
         if not has_nan:
-            return [(self.marginal(np.ones(X.shape[1], dtype=np.bool_)), None)]
+            return [(self._all_seen, None)]
         seen = ~np.isnan(X)
         patterns, inverse = np.unique(seen, axis=0, return_inverse=True)
         if patterns.shape[0] == 1:
@@ -259,17 +276,24 @@ class GaussianCells:
 
     def _joint(self, sub: NDArray[np.float64], pattern: Pattern) -> NDArray[np.float64]:
         """``log p(x | cell) + log prior`` ``(U, B)`` of a block of fully seen sub-vectors ``sub`` ``(B, s)``."""
-        y = np.subtract(sub.T, pattern.centre[:, None])  # (s, B) chart coordinates
-        y -= TWO_PI * np.rint(y * _INV_TWO_PI)
         pj, pk = pattern.pairs
-        feats = np.empty((pattern.joint_weights_t.shape[1], y.shape[1]))
-        np.multiply(y[pj], y[pk], out=feats[: pj.size])
-        feats[pj.size : -1] = y
+        n_pairs, s, B = pj.size, sub.shape[1], sub.shape[0]
+        feats = np.empty((pattern.joint_weights_t.shape[1], B))  # [y_j y_l (squares first), y_j, 1], (F, B)
         feats[-1] = 1.0
+        y = feats[n_pairs : n_pairs + s]  # (s, B) chart coordinates, written in place
+        np.subtract(sub.T, pattern.centre_col, out=y)
+        turns = np.rint(y * _INV_TWO_PI)
+        turns *= TWO_PI
+        y -= turns
+        if B <= 64:
+            np.multiply(y[pj], y[pk], out=feats[:n_pairs])
+        else:  # row by row beats fancy indexing on long rows
+            for f, (j, k) in enumerate(zip(pj.tolist(), pk.tolist(), strict=True)):
+                np.multiply(y[j], y[k], out=feats[f])
         z = pattern.joint_weights_t @ feats
-        np.abs(y, out=y)
-        unsafe = np.flatnonzero((y >= pattern.bound[:, None]).any(axis=0))
-        if unsafe.size:  # some residual may wrap: wrap each one, then the quadratic form
+        outside = feats[:s] >= pattern.bound_sq_col  # |y_j| >= bound_j: a residual may wrap
+        if outside.any():  # wrap each residual of those rows, then the quadratic form
+            unsafe = np.flatnonzero(outside.any(axis=0))
             r = wrap(sub[unsafe][:, None, :] - pattern.mean[None, self.cols, :])  # (u, U, s)
             d2 = np.einsum("uki,kij,ukj->ku", r, pattern.precision[self.cols], r)
             z[:, unsafe] = pattern.joint_const[:, None] - 0.5 * d2
@@ -291,13 +315,17 @@ class GaussianCells:
         full = cols.size == K
         out = np.empty((m, K)) if full else np.full((m, K), 0.0 if output == "proba" else -np.inf)
         for rows, _, z in self._joint_blocks(X, has_nan):
-            _normalise(z, output)
+            if full and isinstance(rows, slice):
+                _normalise(z, output, out[rows])
+                continue
+            block = np.empty((z.shape[1], z.shape[0]))
+            _normalise(z, output, block)
             if full:
-                out[rows] = z.T
+                out[rows] = block
             elif isinstance(rows, slice):
-                out[rows, cols] = z.T
+                out[rows, cols] = block
             else:
-                out[np.ix_(rows, cols)] = z.T
+                out[np.ix_(rows, cols)] = block
         return out
 
     def best_distance(self, X: NDArray[np.float64], has_nan: bool) -> tuple[NDArray[np.intp], NDArray[np.float64]]:
