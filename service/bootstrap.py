@@ -1,10 +1,10 @@
 """The one composition root: settings in, a wired :class:`Runtime` out.
 
-``build(settings)`` opens the :class:`~service.store.Store`, builds the
-:class:`~service.engine.Engine` over it and, when ``settings.zenoh.enabled``
-and the zenoh front door is installed (``service/zenoh_node.py``), the
-``ZenohNode`` over the same engine.  Nothing else constructs these, so REST and
-zenoh always share one engine and one store.
+``build(settings)`` opens the :class:`~service.sites.Sites` (the main store and
+every site's store and engine) and, when ``settings.zenoh.enabled`` and the
+zenoh front door is installed (``service/zenoh_node.py``), the ``ZenohNode``
+over the same sites.  Nothing else constructs these, so REST and zenoh always
+share one engine and one store per site.
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ from typing import Any, Protocol
 
 from service.engine import Engine
 from service.settings import Settings
+from service.sites import Sites
 from service.store import Store
 from service.telemetry import Telemetry
 
@@ -39,24 +40,33 @@ class FrontDoor(Protocol):
 
 @dataclass
 class Runtime:
-    """Everything one service process runs: store, engine, and optionally the zenoh node."""
+    """Everything one service process runs: the sites (a store and an engine each), optionally the zenoh node."""
 
     settings: Settings
-    store: Store
-    engine: Engine
+    sites: Sites
     zenoh: FrontDoor | None = None
     _started: bool = field(default=False, repr=False)
 
     @property
+    def engine(self) -> Engine:
+        """The default site's engine."""
+        return self.sites.default
+
+    @property
+    def store(self) -> Store:
+        """The main store (site documents, and the shipped site's data)."""
+        return self.sites.main
+
+    @property
     def telemetry(self) -> Telemetry:
-        """The engine's metrics."""
-        return self.engine.telemetry
+        """The service's metrics (every site's)."""
+        return self.sites.telemetry
 
     def start(self) -> None:
-        """Load the active model, then open the zenoh front door (REST is served by uvicorn)."""
+        """Load every site's active model, then open the zenoh front door (REST is served by uvicorn)."""
         if self._started:
             return
-        self.engine.start()
+        self.sites.start()
         if self.zenoh is not None:
             self.zenoh.start()
         self._started = True
@@ -67,8 +77,7 @@ class Runtime:
             if self.zenoh is not None and self._started:
                 self.zenoh.close()
         finally:
-            self.engine.close()
-            self.store.close()
+            self.sites.close()
             self._started = False
 
 
@@ -78,15 +87,13 @@ def zenoh_node_available() -> bool:
 
 
 def build(settings: Settings) -> Runtime:
-    """Wire store, engine and (when enabled and installed) the zenoh node; nothing is started yet."""
-    s = settings.store
-    store = Store(s.path, synchronous=s.synchronous, busy_timeout_ms=s.busy_timeout_ms)
-    engine = Engine(store, settings, Telemetry())
+    """Wire the sites and (when enabled and installed) the zenoh node; no model is loaded yet."""
+    sites = Sites(settings, Telemetry())
     node: FrontDoor | None = None
     if settings.zenoh.enabled:
         if zenoh_node_available():
             module = importlib.import_module(ZENOH_NODE_MODULE)
-            node = module.ZenohNode(settings.zenoh, engine)
+            node = module.ZenohNode(settings.zenoh, sites)
         else:
             log.warning("zenoh is enabled but %s is not installed; serving REST only", ZENOH_NODE_MODULE)
-    return Runtime(settings=settings, store=store, engine=engine, zenoh=node)
+    return Runtime(settings=settings, sites=sites, zenoh=node)

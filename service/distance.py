@@ -10,9 +10,7 @@ from service.localize import wrong_length
 from service.snapshot import Snapshot
 
 
-def geodesic_distance(
-    snap: Snapshot | None, q: wire.DistanceQuery, *, min_observations: int
-) -> wire.DistanceAnswer:
+def geodesic_distance(snap: Snapshot | None, q: wire.DistanceQuery, *, min_observations: int) -> wire.DistanceAnswer:
     """The distance from ``q.a`` to ``q.b`` along the graph of ``snap`` (the active model), with the path's vertices.
 
     NotReadyError (409) when there is no model or it has no graph part (``min_observations`` is the

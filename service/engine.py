@@ -24,9 +24,10 @@ from typing import Any, Literal
 
 from service import wire
 from service.core.errors import BearlocError, NotReadyError
-from service.core.world import World, preset
+from service.core.site import Site, paper_site
+from service.core.world import World
 from service.distance import geodesic_distance
-from service.ingest import UnstoredTally, prepare
+from service.ingest import UnstoredTally, prepare, to_array_form
 from service.localize import Answer, EstimateFields, Localizer, estimate_json
 from service.online import OnlineUpdates
 from service.retraining import Retrainer
@@ -53,11 +54,14 @@ class Engine:
     publisher) and :meth:`close` when done.
     """
 
-    def __init__(self, store: Store, settings: Settings, telemetry: Telemetry | None = None) -> None:
+    def __init__(
+        self, store: Store, settings: Settings, telemetry: Telemetry | None = None, site: Site | None = None
+    ) -> None:
         self.store = store
         self.settings = settings
         self.telemetry = telemetry or Telemetry()
-        self.world: World = preset(settings.model.world)
+        self.site = site or paper_site()
+        self.world: World = self.site.world
         m = settings.model
         options = ClassifierOptions(reg=m.reg, min_samples=m.min_samples, priors=m.priors)
         self._trainer = Trainer(store, settings, self.world, options)
@@ -124,7 +128,13 @@ class Engine:
         active = self._active
         if active is None:
             raise NotReadyError("no model is active yet: POST /models/train (or activate a version) first")
-        return active.answer(queries)
+        if all(type(q.bearings) is list for q in queries):  # the array form: as they are
+            return active.answer(queries)
+        ordered = to_array_form(self.site, queries)
+        answers: list[Answer] = [q for q in ordered if isinstance(q, BearlocError)]
+        found = iter(active.answer([q for q in ordered if not isinstance(q, BearlocError)]))
+        errors = iter(answers)
+        return [next(errors) if isinstance(q, BearlocError) else next(found) for q in ordered]
 
     def localize_json(self, queries: Sequence[wire.LocalizeQuery]) -> list[bytes | BearlocError]:
         """:meth:`localize` with each estimate as its JSON bytes (what both front doors send)."""
@@ -132,6 +142,9 @@ class Engine:
 
     def distance(self, q: wire.DistanceQuery) -> wire.DistanceAnswer:
         """Geodesic distance between two bearing vectors; NotReadyError (409) until a model holds a graph."""
+        if isinstance(q.a, dict) or isinstance(q.b, dict):
+            a, b = self.site.bearing_list(q.a, "a"), self.site.bearing_list(q.b, "b")
+            q = q.model_copy(update={"a": a, "b": b})
         return geodesic_distance(self.snapshot, q, min_observations=self.settings.graph.min_observations)
 
     # -- observe ----------------------------------------------------------------------------
@@ -162,24 +175,24 @@ class Engine:
                 the estimates but stores nothing and folds nothing in: each observation is counted as dropped
                 with reason ``store_read_only`` and logged (rate-limited).
         """
-        prepared = prepare(self.world, observations, source=source, single=single)
-        good: list[tuple[int, NewObservation]] = []
+        prepared = prepare(self.site, observations, source=source, single=single)
+        good: list[tuple[int, wire.Observation, NewObservation]] = []
         for i, p in enumerate(prepared):
             if isinstance(p, BearlocError):
                 self.telemetry.count_bad_sample(source, "invalid")
                 if on_invalid == "raise":
                     raise p
             else:
-                good.append((i, p))
+                good.append((i, *p))
         answers: list[EstimateFields | None] = [None] * len(prepared)
         if not good:
             return answers
         active = self._active
         if active is not None:
-            for (i, _), got in zip(good, active.answer([observations[i] for i, _ in good]), strict=True):
+            for (i, _, _), got in zip(good, active.answer([obs for _, obs, _ in good]), strict=True):
                 if not isinstance(got, BearlocError):  # the model cannot score it (yet): stored, no answer
                     answers[i] = got
-        rows = [p for _, p in good]
+        rows = [row for _, _, row in good]
         try:
             with self._online.lock:
                 ids = self.store.add_observations(rows)
@@ -284,14 +297,14 @@ class Engine:
     # -- world ------------------------------------------------------------------------------
 
     def world_info(self) -> wire.WorldInfo:
-        """The room, cell grid, landmarks and cell centres the service models."""
-        w = self.world
+        """The site's room, cell grid, landmarks and cell centres."""
+        s = self.site
         return wire.WorldInfo(
-            name=w.name,
-            width=w.width,
-            height=w.height,
-            rows=w.rows,
-            cols=w.cols,
-            landmarks=[wire.Position(x=float(x), y=float(y)) for x, y in w.landmarks],
-            cell_centres=[wire.Position(x=float(x), y=float(y)) for x, y in w.cell_centres()],
+            name=s.id,
+            width=s.width,
+            height=s.height,
+            rows=s.rows,
+            cols=s.cols,
+            landmarks=[wire.LandmarkInfo(id=lm.id, x=lm.x, y=lm.y) for lm in s.landmarks],
+            cell_centres=[wire.Position(x=float(x), y=float(y)) for x, y in self.world.cell_centres()],
         )

@@ -12,18 +12,23 @@ import logging
 import threading
 import time
 from collections.abc import Sequence
+from typing import TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
 
 from service import wire
 from service.core.errors import BearlocError, InvalidInputError
+from service.core.site import Site
 from service.core.world import World
 from service.localize import wrong_length
 from service.store import NewObservation
 from service.telemetry import Telemetry
 
 log = logging.getLogger(__name__)
+
+#: a message with bearings in either form: an observation or a localize query
+_WithBearings = TypeVar("_WithBearings", wire.Observation, wire.LocalizeQuery)
 
 
 def _radians_of_fitting(observations: Sequence[wire.Observation], n: int) -> dict[int, NDArray[np.float64]]:
@@ -32,7 +37,12 @@ def _radians_of_fitting(observations: Sequence[wire.Observation], n: int) -> dic
     fitting = [i for i, obs in enumerate(observations) if len(obs.bearings) == n]
     if not fitting:
         return {}
-    X = wire.rows_to_radians([observations[i].bearings for i in fitting], [observations[i].unit for i in fitting])
+    rows: list[Sequence[float | None]] = []
+    for i in fitting:
+        b = observations[i].bearings
+        assert isinstance(b, list), "prepare() puts the object form in the site's order first"
+        rows.append(b)
+    X = wire.rows_to_radians(rows, [observations[i].unit for i in fitting])
     X.setflags(write=False)
     return dict(zip(fitting, X, strict=True))
 
@@ -48,16 +58,24 @@ def _label(world: World, obs: wire.Observation, field: str) -> int | None:
 
 
 def prepare(
-    world: World, observations: Sequence[wire.Observation], *, source: str, single: bool
-) -> list[NewObservation | BearlocError]:
-    """Each observation as the store keeps it, or the error that refuses it (fields named ``observations.i.*``,
-    or without the prefix when ``single``)."""
+    site: Site, observations: Sequence[wire.Observation], *, source: str, single: bool
+) -> list[tuple[wire.Observation, NewObservation] | BearlocError]:
+    """Each observation in the array form with the row the store keeps for it, or the error that refuses it
+    (fields named ``observations.i.*``, or without the prefix when ``single``)."""
+    world = site.world
     n = world.n_landmarks
-    radians = _radians_of_fitting(observations, n)
-    out: list[NewObservation | BearlocError] = []
-    for i, obs in enumerate(observations):
-        field = "" if single else f"observations.{i}."
-        x = radians.get(i)
+    fields = ["" if single else f"observations.{i}." for i in range(len(observations))]
+    ordered = [to_array_form(site, [obs], field)[0] for obs, field in zip(observations, fields, strict=True)]
+    fitting = [o for o in ordered if not isinstance(o, BearlocError)]
+    radians = _radians_of_fitting(fitting, n)
+    out: list[tuple[wire.Observation, NewObservation] | BearlocError] = []
+    k = 0
+    for obs, field in zip(ordered, fields, strict=True):
+        if isinstance(obs, BearlocError):
+            out.append(obs)
+            continue
+        x = radians.get(k)
+        k += 1
         if x is None:
             out.append(wrong_length(n, len(obs.bearings), field + "bearings"))
             continue
@@ -66,16 +84,8 @@ def prepare(
         except BearlocError as e:
             out.append(e)
             continue
-        out.append(
-            NewObservation(
-                robot_id=obs.robot_id,
-                t=obs.t,
-                bearings=x,
-                position=None if obs.position is None else (obs.position.x, obs.position.y),
-                cell=cell,
-                source=source,
-            )
-        )
+        position = None if obs.position is None else (obs.position.x, obs.position.y)
+        out.append((obs, NewObservation(obs.robot_id, obs.t, x, position, cell, source)))
     return out
 
 
@@ -99,3 +109,20 @@ class UnstoredTally:
                 return
             count, self._count, self._logged_at = self._count, 0, now
         log.warning("%d %s observations answered but not stored (lost): %s", count, source, reason)
+
+
+def to_array_form(site: Site, items: Sequence[_WithBearings], prefix: str = "") -> list[_WithBearings | BearlocError]:
+    """Each item with its bearings in the site's landmark order (the object form ``{landmark id: bearing}`` turned
+    into the array form; an array as it is), or the refusal of an id the site does not have, its field
+    ``{prefix}bearings.{id}``."""
+    out: list[_WithBearings | BearlocError] = []
+    for item in items:
+        bearings = item.bearings
+        if isinstance(bearings, dict):
+            try:
+                item = item.model_copy(update={"bearings": site.bearing_list(bearings, prefix + "bearings")})
+            except InvalidInputError as e:
+                out.append(e)
+                continue
+        out.append(item)
+    return out

@@ -70,7 +70,7 @@ class BearingQuery(Protocol):
     (whose ``metric`` is always ``"auto"`` and whose robot time ``t`` goes into its estimate)."""
 
     @property
-    def bearings(self) -> Sequence[float | None]: ...
+    def bearings(self) -> wire.Bearings: ...
 
     @property
     def unit(self) -> str: ...
@@ -155,7 +155,11 @@ class Localizer:
         answers: list[Answer | None] = [None] * len(queries)
         groups: dict[str, list[int]] = {}
         for i, q in enumerate(queries):  # plain loop: once per query on the hot path
-            got = len(q.bearings)
+            bearings = q.bearings
+            if type(bearings) is not list:  # the engine puts the object form in the site's order first
+                answers[i] = InvalidInputError("bearings by landmark id need the site's order", field="bearings")
+                continue
+            got = len(bearings)
             if got != n:
                 answers[i] = wrong_length(n, got)
                 continue

@@ -75,7 +75,6 @@ class ApiSettings(_Group):
 class ModelSettings(_Group):
     """The per-cell classifier, its training and its online updates."""
 
-    world: str = Field(default="paper", description="world preset (`service.core.world.PRESETS`)")
     snapshot_every_n: int = Field(
         default=200, ge=1, description="publish a new snapshot after this many labelled observations"
     )
@@ -228,6 +227,18 @@ class Settings(BaseSettings):
     api_key: SecretStr | None = Field(
         default=None,
         description="when set, mutating routes need `Authorization: Bearer <key>` (reads stay open); never logged",
+    )
+    default_site: str = Field(
+        default="paper",
+        pattern=r"^[A-Za-z0-9_.\-]{1,64}$",
+        description="the site of the routes and zenoh keys without a site in them",
+    )
+    sites: list[str | dict[str, Any]] = Field(
+        default_factory=list,
+        description=(
+            "sites to serve besides those stored: site-document files (.json / .toml) or documents; "
+            "the shipped site `paper` is always there"
+        ),
     )
     store: StoreSettings = Field(default_factory=StoreSettings, description="SQLite store")
     api: ApiSettings = Field(default_factory=ApiSettings, description="REST front door")

@@ -22,12 +22,22 @@ Input rules, decided once here and documented in the README:
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Sequence
 from typing import Annotated, Any, ClassVar, Literal
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import BaseModel, ConfigDict, Field, StrictBool, ValidationError
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    StrictBool,
+    ValidationError,
+    ValidatorFunctionWrapHandler,
+    WithJsonSchema,
+    WrapValidator,
+)
 from pydantic_core import InitErrorDetails, PydanticCustomError
 
 MAX_LANDMARKS = 64
@@ -42,14 +52,53 @@ MEASURES: tuple[str, ...] = ("euclidean", "naive_bayes", "mahalanobis")
 RobotId = Annotated[str, Field(pattern=ROBOT_ID_PATTERN, description="robot name: 1-64 of [A-Za-z0-9_.-]")]
 # strict: a JSON true/false or "1.5" is not a bearing (lax mode would coerce it to a number)
 Bearing = Annotated[float | None, Field(allow_inf_nan=False, strict=True)]
+_LANDMARK_ID = re.compile(ROBOT_ID_PATTERN)
+_BEARING_SCHEMA: dict[str, Any] = {"anyOf": [{"type": "number"}, {"type": "null"}]}
+
+
+def _bearings_in_either_form(value: Any, handler: ValidatorFunctionWrapHandler) -> Any:
+    """The array form through the declared list type (its errors located at ``bearings.i``); the object form
+    ``{landmark id: bearing}`` checked here: ids of ``[A-Za-z0-9_.-]``, finite numbers or null, 1-64 entries."""
+    if not isinstance(value, dict):
+        return handler(value)
+    if not 1 <= len(value) <= MAX_LANDMARKS:
+        raise PydanticCustomError("bearings_size", "bearings must name 1 to {n} landmarks", {"n": MAX_LANDMARKS})
+    for key, b in value.items():
+        if not _LANDMARK_ID.match(key):
+            raise PydanticCustomError("landmark_id", "landmark id '{key}' is not 1-64 of [A-Za-z0-9_.-]", {"key": key})
+        if b is not None and (isinstance(b, bool) or not isinstance(b, int | float) or not math.isfinite(b)):
+            raise PydanticCustomError(
+                "bearing_type", "bearing of {key!r} must be a finite number or null", {"key": key}
+            )
+    return {k: None if b is None else float(b) for k, b in value.items()}
+
+
+#: bearings as an array in the site's landmark order, or an object by landmark id (an id left out = not seen)
 BearingList = Annotated[
     list[Bearing],
-    Field(
-        min_length=1,
-        max_length=MAX_LANDMARKS,
-        description="absolute bearing to each landmark, in `unit`; null = landmark not seen",
+    Field(min_length=1, max_length=MAX_LANDMARKS),
+    WrapValidator(_bearings_in_either_form),
+    WithJsonSchema(
+        {
+            "description": (
+                "bearing to each landmark in `unit`: an array in the site's landmark order (null = not seen), "
+                "or an object {landmark id: bearing} (an id left out or null = not seen)"
+            ),
+            "anyOf": [
+                {"type": "array", "items": _BEARING_SCHEMA, "minItems": 1, "maxItems": MAX_LANDMARKS},
+                {
+                    "type": "object",
+                    "additionalProperties": _BEARING_SCHEMA,
+                    "propertyNames": {"pattern": ROBOT_ID_PATTERN},
+                    "minProperties": 1,
+                    "maxProperties": MAX_LANDMARKS,
+                },
+            ],
+        }
     ),
 ]
+#: the bearings of one vector, either form
+Bearings = list[float | None] | dict[str, float | None]
 
 
 class _Model(BaseModel):
@@ -60,21 +109,26 @@ class _Model(BaseModel):
 _LIMITS = {"rad": 2.0 * math.pi, "deg": 360.0}
 
 
-def _bearing_error(bearings: list[float | None], unit: str, need_seen: bool) -> tuple[str, str] | None:
+def _bearing_error(bearings: Bearings, unit: str, need_seen: bool) -> tuple[str, str] | None:
     """``(error type, why)`` when ``bearings`` are refused (out of range for ``unit``, or none seen when
     ``need_seen``), else ``None``."""
     limit = _LIMITS[unit]
-    if bearings.count(None) == len(bearings):
+    items = bearings.items() if isinstance(bearings, dict) else enumerate(bearings)
+    values = [b for _, b in items]
+    if values.count(None) == len(values):
         return ("bearings_unseen", " must see at least one landmark (all bearings are null)") if need_seen else None
-    for i, b in enumerate(bearings):
+    for key, b in bearings.items() if isinstance(bearings, dict) else enumerate(bearings):
         if b is not None and abs(b) > limit:
-            return "bearing_range", f"[{i}] = {b} is outside [-{limit:g}, {limit:g}] {unit}"
+            where = f".{key}" if isinstance(bearings, dict) else f"[{key}]"
+            return "bearing_range", f"{where} = {b} is outside [-{limit:g}, {limit:g}] {unit}"
     return None
 
 
-def _seen_and_within(bearings: list[Any], limit: float) -> bool:
+def _seen_and_within(bearings: Any, limit: float) -> bool:
     """Whether every bearing is seen and within ``[-limit, limit]`` (the common case: one C-level pass each
     for ``None``, ``max`` and ``min``; ``max`` and ``min`` only run once ``None`` is ruled out)."""
+    if isinstance(bearings, dict):
+        bearings = list(bearings.values())
     return None not in bearings and max(bearings) <= limit and min(bearings) >= -limit
 
 
@@ -93,9 +147,17 @@ def _raise_bearing_errors(model: BaseModel, unit: str, names: tuple[str, ...], *
         refused = _bearing_error(value, unit, need_seen)
         if refused is not None:
             kind, why = refused
-            errors.append(InitErrorDetails(type=PydanticCustomError(kind, name + why), loc=(name,), input=list(value)))
+            shown = dict(value) if isinstance(value, dict) else list(value)
+            errors.append(InitErrorDetails(type=PydanticCustomError(kind, name + why), loc=(name,), input=shown))
     if errors:
         raise ValidationError.from_exception_data(type(model).__name__, errors)
+
+
+def _array_form(bearings: Bearings, name: str) -> list[float | None]:
+    """``bearings`` as an array; the object form must first be put in a site's order (``Site.bearing_list``)."""
+    if isinstance(bearings, dict):
+        raise TypeError(f"{name}: bearings by landmark id have no order without their site")
+    return bearings
 
 
 def to_radians(bearings: Sequence[float | None], unit: str) -> NDArray[np.float64]:
@@ -139,8 +201,8 @@ class _Bearings(_Model):
             _raise_bearing_errors(self, self.unit, ("bearings",), need_seen=True)
 
     def radians(self) -> NDArray[np.float64]:
-        """Bearings in radians wrapped to ``[-pi, pi)``, NaN where unseen; shape ``(n_landmarks,)``."""
-        return to_radians(self.bearings, self.unit)
+        """Bearings (the array form) in radians wrapped to ``[-pi, pi)``, NaN where unseen; ``(n_landmarks,)``."""
+        return to_radians(_array_form(self.bearings, "bearings"), self.unit)
 
 
 class Observation(_Bearings):
@@ -252,7 +314,7 @@ class DistanceQuery(_Model):
 
     def radians(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """``(a, b)`` in radians, wrapped, NaN where unseen; each ``(n_landmarks,)``."""
-        return to_radians(list(self.a), self.unit), to_radians(list(self.b), self.unit)
+        return to_radians(_array_form(self.a, "a"), self.unit), to_radians(_array_form(self.b, "b"), self.unit)
 
 
 class PathVertex(_Model):
@@ -329,16 +391,42 @@ class TrainAnswer(_Model):
     active: bool
 
 
-class WorldInfo(_Model):
-    """The ground the service models: room, cell grid, landmarks."""
+class LandmarkInfo(_Model):
+    """A landmark of a site: its id and position in metres (``null`` where unknown)."""
 
-    name: str
+    id: str
+    x: float | None = None
+    y: float | None = None
+
+
+class WorldInfo(_Model):
+    """The ground a site models: room, cell grid, landmarks (in bearing-vector order)."""
+
+    name: str = Field(description="the site id")
     width: float
     height: float
     rows: int
     cols: int
-    landmarks: list[Position]
+    landmarks: list[LandmarkInfo]
     cell_centres: list[Position]
+
+
+class SiteInfo(_Model):
+    """A site document (see ``service/core/site.py``): the room, its cell grid, its landmarks by id."""
+
+    id: str
+    width: float
+    height: float
+    rows: int
+    cols: int
+    landmarks: list[LandmarkInfo]
+
+
+class SiteList(_Model):
+    """Every site the service serves, and the one the routes without ``/sites/{site}`` act on."""
+
+    sites: list[SiteInfo]
+    default: str
 
 
 class RobotInfo(_Model):
@@ -419,4 +507,18 @@ def robot_id_from_key(key: str) -> str | None:
     parts = key.split("/")
     if len(parts) >= 4 and parts[-3] == "robot":
         return parts[-2]
+    return None
+
+
+def site_prefix(site: str, prefix: str = DEFAULT_PREFIX) -> str:
+    """The prefix of one site's keys: ``{prefix}/sites/{site}`` (the key functions above take it as ``prefix``)."""
+    return f"{prefix}/sites/{site}"
+
+
+def site_from_key(key: str, prefix: str = DEFAULT_PREFIX) -> str | None:
+    """The site of a key under ``{prefix}/sites/{site}/...``; ``None`` for a key of the default site (no
+    ``sites/`` part)."""
+    rest = key[len(prefix) + 1 :] if key.startswith(prefix + "/") else ""
+    if rest.startswith("sites/"):
+        return rest.split("/", 2)[1]
     return None

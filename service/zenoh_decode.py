@@ -25,7 +25,7 @@ from pydantic import BaseModel, ValidationError
 
 from service import wire
 from service.core.errors import InvalidInputError, LabelMismatchError
-from service.core.world import World
+from service.core.site import Site
 
 _M = TypeVar("_M", bound=BaseModel)
 
@@ -117,15 +117,17 @@ def read_localize(payload: bytes | None) -> wire.LocalizeQuery | wire.LocalizeBa
 
 
 def decode_observations(
-    key: str, payload: bytes | None, world: World
+    key: str, payload: bytes | None, site: Site
 ) -> tuple[list[wire.Observation], list[RejectedInputError]]:
     """The observations in one sample published on ``key`` (``{prefix}/robot/{id}/observation``), and the
     rejections of the observations of a batch that were refused one by one.
 
     The body is one ``Observation`` or an ``ObservationBatch``.  ``robot_id`` may be
-    left out (it is taken from the key); when given it must match the key.  The
-    length and the labels (``cell``, ``position``) are checked against ``world``
-    here, so each refusal has its own reason.  Raises :class:`RejectedInputError`
+    left out (it is taken from the key); when given it must match the key.
+    Bearings by landmark id are put in the site's order (an id the site does not
+    have: reason ``unknown_landmark``), then the length and the labels (``cell``,
+    ``position``) are checked against the site here, so each refusal has its own
+    reason.  Raises :class:`RejectedInputError`
     when the whole sample is refused: not JSON, too large, a bad single
     observation, or a batch whose envelope is wrong.
     """
@@ -134,8 +136,7 @@ def decode_observations(
     if not (isinstance(doc, dict) and "observations" in doc):
         _fill_robot_id(doc, key_robot, "")
         obs = validate(wire.Observation, doc)
-        _check(obs, world, "")
-        return [obs], []
+        return [_check(obs, site, "")], []
     items = doc["observations"]
     rejected: dict[int, RejectedInputError] = {}
     if isinstance(items, list):
@@ -155,8 +156,7 @@ def decode_observations(
         if i in rejected:
             continue
         try:
-            _check(obs, world, f"observations.{i}.")
-            good.append(obs)
+            good.append(_check(obs, site, f"observations.{i}."))
         except RejectedInputError as r:
             rejected[i] = r
     return good, [rejected[i] for i in sorted(rejected)]
@@ -197,8 +197,15 @@ def _each_item(items: Sequence[Any], rejected: dict[int, RejectedInputError]) ->
     return parsed
 
 
-def _check(obs: wire.Observation, world: World, where: str) -> None:
-    """Refuse ``obs`` when its length or its labels do not fit ``world`` (``where`` prefixes the field name)."""
+def _check(obs: wire.Observation, site: Site, where: str) -> wire.Observation:
+    """``obs`` with its bearings in the site's order; refused when an id, its length or its labels do not fit
+    the site (``where`` prefixes the field name)."""
+    world = site.world
+    if isinstance(obs.bearings, dict):
+        try:
+            obs = obs.model_copy(update={"bearings": site.bearing_list(obs.bearings, where + "bearings")})
+        except InvalidInputError as e:
+            raise RejectedInputError("unknown_landmark", e.message, field=e.field) from None
     if len(obs.bearings) != world.n_landmarks:
         raise RejectedInputError(
             "wrong_length",
@@ -213,3 +220,4 @@ def _check(obs: wire.Observation, world: World, where: str) -> None:
     except InvalidInputError as e:
         reason = "bad_position" if e.field == "position" else "bad_cell"
         raise RejectedInputError(reason, e.message, field=where + (e.field or "")) from None
+    return obs

@@ -45,7 +45,7 @@ from pydantic import BaseModel
 
 from service import wire
 from service.channel_poll import PollingReceiver
-from service.core.errors import BearlocError
+from service.core.errors import BearlocError, NotFoundError
 from service.localize import EstimateFields, batch_json, estimate_json
 from service.settings import ZenohSettings
 from service.zenoh_config import build_config, config_dict, redacted
@@ -55,8 +55,8 @@ from service.zenoh_replies import INTERNAL_ERROR, JSON, DropLog, compute, from_b
 if TYPE_CHECKING:
     from types import TracebackType
 
-    from service.core.world import World
     from service.engine import Engine
+    from service.sites import Sites
 
 log = logging.getLogger("bearloc.zenoh")
 
@@ -81,9 +81,10 @@ class ZenohNode:
     cannot be started again (build a new one).
     """
 
-    def __init__(self, settings: ZenohSettings, engine: Engine) -> None:
+    def __init__(self, settings: ZenohSettings, sites: Sites) -> None:
         self._settings = settings
-        self._engine = engine
+        self._sites = sites
+        self._telemetry = sites.telemetry
         self._prefix = settings.prefix
         self._lock = threading.Lock()
         self._session: zenoh.Session | None = None
@@ -91,7 +92,6 @@ class ZenohNode:
         self._token: zenoh.LivelinessToken | None = None
         self._threads: list[threading.Thread] = []
         self._closed = False
-        self._world: World | None = None  # the engine's, for checking observations as they arrive
         self._log_drop = DropLog()
 
     # lifecycle ------------------------------------------------------------------------
@@ -103,7 +103,6 @@ class ZenohNode:
                 raise RuntimeError("this ZenohNode was closed; build a new one")
             if self._session is not None:
                 return self
-            self._world = self._engine.world
             log.info("zenoh: opening session %s", json.dumps(redacted(config_dict(self._settings))))
             session = zenoh.open(build_config(self._settings))
             self._session = session
@@ -118,25 +117,29 @@ class ZenohNode:
         """Declare subscribers and queryables with bounded channels, start their workers, then the token."""
         size = self._settings.queue_size
         p = self._prefix
-        observations = session.declare_subscriber(wire.observation_wildcard(p), zenoh.handlers.FifoChannel(size))
+        every = f"{p}/**"  # the default site's keys and every site's (under {p}/sites/{site}/)
+        observations = session.declare_subscriber(wire.observation_wildcard(every), zenoh.handlers.FifoChannel(size))
         robots = session.liveliness().declare_subscriber(
-            wire.robot_liveliness_wildcard(p), zenoh.handlers.FifoChannel(size), history=True
+            wire.robot_liveliness_wildcard(every), zenoh.handlers.FifoChannel(size), history=True
         )
         self._entities += [observations, robots]
         for i in range(self._settings.workers):
             self._spawn(f"zenoh-ingest-{i}", self._ingest_loop, observations.handler)
         self._spawn("zenoh-liveliness", self._liveliness_loop, robots.handler)
-        localize = session.declare_queryable(wire.localize_key(p), zenoh.handlers.FifoChannel(size))
-        self._entities.append(localize)
-        self._spawn("zenoh-query-localize", self._localize_loop, localize.handler, wire.localize_key(p))
-        answers: dict[str, Callable[[bytes | None], BaseModel]] = {
-            wire.distance_key(p): self._answer_distance,
-            wire.models_key(p): self._answer_models,
+        answers: dict[str, Callable[[Engine, bytes | None], BaseModel]] = {
+            "distance": self._answer_distance,
+            "models": self._answer_models,
         }
-        for key, answer in answers.items():
-            queryable = session.declare_queryable(key, zenoh.handlers.FifoChannel(size))
-            self._entities.append(queryable)
-            self._spawn(f"zenoh-query-{key.rsplit('/', 1)[-1]}", self._query_loop, queryable.handler, key, answer)
+        for keys in ((p, "default"), (wire.site_prefix("*", p), "sites")):
+            prefix, which = keys
+            localize = session.declare_queryable(wire.localize_key(prefix), zenoh.handlers.FifoChannel(size))
+            self._entities.append(localize)
+            self._spawn(f"zenoh-localize-{which}", self._localize_loop, localize.handler, wire.localize_key(prefix))
+            for name, answer in answers.items():
+                key = f"{prefix}/{name}"
+                queryable = session.declare_queryable(key, zenoh.handlers.FifoChannel(size))
+                self._entities.append(queryable)
+                self._spawn(f"zenoh-{name}-{which}", self._query_loop, queryable.handler, key, answer)
         self._token = session.liveliness().declare_token(wire.service_liveliness_key(p))
 
     def _spawn(self, name: str, target: Callable[..., None], *args: Any) -> None:
@@ -198,50 +201,61 @@ class ZenohNode:
         bug is logged with its traceback and counted as ``internal_error``; the
         others of the batch are stored either way.
         """
-        world = self._world
-        assert world is not None, "start() sets the world before any worker runs"
-        observations: list[wire.Observation] = []
+        by_site: dict[str | None, list[wire.Observation]] = {}  # the samples of each site's keys, in order
         for sample in samples:
             key = str(sample.key_expr)
+            site = wire.site_from_key(key, self._prefix)
             try:
-                good, rejected = decode_observations(key, sample.payload.to_bytes(), world)
+                _check_key_shape(key, self._prefix, site)
+                engine = self._engine_of(site)
+                good, rejected = decode_observations(key, sample.payload.to_bytes(), engine.site)
             except RejectedInputError as r:
                 self._drop(key, r)
                 continue
             except Exception:
                 log.exception("zenoh: decoding a sample on %s failed", key)
-                self._engine.telemetry.count_bad_sample(SOURCE, "internal_error")
+                self._telemetry.count_bad_sample(SOURCE, "internal_error")
                 continue
-            observations += good
+            by_site.setdefault(site, []).extend(good)
             for refused in rejected:
                 self._drop(key, refused)
-        if not observations:
-            return
-        try:
-            estimates = self._store(observations)
-        except Exception:
-            for _ in observations:
-                self._engine.telemetry.count_bad_sample(SOURCE, "store_failed")
-            raise
-        for obs, est in zip(observations, estimates, strict=True):
-            if est is not None:
-                self._publish_estimate(obs.robot_id, est)
+        for site, observations in by_site.items():
+            if observations:
+                self._store(site, observations)
 
-    def _store(self, observations: list[wire.Observation]) -> list[EstimateFields | None]:
-        """``engine.observe_many`` in one transaction; anything the engine still refuses it skips and counts.
+    def _store(self, site: str | None, observations: list[wire.Observation]) -> None:
+        """``engine.observe_many`` of the site in one transaction (anything it still refuses it skips and counts),
+        then the estimates put on the site's keys.
 
         A read-only store still answers (estimates from the active model are
         published) but keeps nothing: counted as ``store_read_only`` drops.
         """
-        return self._engine.observe_many(observations, source=SOURCE, on_invalid="skip", on_read_only="answer")
+        engine = self._sites.get(site)
+        try:
+            estimates = engine.observe_many(observations, source=SOURCE, on_invalid="skip", on_read_only="answer")
+        except Exception:
+            for _ in observations:
+                self._telemetry.count_bad_sample(SOURCE, "store_failed")
+            raise
+        prefix = self._prefix if site is None else wire.site_prefix(site, self._prefix)
+        for obs, est in zip(observations, estimates, strict=True):
+            if est is not None:
+                self._publish_estimate(prefix, obs.robot_id, est)
 
-    def _publish_estimate(self, robot_id: str, estimate: EstimateFields) -> None:
+    def _engine_of(self, site: str | None) -> Engine:
+        """The engine of a key's site; a sample or query on an unknown site is refused (reason ``unknown_site``)."""
+        try:
+            return self._sites.get(site)
+        except NotFoundError as e:
+            raise RejectedInputError("unknown_site", e.message, field="site", status=404) from None
+
+    def _publish_estimate(self, prefix: str, robot_id: str, estimate: EstimateFields) -> None:
         session = self._session
         if session is None:
             return
         try:
             session.put(
-                wire.estimate_key(robot_id, self._prefix),
+                wire.estimate_key(robot_id, prefix),
                 estimate_json(estimate),
                 encoding=JSON,
                 congestion_control=zenoh.CongestionControl.DROP,
@@ -250,7 +264,7 @@ class ZenohNode:
             log.debug("zenoh: estimate for %s not published: %s", robot_id, e)
 
     def _drop(self, key: str, rejected: RejectedInputError) -> None:
-        self._engine.telemetry.count_bad_sample(SOURCE, rejected.reason)
+        self._telemetry.count_bad_sample(SOURCE, rejected.reason)
         self._log_drop(key, rejected)
 
     def _liveliness_loop(self, channel: zenoh.handlers.Handler[zenoh.Sample]) -> None:
@@ -260,12 +274,16 @@ class ZenohNode:
                 sample = channel.recv()
             except zenoh.ZError:
                 return
-            robot_id = wire.robot_id_from_key(str(sample.key_expr))
+            key = str(sample.key_expr)
+            robot_id = wire.robot_id_from_key(key)
             if robot_id is None or not _ROBOT_ID.match(robot_id):
                 log.warning("zenoh: ignoring liveliness token %s (not a robot id)", sample.key_expr)
                 continue
             try:
-                self._engine.set_robot_alive(robot_id, sample.kind == zenoh.SampleKind.PUT)
+                engine = self._engine_of(wire.site_from_key(key, self._prefix))
+                engine.set_robot_alive(robot_id, sample.kind == zenoh.SampleKind.PUT)
+            except RejectedInputError as r:
+                log.warning("zenoh: ignoring liveliness token %s: %s", key, r)
             except Exception:
                 log.exception("zenoh: set_robot_alive(%s) failed", robot_id)
 
@@ -273,33 +291,54 @@ class ZenohNode:
         self,
         channel: zenoh.handlers.Handler[zenoh.Query],
         key: str,
-        answer: Callable[[bytes | None], BaseModel],
+        answer: Callable[[Engine, bytes | None], BaseModel],
     ) -> None:
-        """Answer each query with ``answer(payload)`` as JSON, or ``reply_err`` with an ``ErrorReply``."""
+        """Answer each query on ``key`` with ``answer(its site's engine, payload)`` as JSON, or ``reply_err`` with
+        an ``ErrorReply``."""
         receiver = self._query_receiver(channel)
-        reply_key = zenoh.KeyExpr(key)
+        fixed = _fixed_reply_key(key)
         while True:
             try:
                 (query,) = receiver.take(1)
             except zenoh.ZError:
                 return
             started = time.perf_counter()
-            ok = send(query, compute(partial(answer, payload(query))), reply_key)
+            target = self._target(query, fixed)
+            if isinstance(target, wire.ErrorReply):
+                ok = send(query, target, zenoh.KeyExpr(key))
+            else:
+                engine, reply_key = target
+                ok = send(query, compute(partial(answer, engine, payload(query))), reply_key)
             self._count(key, int(ok), int(not ok), started)
+
+    def _target(
+        self, query: zenoh.Query, fixed: zenoh.KeyExpr | None
+    ) -> tuple[Engine, zenoh.KeyExpr] | wire.ErrorReply:
+        """The engine a query is for and the key to answer on: the queryable's own key (``fixed``, the default
+        site's), else the site named in the query's key; the refusal of a key naming no single known site."""
+        if fixed is not None:
+            return self._sites.default, fixed
+        key = str(query.key_expr)
+        if "*" in key:
+            return RejectedInputError("no_site", f"{key!r} names no single site", field="site").reply()
+        try:
+            return self._engine_of(wire.site_from_key(key, self._prefix)), query.key_expr
+        except RejectedInputError as r:
+            return r.reply()
 
     def _localize_loop(self, channel: zenoh.handlers.Handler[zenoh.Query], key: str) -> None:
         """Answer localize queries; the ones already waiting in the channel are answered as a group.
 
         The worker takes up to :data:`LOCALIZE_COALESCE` waiting queries at once
-        (one when it keeps up) and answers them in phases: parse all, answer every
-        single query in one ``engine.localize_json`` call (one scoring pass over
-        the same snapshot), then reply to each.  Every caller gets exactly its own
-        answer, the same as alone, or its own reason (``reply_err``); a
-        ``LocalizeBatch`` body is answered whole.  The group is counted in the
-        metrics once, after its last reply.
+        (one when it keeps up) and answers them in phases: parse all, answer the
+        single queries of each site in one ``engine.localize_json`` call (one
+        scoring pass over the same snapshot), then reply to each.  Every caller
+        gets exactly its own answer, the same as alone, or its own reason
+        (``reply_err``); a ``LocalizeBatch`` body is answered whole.  The group is
+        counted in the metrics once, after its last reply.
         """
         receiver = self._query_receiver(channel)
-        reply_key = zenoh.KeyExpr(key)
+        fixed = _fixed_reply_key(key)
         while True:
             try:
                 queries = receiver.take(LOCALIZE_COALESCE)
@@ -307,7 +346,7 @@ class ZenohNode:
                 return
             started = time.perf_counter()
             try:
-                ok = self._answer_localize(queries, reply_key)
+                ok = self._answer_localize(queries, fixed)
             except Exception:  # a bug must not stop the worker; unanswered queries end empty when dropped
                 log.exception("zenoh: localize group of %d queries failed", len(queries))
                 continue
@@ -317,47 +356,37 @@ class ZenohNode:
         """A query worker's receiver: it polls ``settings.query_poll_us`` before blocking (see channel_poll)."""
         return PollingReceiver(channel, self._settings.query_poll_us / 1e6)
 
-    def _answer_localize(self, queries: list[zenoh.Query], reply_key: zenoh.KeyExpr) -> int:
-        """Parse every query, answer the single ones together, reply to each on ``reply_key``; the count of ok
-        answers.  Plain loops (no comprehension or generator): this runs once per group on the hot path."""
+    def _answer_localize(self, queries: list[zenoh.Query], fixed: zenoh.KeyExpr | None) -> int:
+        """Parse every query, answer the single ones of each site together, reply to each; the count of ok answers.
+        Plain loops (no comprehension or generator): this runs once per group on the hot path."""
         answers: list[bytes | wire.ErrorReply] = []
-        singles: list[int] = []  # where the single queries' answers go
-        requests: list[wire.LocalizeQuery] = []
+        reply_keys: list[zenoh.KeyExpr] = []
+        singles: dict[Engine, tuple[list[int], list[wire.LocalizeQuery]]] = {}  # per site: where, what
         for query in queries:
+            target = self._target(query, fixed)
+            if isinstance(target, wire.ErrorReply):
+                answers.append(target)
+                reply_keys.append(query.key_expr)
+                continue
+            engine, reply_key = target
+            reply_keys.append(reply_key)
             request = _read_localize(query)
             if isinstance(request, wire.LocalizeQuery):
-                singles.append(len(answers))
-                answers.append(b"")  # filled in below
+                where, requests = singles.setdefault(engine, ([], []))
+                where.append(len(answers))
                 requests.append(request)
+                answers.append(b"")  # filled in below
             elif isinstance(request, wire.LocalizeBatch):
-                answers.append(compute(partial(self._batch, request)))
+                answers.append(compute(partial(_batch, engine, request)))
             else:
                 answers.append(request)
-        if requests:
-            for i, body in zip(singles, self._localize(requests), strict=True):
+        for engine, (where, requests) in singles.items():
+            for i, body in zip(where, _localize(engine, requests), strict=True):
                 answers[i] = body
         ok = 0
-        for query, answer in zip(queries, answers, strict=True):
+        for query, answer, reply_key in zip(queries, answers, reply_keys, strict=True):
             ok += send(query, answer, reply_key)
         return ok
-
-    def _batch(self, request: wire.LocalizeBatch) -> bytes:
-        """A ``LocalizeBatch``'s reply body: every estimate, or the first query's error."""
-        return batch_json(self._engine.localize_json(request.queries))
-
-    def _localize(self, requests: list[wire.LocalizeQuery]) -> list[bytes | wire.ErrorReply]:
-        """``engine.localize_json`` as reply bodies; never raises (a bug answers each query 500)."""
-        try:
-            bodies = self._engine.localize_json(requests)
-        except BearlocError as e:  # no model yet: the same reason for every one
-            return [from_bearloc(e, "rejected").reply()] * len(requests)
-        except Exception:
-            log.exception("zenoh: localize of %d queries failed", len(requests))
-            return [INTERNAL_ERROR] * len(requests)
-        answers: list[bytes | wire.ErrorReply] = []
-        for body in bodies:
-            answers.append(body if isinstance(body, bytes) else from_bearloc(body, "rejected").reply())
-        return answers
 
     def _count(self, key: str, ok: int, failed: int, started: float) -> None:
         """Count ``ok`` answers and ``failed`` ones (``reply_err``) on ``key``, each taking the time since ``started``.
@@ -367,7 +396,7 @@ class ZenohNode:
         """
         try:
             seconds = time.perf_counter() - started
-            telemetry = self._engine.telemetry
+            telemetry = self._telemetry
             if ok:
                 telemetry.observe_queries(key, True, seconds, ok)
             if failed:
@@ -377,11 +406,47 @@ class ZenohNode:
 
     # answers -------------------------------------------------------------------------
 
-    def _answer_distance(self, payload: bytes | None) -> BaseModel:
-        return self._engine.distance(validate(wire.DistanceQuery, load_json(payload)))
+    @staticmethod
+    def _answer_distance(engine: Engine, payload: bytes | None) -> BaseModel:
+        return engine.distance(validate(wire.DistanceQuery, load_json(payload)))
 
-    def _answer_models(self, payload: bytes | None) -> BaseModel:
-        return self._engine.list_models()
+    @staticmethod
+    def _answer_models(engine: Engine, payload: bytes | None) -> BaseModel:
+        return engine.list_models()
+
+
+def _check_key_shape(key: str, prefix: str, site: str | None) -> None:
+    """Refuse (reason ``bad_key``) an observation key that is neither ``{prefix}/robot/{id}/observation`` nor
+    ``{prefix}/sites/{site}/robot/{id}/observation`` (the subscriber's ``**`` matches deeper keys too)."""
+    depth = 3 if site is None else 5
+    if key.count("/") != prefix.count("/") + depth:
+        raise RejectedInputError("bad_key", f"{key!r} is not a robot's observation key", field="key")
+
+
+def _fixed_reply_key(key: str) -> zenoh.KeyExpr | None:
+    """The key a queryable answers on: its own (the default site's keys), or ``None`` for a per-site wildcard
+    (each answer on the key its query named)."""
+    return None if "*" in key else zenoh.KeyExpr(key)
+
+
+def _batch(engine: Engine, request: wire.LocalizeBatch) -> bytes:
+    """A ``LocalizeBatch``'s reply body: every estimate, or the first query's error."""
+    return batch_json(engine.localize_json(request.queries))
+
+
+def _localize(engine: Engine, requests: list[wire.LocalizeQuery]) -> list[bytes | wire.ErrorReply]:
+    """``engine.localize_json`` as reply bodies; never raises (a bug answers each query 500)."""
+    try:
+        bodies = engine.localize_json(requests)
+    except BearlocError as e:  # no model yet: the same reason for every one
+        return [from_bearloc(e, "rejected").reply()] * len(requests)
+    except Exception:
+        log.exception("zenoh: localize of %d queries failed", len(requests))
+        return [INTERNAL_ERROR] * len(requests)
+    answers: list[bytes | wire.ErrorReply] = []
+    for body in bodies:
+        answers.append(body if isinstance(body, bytes) else from_bearloc(body, "rejected").reply())
+    return answers
 
 
 def _read_localize(query: zenoh.Query) -> wire.LocalizeQuery | wire.LocalizeBatch | wire.ErrorReply:

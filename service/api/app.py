@@ -11,11 +11,12 @@ from __future__ import annotations
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
-from fastapi import FastAPI
+from fastapi import Depends, FastAPI
 
 from service.api import errors, openapi, routes_dashboard
+from service.api.deps import site_path
 from service.api.middleware import BodyLimit, RequestMetrics
-from service.api.routes import info, localize, models, observations
+from service.api.routes import info, localize, models, observations, sites
 from service.bootstrap import Runtime
 
 DESCRIPTION = (
@@ -40,8 +41,11 @@ def create_app(runtime: Runtime, *, manage_runtime: bool = True) -> FastAPI:
 
     app = FastAPI(title="bearloc", version="0.1.0", description=DESCRIPTION, lifespan=lifespan)
     app.state.runtime = runtime
-    for module in (localize, observations, models, info):
-        app.include_router(module.router)
+    for site_scoped in (localize.router, observations.router, models.router, info.site_router):
+        app.include_router(site_scoped)  # the default site
+        app.include_router(site_scoped, prefix="/sites/{site}", dependencies=[Depends(site_path)])
+    app.include_router(sites.router)
+    app.include_router(info.router)
     app.include_router(routes_dashboard.router)  # GET / (dashboard page) and GET /events (live stream)
     errors.install(app)
     openapi.install(app)

@@ -1,17 +1,30 @@
-"""Dependencies shared by the routes: the runtime's engine, and JSON responses from wire models."""
+"""Dependencies shared by the routes: the engine of the request's site, and JSON responses from wire models."""
 
 from __future__ import annotations
 
-from fastapi import Request, Response
+from typing import Annotated
+
+from fastapi import Path, Request, Response
 from pydantic import BaseModel
 
+from service.core.site import ID_PATTERN
 from service.engine import Engine
 
 
 def get_engine(request: Request) -> Engine:
-    """The engine of the runtime this app was built over."""
-    engine: Engine = request.app.state.runtime.engine
+    """The engine of the site in the request's path (``/sites/{site}/...``), else the default site's;
+    NotFoundError (404) naming an unknown site."""
+    return site_engine(request)
+
+
+def site_engine(request: Request) -> Engine:
+    """:func:`get_engine` without FastAPI's dependency machinery (for the hot path)."""
+    engine: Engine = request.app.state.runtime.sites.get(request.path_params.get("site"))
     return engine
+
+
+def site_path(site: Annotated[str, Path(pattern=ID_PATTERN, description="site id")]) -> None:
+    """The ``{site}`` path parameter of the site-scoped routes (checked, documented; read by :func:`get_engine`)."""
 
 
 def json_response(model: BaseModel, status_code: int = 200) -> Response:

@@ -36,7 +36,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--host", help="address to bind (settings: api.host, default 127.0.0.1)")
     parser.add_argument("--port", type=int, help="TCP port (settings: api.port, default 8000)")
     parser.add_argument("--db", type=Path, help="SQLite file (settings: store.path, default ./data/bearloc.db)")
-    parser.add_argument("--world", help="world preset (settings: model.world, default paper)")
+    parser.add_argument(
+        "--site",
+        action="append",
+        type=Path,
+        metavar="FILE",
+        help="a site document (.json / .toml) to serve, repeatable (settings: sites)",
+    )
+    parser.add_argument("--default-site", help="the site of the routes without /sites/{site} (default paper)")
     parser.add_argument("--no-zenoh", action="store_true", help="serve REST only (settings: zenoh.enabled)")
     parser.add_argument(
         "--zenoh-listen", action="append", metavar="ENDPOINT", help="zenoh listen endpoint, repeatable (tcp/H:P)"
@@ -54,8 +61,10 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
         data["api"]["port"] = args.port
     if args.db is not None:
         data["store"]["path"] = args.db
-    if args.world is not None:
-        data["model"]["world"] = args.world
+    if args.site:
+        data["sites"] = [*data["sites"], *(str(p) for p in args.site)]
+    if args.default_site is not None:
+        data["default_site"] = args.default_site
     if args.no_zenoh:
         data["zenoh"]["enabled"] = False
     if args.zenoh_listen:
@@ -108,7 +117,8 @@ def bind_port(host: str, port: int) -> socket.socket:
 
 def run(args: argparse.Namespace) -> int:
     """Entry point of ``bearloc serve``; exit status 2 with one clear line when it cannot start (bad settings, a
-    store that cannot be opened, an unknown world, a zenoh endpoint that is malformed or taken)."""
+    store that cannot be opened, a bad site document or an unknown default site, a zenoh endpoint that is
+    malformed or taken)."""
     log = logging.getLogger("bearloc")
     try:
         settings = settings_from_args(args)

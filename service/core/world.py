@@ -31,8 +31,9 @@ class World:
     Attributes:
         width, height: room size in metres.
         rows, cols: the cell grid (rows along ``y``, cols along ``x``).
-        landmarks: array ``(n_landmarks, 2)`` of landmark positions in metres;
-            landmarks may sit outside the room (the paper's do).
+        landmarks: array ``(n_landmarks, 2)`` of landmark positions in metres, NaN rows where a position
+            is unknown (the cell models never need them; simulation does); landmarks may sit outside the
+            room (the paper's do).
         name: a label for reports.
     """
 
@@ -47,8 +48,8 @@ class World:
         lm = np.asarray(self.landmarks, dtype=np.float64)
         if lm.ndim != 2 or lm.shape[1] != 2 or lm.shape[0] < 1:
             raise InvalidInputError("landmarks must be an array of shape (n, 2) with n >= 1", field="landmarks")
-        if not np.all(np.isfinite(lm)):
-            raise InvalidInputError("landmark coordinates must be finite", field="landmarks")
+        if np.isinf(lm).any():
+            raise InvalidInputError("landmark coordinates must be finite (NaN: unknown)", field="landmarks")
         if not (self.width > 0 and self.height > 0):
             raise InvalidInputError("room width and height must be positive", field="width")
         if self.rows < 1 or self.cols < 1:
@@ -71,12 +72,21 @@ class World:
         """``(cell width, cell height)`` in metres."""
         return self.width / self.cols, self.height / self.rows
 
+    @property
+    def placed(self) -> bool:
+        """Whether every landmark's position is known (bearings can be simulated)."""
+        return not bool(np.isnan(self.landmarks).any())
+
     def bearings(self, xy: ArrayLike) -> NDArray[np.float64]:
         """Noise-free bearings from positions ``xy`` (``(m, 2)`` or ``(2,)``, metres).
 
         Returns ``(m, n_landmarks)`` (or ``(n_landmarks,)`` for one position)
-        radians in ``[-pi, pi)``.
+        radians in ``[-pi, pi)``.  InvalidInputError when a landmark's position is unknown.
         """
+        if not self.placed:
+            raise InvalidInputError(
+                f"site {self.name!r} has landmarks without x/y: bearings cannot be simulated there", field="landmarks"
+            )
         p = np.asarray(xy, dtype=np.float64)
         single = p.ndim == 1
         p = np.atleast_2d(p)
@@ -214,9 +224,10 @@ def noisy_bearings(
 
 
 def paper_world() -> World:
-    """The paper's room (Fig. 2): 3 x 5 cells of 1 m, four landmarks outside the short walls."""
-    landmarks = np.array([(0.25, -1.75), (2.75, -1.75), (2.75, 6.75), (0.25, 6.75)])
-    return World(width=3.0, height=5.0, rows=5, cols=3, landmarks=landmarks, name="paper")
+    """The paper's room (Fig. 2): the world of the shipped site ``paper`` (:func:`service.core.site.paper_site`)."""
+    from .site import paper_site  # site.py builds on this module
+
+    return paper_site().world
 
 
 PRESETS: dict[str, Callable[[], World]] = {"paper": paper_world}

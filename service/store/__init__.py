@@ -30,7 +30,14 @@ from __future__ import annotations
 from service.store.access import unwritable_reason
 from service.store.connections import WriterPragmas
 from service.store.errors import StoreOpenError, StoreReadOnlyError, StoreUnavailableError
-from service.store.records import ModelRecord, NewObservation, ObservationArrays, RobotSummary, StoredObservation
+from service.store.records import (
+    ModelRecord,
+    NewObservation,
+    ObservationArrays,
+    RobotSummary,
+    SiteRecord,
+    StoredObservation,
+)
 from service.store.repository import Store
 from service.store.schema import SCHEMA_VERSION
 
@@ -40,6 +47,7 @@ __all__ = [
     "NewObservation",
     "ObservationArrays",
     "RobotSummary",
+    "SiteRecord",
     "Store",
     "StoreOpenError",
     "StoreReadOnlyError",

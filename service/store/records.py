@@ -107,3 +107,18 @@ class RobotSummary:
     robot_id: str
     last_seen: float
     n_observations: int
+
+
+@dataclass(frozen=True)
+class SiteRecord:
+    """A registered site.
+
+    Attributes:
+        site_id: its id.
+        document: its site document (:meth:`service.core.site.Site.to_document`).
+        file: the file of its data, relative to the main store's folder (``""``: the main store itself).
+    """
+
+    site_id: str
+    document: dict[str, Any]
+    file: str

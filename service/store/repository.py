@@ -20,7 +20,14 @@ import numpy as np
 from service.core.errors import NotFoundError
 from service.store.connections import Connections, WriterPragmas
 from service.store.errors import StoreOpenError
-from service.store.records import ModelRecord, NewObservation, ObservationArrays, RobotSummary, StoredObservation
+from service.store.records import (
+    ModelRecord,
+    NewObservation,
+    ObservationArrays,
+    RobotSummary,
+    SiteRecord,
+    StoredObservation,
+)
 from service.store.schema import decode_bearings, encode_bearings
 
 
@@ -322,6 +329,27 @@ class Store:
             (active,),
         )
         return None if row is None else int(row[0])
+
+    # -- site documents (kept in the main store; each site's data lives in the file it names) --------
+
+    def list_sites(self) -> list[SiteRecord]:
+        """Every registered site, in the order they were added."""
+        rows = self._db.fetchall("SELECT id, document, file FROM sites ORDER BY created, id")
+        return [SiteRecord(site_id=r[0], document=json.loads(r[1]), file=r[2]) for r in rows]
+
+    def add_site(self, site_id: str, document: dict[str, Any], file: str) -> None:
+        """Register a site: its document and the file of its data (``""`` = this store's own file)."""
+        with self._db.transaction() as conn:
+            conn.execute(
+                "INSERT INTO sites (id, document, file, created) VALUES (?, ?, ?, ?)",
+                (site_id, json.dumps(document), file, time.time()),
+            )
+
+    def delete_site(self, site_id: str) -> None:
+        """Forget a registered site (its data file is the caller's); :class:`NotFoundError` when there is none."""
+        with self._db.transaction() as conn:
+            if conn.execute("DELETE FROM sites WHERE id = ?", (site_id,)).rowcount == 0:
+                raise NotFoundError(f"unknown site {site_id!r}", field="site")
 
 
 def _set_active(conn: sqlite3.Connection, version: int) -> None:

@@ -46,6 +46,12 @@ CREATE TABLE IF NOT EXISTS state (
     key      TEXT PRIMARY KEY,
     value    TEXT NOT NULL
 );
+CREATE TABLE IF NOT EXISTS sites (
+    id       TEXT PRIMARY KEY,
+    document TEXT NOT NULL,
+    file     TEXT NOT NULL,
+    created  REAL NOT NULL
+);
 """
 
 

@@ -117,7 +117,7 @@ def test_service_restart_robot_resumes_without_reopening(tmp_path: object) -> No
     try:
         before = robot.answered()
         svc.node.close()  # the service's zenoh side goes away...
-        svc.node = ZenohNode(settings.zenoh, svc.engine)
+        svc.node = ZenohNode(settings.zenoh, svc.sites)
         svc.node.start()  # ...and comes back on the same endpoint
         robot.drain()
         after = robot.answered()

@@ -21,9 +21,9 @@ from client.local import free_port
 from service import wire
 from service.core.walk import random_walk
 from service.core.world import noisy_bearings, preset
-from service.engine import Engine
 from service.settings import GraphSettings, Settings, StoreSettings, ZenohSettings
-from service.store import Store
+from service.sites import Sites
+from service.telemetry import Telemetry
 from service.zenoh_config import build_config
 from service.zenoh_node import ZenohNode
 from sim_robot.survey import survey_observations
@@ -104,10 +104,11 @@ class Service:
         self.settings = settings
         endpoints = settings.zenoh.listen or settings.zenoh.connect
         self.port = int(endpoints[0].rsplit(":", 1)[1])  # where test sessions connect: the node or its router
-        self.store = Store(settings.store.path, synchronous=settings.store.synchronous)
-        self.engine = Engine(self.store, settings)
-        self.engine.start()
-        self.node = ZenohNode(settings.zenoh, self.engine)
+        self.sites = Sites(settings, Telemetry())
+        self.sites.start()
+        self.engine = self.sites.default
+        self.store = self.engine.store
+        self.node = ZenohNode(settings.zenoh, self.sites)
 
     def train(self, n_per_cell: int = 12) -> int:
         """Store a labelled survey and train; returns the active version."""
@@ -116,8 +117,7 @@ class Service:
 
     def close(self) -> None:
         self.node.close()
-        self.engine.close()
-        self.store.close()
+        self.sites.close()
 
 
 def connect(port: int, **kwargs: object) -> zenoh.Session:

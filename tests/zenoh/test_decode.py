@@ -8,7 +8,7 @@ import pytest
 from pydantic import ValidationError
 
 from service import wire
-from service.core.world import paper_world
+from service.core.site import paper_site
 from service.zenoh_decode import (
     RejectedInputError,
     decode_observations,
@@ -17,7 +17,7 @@ from service.zenoh_decode import (
     read_localize,
 )
 
-WORLD = paper_world()  # 4 landmarks, 3 x 5 cells of 1 m in a 3 m x 5 m room
+SITE = paper_site()  # 4 landmarks, 3 x 5 cells of 1 m in a 3 m x 5 m room
 KEY = wire.observation_key("r1")
 B = [0.1, -0.2, 0.3, None]
 
@@ -95,7 +95,7 @@ def test_a_localize_body_whose_robot_id_is_queries_is_a_single_query() -> None:
 
 
 def test_an_observation_takes_its_robot_id_from_the_key() -> None:
-    (obs,), rejected = decode_observations(KEY, json.dumps({"bearings": B, "t": 1.5}).encode(), WORLD)
+    (obs,), rejected = decode_observations(KEY, json.dumps({"bearings": B, "t": 1.5}).encode(), SITE)
     assert (obs.robot_id, obs.t, obs.bearings, rejected) == ("r1", 1.5, B, [])
 
 
@@ -107,7 +107,7 @@ def test_a_batch_body_gives_every_observation() -> None:
             {"bearings": B, "robot_id": None},
         ]
     }
-    got, rejected = decode_observations(KEY, json.dumps(body).encode(), WORLD)
+    got, rejected = decode_observations(KEY, json.dumps(body).encode(), SITE)
     assert [(o.robot_id, o.cell) for o in got] == [("r1", 3), ("r1", None), ("r1", None)] and rejected == []
 
 
@@ -119,7 +119,7 @@ def test_a_position_labels_its_cell_and_must_agree_with_a_given_one() -> None:
             {"bearings": B, "position": {"x": 3.0, "y": 5.0}, "cell": 15},  # the far corner, walls included
         ]
     }
-    got, rejected = decode_observations(KEY, json.dumps(body).encode(), WORLD)
+    got, rejected = decode_observations(KEY, json.dumps(body).encode(), SITE)
     assert [o.cell for o in got] == [None, 4, 15] and rejected == []
 
 
@@ -139,7 +139,7 @@ def test_one_bad_observation_of_a_batch_is_refused_alone_with_its_own_reason() -
     items = [good]
     for item, _, _ in bad:
         items += [item, {**good, "t": float(len(items) + 1)}]
-    got, rejected = decode_observations(KEY, json.dumps({"observations": items}).encode(), WORLD)
+    got, rejected = decode_observations(KEY, json.dumps({"observations": items}).encode(), SITE)
     assert [o.t for o in got] == [float(i) for i in range(0, len(items), 2)]
     where = [f"observations.{2 * k + 1}" for k in range(len(bad))]  # the bad ones sit at the odd indices
     assert [(r.reason, r.field) for r in rejected] == [
@@ -168,5 +168,5 @@ def test_one_bad_observation_of_a_batch_is_refused_alone_with_its_own_reason() -
 )
 def test_bad_observation_bodies_say_why(body: bytes, reason: str, field: str | None) -> None:
     with pytest.raises(RejectedInputError) as err:
-        decode_observations(KEY, body, WORLD)
+        decode_observations(KEY, body, SITE)
     assert (err.value.reason, err.value.field) == (reason, field)

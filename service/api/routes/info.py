@@ -15,17 +15,19 @@ from service.store import StoreReadOnlyError, StoreUnavailableError
 from service.telemetry import CONTENT_TYPE
 
 router = APIRouter(tags=["service"])
+#: the routes of one site (served with and without ``/sites/{site}``)
+site_router = APIRouter(tags=["service"])
 
 EngineDep = Annotated[Engine, Depends(get_engine)]
 
 
-@router.get("/world", response_model=wire.WorldInfo, summary="Room, cell grid, landmarks, cell centres")
+@site_router.get("/world", response_model=wire.WorldInfo, summary="Room, cell grid, landmarks, cell centres")
 def world(engine: EngineDep) -> Response:
     """The ground the service models."""
     return json_response(engine.world_info())
 
 
-@router.get(
+@site_router.get(
     "/robots",
     response_model=wire.RobotList,
     responses=STORE_UNAVAILABLE,

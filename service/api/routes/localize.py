@@ -9,7 +9,7 @@ from starlette.concurrency import run_in_threadpool
 
 from service import wire
 from service.api.body import parse_model, parse_one_or_batch
-from service.api.deps import get_engine, json_response
+from service.api.deps import get_engine, json_response, site_engine
 from service.api.openapi import body_of
 from service.core.errors import BearlocError
 from service.engine import Engine
@@ -40,7 +40,7 @@ async def localize(request: Request) -> Response:
     ``naive_bayes`` or ``mahalanobis``; bearings are radians unless ``unit`` is ``deg``.
     """
     runtime = request.app.state.runtime  # no Depends() on the hot path: dependency resolution costs more than it saves
-    engine: Engine = runtime.engine
+    engine = site_engine(request)
     q = parse_one_or_batch(await request.body(), wire.LocalizeQuery, wire.LocalizeBatch, "queries")
     if isinstance(q, wire.LocalizeBatch):
         if len(q.queries) > runtime.settings.api.inline_localize_max:  # a large batch leaves the event loop free

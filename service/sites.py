@@ -1,0 +1,221 @@
+"""The sites one service serves: each site's document, its own store file and its own engine.
+
+Sites are equals: each has its observations, model versions (numbered per
+site), cell models, graph and SOM in its own SQLite file and is served by its
+own :class:`~service.engine.Engine`, so training or posting to one site never
+changes another's answers (and their writers never wait on each other).  The
+site documents are registered in the main store (``store.path``), which also
+holds the data of the shipped site ``paper``; any other site's data lives in
+``<store.path stem>.sites/<id>.db`` beside it.
+
+Where sites come from: the registry in the main store (sites added over REST
+survive a restart), the ``sites`` setting and ``bearloc serve --site FILE``
+(registered on first start; a different document under an id already
+registered stops the service with what differs), and ``POST /sites``.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+from service.core.errors import BearlocError, InvalidInputError, NotFoundError, NotReadyError
+from service.core.site import Site, load_site_file, paper_site
+from service.engine import Engine, Listener
+from service.settings import Settings
+from service.store import Store
+from service.telemetry import Telemetry
+
+log = logging.getLogger(__name__)
+
+
+class SiteConflictError(BearlocError):
+    """Another document is registered under the same site id (409, naming what differs)."""
+
+    status = 409
+
+
+class Sites:
+    """Every site of the service and its engine.
+
+    Build it (opens the main store and every registered site's store), then
+    :meth:`start` (loads each site's active model) and :meth:`close`.
+    """
+
+    def __init__(self, settings: Settings, telemetry: Telemetry) -> None:
+        self.settings = settings
+        self.telemetry = telemetry
+        s = settings.store
+        self.main = Store(s.path, synchronous=s.synchronous, busy_timeout_ms=s.busy_timeout_ms)
+        self._lock = threading.Lock()  # adding and removing sites; reads take no lock (one dict reference)
+        self._engines: dict[str, Engine] = {}
+        self._started = False
+        self._listeners: list[Listener] = []
+        try:
+            self._open_registered()
+            for configured in [paper_site(), *(_configured(entry) for entry in settings.sites)]:
+                self._ensure(configured)
+            if settings.default_site not in self._engines:
+                raise NotFoundError(
+                    f"default_site {settings.default_site!r} is not a site; sites: {sorted(self._engines)}",
+                    field="default_site",
+                )
+        except BaseException:
+            self.close()
+            raise
+
+    # -- life cycle -------------------------------------------------------------------------
+
+    def start(self) -> None:
+        """Start every site's engine (load its active model, start its publisher)."""
+        for engine in list(self._engines.values()):
+            engine.start()
+        self._started = True
+
+    def close(self) -> None:
+        """Close every engine and store (safe to call twice)."""
+        for engine in list(self._engines.values()):
+            try:
+                engine.close()
+            finally:
+                if engine.store is not self.main:
+                    engine.store.close()
+        self.main.close()
+        self._started = False
+
+    # -- lookup -----------------------------------------------------------------------------
+
+    @property
+    def default(self) -> Engine:
+        """The engine of ``default_site`` (the routes and zenoh keys without a site)."""
+        return self._engines[self.settings.default_site]
+
+    def get(self, site_id: str | None) -> Engine:
+        """The engine of ``site_id`` (``None``: the default site); NotFoundError (404) naming an unknown one."""
+        if site_id is None:
+            return self.default
+        engine = self._engines.get(site_id)
+        if engine is None:
+            raise NotFoundError(f"unknown site {site_id!r}; sites: {sorted(self._engines)}", field="site")
+        return engine
+
+    def __iter__(self) -> Iterator[Engine]:
+        return iter(list(self._engines.values()))
+
+    def ids(self) -> list[str]:
+        """Every site id, in the order the sites were added."""
+        return list(self._engines)
+
+    def add_listener(self, fn: Listener) -> None:
+        """``engine.add_listener(fn)`` on every site's engine, now and for sites added later."""
+        self._listeners.append(fn)
+        for engine in self:
+            engine.add_listener(fn)
+
+    # -- adding and removing ----------------------------------------------------------------
+
+    def add(self, site: Site) -> tuple[Engine, bool]:
+        """Serve ``site`` (registered in the store, its engine started): ``(engine, True)`` when new,
+        ``(engine, False)`` when the same document is already there; SiteConflictError (409) naming what
+        differs when another document has its id."""
+        with self._lock:
+            existing = self._engines.get(site.id)
+            if existing is not None:
+                _check_same(existing.site, site)
+                return existing, False
+            self.main.require_writable()
+            file = self._file_of(site.id)
+            engine = self._open(site, file)
+            try:
+                self.main.add_site(site.id, site.to_document(), file)
+            except BaseException:
+                self._drop(engine)
+                raise
+            if self._started:
+                engine.start()
+            return engine, True
+
+    def remove(self, site_id: str, *, purge: bool) -> None:
+        """Stop serving ``site_id`` and forget it; its data is deleted.  NotReadyError (409) for the default
+        site, the site kept in the main store, or one that holds observations unless ``purge``."""
+        with self._lock:
+            engine = self.get(site_id)
+            if site_id == self.settings.default_site:
+                raise NotReadyError(f"site {site_id!r} is the default site; it cannot be deleted", field="site")
+            if engine.store is self.main:
+                raise NotReadyError(f"site {site_id!r} keeps its data in the main store", field="site")
+            n = engine.store.count_observations()
+            if n and not purge:
+                raise NotReadyError(
+                    f"site {site_id!r} holds {n} observations; DELETE with ?purge=true to delete them too",
+                    field="site",
+                )
+            self.main.delete_site(site_id)
+            path = engine.store.path
+            self._drop(engine)
+        for suffix in ("", "-wal", "-shm"):
+            Path(f"{path}{suffix}").unlink(missing_ok=True)
+
+    # -- internals --------------------------------------------------------------------------
+
+    def _open_registered(self) -> None:
+        for record in self.main.list_sites():
+            try:
+                site = Site.from_document(record.document)
+            except InvalidInputError as exc:
+                log.error("registered site %r has an invalid document and is not served: %s", record.site_id, exc)
+                continue
+            self._open(site, record.file)
+
+    def _ensure(self, site: Site) -> None:
+        """Serve a configured site: registered on first start, the same document on later ones."""
+        existing = self._engines.get(site.id)
+        if existing is not None:
+            _check_same(existing.site, site)
+            return
+        file = "" if site.id == "paper" else self._file_of(site.id)  # the shipped site keeps its data in the main store
+        self._open(site, file)
+        if self.main.read_only is None:
+            self.main.add_site(site.id, site.to_document(), file)
+
+    def _file_of(self, site_id: str) -> str:
+        """Where a site's data lives, relative to the main store's folder."""
+        return f"{self.main.path.stem}.sites/{site_id}.db"
+
+    def _open(self, site: Site, file: str) -> Engine:
+        if file:
+            s = self.settings.store
+            store = Store(self.main.path.parent / file, synchronous=s.synchronous, busy_timeout_ms=s.busy_timeout_ms)
+        else:
+            store = self.main
+        engine = Engine(store, self.settings, self.telemetry, site=site)
+        for fn in self._listeners:
+            engine.add_listener(fn)
+        self._engines = {**self._engines, site.id: engine}  # one reference swap: readers never lock
+        return engine
+
+    def _drop(self, engine: Engine) -> None:
+        self._engines = {k: e for k, e in self._engines.items() if e is not engine}
+        engine.close()
+        if engine.store is not self.main:
+            engine.store.close()
+
+
+def _configured(entry: str | dict[str, Any]) -> Site:
+    """A ``sites`` setting entry: a site-document file or a document."""
+    return load_site_file(entry) if isinstance(entry, str) else Site.from_document(entry)
+
+
+def _check_same(registered: Site, site: Site) -> None:
+    differs = registered.differences(site)
+    if differs:
+        raise SiteConflictError(
+            f"site {site.id!r} is registered with another document: " + "; ".join(differs), field="id"
+        )
+
+
+#: what the REST and zenoh doors call to find a request's engine: ``sites.get``
+SiteLookup = Callable[[str | None], Engine]
