@@ -47,18 +47,18 @@ wheels="$CACHE/$name"
 if [ ! -f "$wheels/.complete" ]; then
   echo "building the wheelhouse $wheels"
   mkdir -p "$CACHE"
-  rm -rf "$wheels.tmp"
+  tmp=$(mktemp -d "$CACHE/$name.tmp-XXXXXX")  # a run beside this one builds its own
   # the project's runtime dependencies and its build backend (pip builds bearloc itself inside the image,
   # in an isolated environment that needs setuptools from the wheelhouse too)
-  "$PYTHON" - > "$CACHE/$name.requirements" <<'PY'
+  "$PYTHON" - > "$tmp.requirements" <<'PY'
 import tomllib
 p = tomllib.load(open("pyproject.toml", "rb"))
 print("\n".join(p["build-system"]["requires"] + p["project"]["dependencies"]))
 PY
-  "$PYTHON" -m pip wheel -q --disable-pip-version-check -w "$wheels.tmp" -r "$CACHE/$name.requirements"
-  touch "$wheels.tmp/.complete"
-  rm -rf "$wheels"
-  mv "$wheels.tmp" "$wheels"
+  "$PYTHON" -m pip wheel -q --disable-pip-version-check -w "$tmp" -r "$tmp.requirements"
+  touch "$tmp/.complete"
+  rm -f "$tmp.requirements"
+  if [ -e "$wheels/.complete" ]; then rm -rf "$tmp"; else rm -rf "$wheels" && mv "$tmp" "$wheels"; fi
 fi
 tar -c --exclude=__pycache__ --exclude='*.pyc' "${sources[@]}" \
   -C "$CACHE" --exclude=.complete --transform "s,^$name,wheelhouse," "$name" \
