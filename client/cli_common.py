@@ -2,8 +2,11 @@
 
 Each subcommand talks to the service over HTTP (``--url``, default
 ``$BEARLOC_URL`` or ``http://127.0.0.1:8000``) or, with ``--zenoh ENDPOINT``,
-over zenoh.  A refused request prints the server's reason and exits 1; a
-service that cannot be reached exits 3.
+over zenoh, about the service's default site or, with ``--site ID``, that
+site.  Bearings are given one per landmark in the site's order
+(``-1.86 null 1.28 1.86``) or by landmark id (``tag-3=0.71 tag-5=-1.2``, the
+ids left out unseen).  A refused request prints the server's reason and exits
+1; a service that cannot be reached exits 3.
 """
 
 from __future__ import annotations
@@ -18,8 +21,9 @@ from typing import Protocol
 from service import wire
 from service.commands.arg_types import float_in
 
-from .errors import BearlocClientError, ServiceError, TransportError
+from .errors import BearlocClientError, InvalidInputError, ServiceError, TransportError
 from .http import DEFAULT_URL, HttpClient
+from .queries import BearingsArg
 from .zenoh_client import ZenohClient
 
 #: words accepted for an unseen landmark (not ``nan``: NaN is refused everywhere, an unseen landmark is ``null``)
@@ -31,13 +35,13 @@ class QueryClient(Protocol):
 
     def localize(
         self,
-        bearings: list[float | None],
+        bearings: BearingsArg,
         unit: wire.Unit = ...,
         metric: wire.Metric = ...,
         robot_id: str | None = ...,
     ) -> wire.Estimate: ...
 
-    def distance(self, a: list[float | None], b: list[float | None], unit: wire.Unit = ...) -> wire.DistanceAnswer: ...
+    def distance(self, a: BearingsArg, b: BearingsArg, unit: wire.Unit = ...) -> wire.DistanceAnswer: ...
 
     def models(self) -> wire.ModelList: ...
 
@@ -45,7 +49,7 @@ class QueryClient(Protocol):
 
 
 def add_connection_arguments(parser: argparse.ArgumentParser) -> None:
-    """``--url``, ``--api-key``, ``--zenoh``, ``--prefix``, ``--timeout``, ``--json``."""
+    """``--url``, ``--api-key``, ``--zenoh``, ``--prefix``, ``--site``, ``--timeout``, ``--json``."""
     parser.add_argument(
         "--url",
         default=os.environ.get("BEARLOC_URL", DEFAULT_URL),
@@ -59,6 +63,12 @@ def add_connection_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--prefix", default=wire.DEFAULT_PREFIX, help="zenoh key prefix of the service (default bearloc; with --zenoh)"
+    )
+    parser.add_argument(
+        "--site",
+        metavar="ID",
+        default=None,
+        help="the site to ask about (routes /sites/ID/..., keys PREFIX/sites/ID/...; default: the service's default)",
     )
     parser.add_argument(
         "--timeout", type=float_in(0, low_open=True), default=10.0, help="seconds to wait for an answer (default 10)"
@@ -90,17 +100,44 @@ def bearing_list(texts: list[str]) -> list[float | None]:
     return out
 
 
+def bearings_arg(texts: list[str]) -> list[float | None] | dict[str, float | None]:
+    """The bearings of the command line: every word a bearing (a list in the site's landmark order), or every
+    word ``ID=BEARING`` (a dict by landmark id, ids left out unseen).  ``ValueError`` names the word at fault:
+    a number that is not one, the two forms mixed, an id given twice."""
+    named = ["=" in t for t in texts]
+    if not any(named):
+        return bearing_list(texts)
+    if not all(named):
+        odd = texts[named.index(False)]
+        raise ValueError(f"give every bearing as ID=BEARING or none of them ({odd!r} has no landmark id)")
+    out: dict[str, float | None] = {}
+    for t in texts:
+        key, _, value = t.partition("=")
+        if key in out:
+            raise ValueError(f"landmark {key!r} is given twice")
+        try:
+            out[key] = parse_bearing(value)
+        except ValueError:
+            raise ValueError(
+                f"bearing of {key!r} ({value!r}) is not a finite number (use null for an unseen landmark)"
+            ) from None
+    return out
+
+
 def open_client(args: argparse.Namespace) -> QueryClient:
-    """An HTTP or zenoh client as the options say."""
+    """An HTTP or zenoh client of the site the options name."""
     if args.zenoh:
-        return ZenohClient([args.zenoh], prefix=args.prefix, timeout=args.timeout)
-    return HttpClient(args.url, api_key=args.api_key, timeout=args.timeout)
+        return ZenohClient([args.zenoh], prefix=args.prefix, timeout=args.timeout, site=args.site)
+    return HttpClient(args.url, api_key=args.api_key, timeout=args.timeout, site=args.site)
 
 
 def run_with_client(prog: str, args: argparse.Namespace, action: Callable[[QueryClient], str]) -> int:
     """Open a client, run ``action`` and print what it returns; map failures to exit codes and messages."""
     try:
         client = open_client(args)
+    except InvalidInputError as e:  # a site id that cannot name a route or a key
+        print(f"{prog}: invalid input: {e}", file=sys.stderr)
+        return 1
     except TransportError as e:  # zenoh refusing the endpoint, nothing to connect to in client mode
         print(f"{prog}: {e}", file=sys.stderr)
         return 3

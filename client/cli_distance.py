@@ -7,13 +7,17 @@ import sys
 
 from service import wire
 
-from .cli_common import QueryClient, add_connection_arguments, bearing_list, run_with_client
+from .cli_common import QueryClient, add_connection_arguments, bearings_arg, run_with_client
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The two bearing vectors, unit, connection options."""
-    parser.add_argument("--a", nargs="+", required=True, metavar="A", help="first bearing vector (null = unseen)")
-    parser.add_argument("--b", nargs="+", required=True, metavar="B", help="second bearing vector (null = unseen)")
+    parser.add_argument(
+        "--a", nargs="+", required=True, metavar="A", help="first bearing vector (null = unseen), or ID=BEARING words"
+    )
+    parser.add_argument(
+        "--b", nargs="+", required=True, metavar="B", help="second bearing vector (null = unseen), or ID=BEARING words"
+    )
     parser.add_argument("--deg", action="store_true", help="bearings are in degrees")
     add_connection_arguments(parser)
 
@@ -30,7 +34,7 @@ def format_distance(answer: wire.DistanceAnswer) -> str:
 def run(args: argparse.Namespace) -> int:
     """Ask once; 0 on an answer, 1 when refused (e.g. 409: no graph yet), 3 when unreachable."""
     try:
-        a, b = bearing_list(args.a), bearing_list(args.b)
+        a, b = bearings_arg(args.a), bearings_arg(args.b)
     except ValueError as e:
         print(f"bearloc distance: {e}", file=sys.stderr)
         return 1

@@ -1,4 +1,5 @@
-"""``bearloc localize B1 B2 ... [--deg] [--metric M] [--url URL]``: where were these bearings seen?"""
+"""``bearloc localize B1 B2 ... | ID=B ... [--deg] [--metric M] [--site ID] [--url URL]``: where were these bearings
+seen?"""
 
 from __future__ import annotations
 
@@ -7,13 +8,16 @@ import sys
 
 from service import wire
 
-from .cli_common import QueryClient, add_connection_arguments, bearing_list, run_with_client
+from .cli_common import QueryClient, add_connection_arguments, bearings_arg, run_with_client
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Bearings (one per landmark, ``null`` = unseen), unit, measure, connection options."""
     parser.add_argument(
-        "bearings", nargs="+", help="absolute bearing to each landmark (radians unless --deg); null = unseen"
+        "bearings",
+        nargs="+",
+        help="absolute bearing to each landmark in the site's order (radians unless --deg), null = unseen; "
+        "or ID=BEARING by landmark id (e.g. tag-3=0.71), the ids left out unseen",
     )
     parser.add_argument("--deg", action="store_true", help="bearings are in degrees")
     parser.add_argument("--metric", choices=("auto", *wire.MEASURES), default="auto", help="similarity measure")
@@ -35,7 +39,7 @@ def format_estimate(est: wire.Estimate) -> str:
 def run(args: argparse.Namespace) -> int:
     """Localize once; 0 on an answer, 1 when refused, 3 when the service cannot be reached."""
     try:
-        bearings = bearing_list(args.bearings)
+        bearings = bearings_arg(args.bearings)
     except ValueError as e:
         print(f"bearloc localize: {e}", file=sys.stderr)
         return 1

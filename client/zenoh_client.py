@@ -2,7 +2,9 @@
 
 The service's queryables answer exactly the documents its REST routes answer
 (:mod:`service.wire` models as JSON), so :class:`ZenohClient` mirrors
-:class:`client.http.HttpClient`.  A ``reply_err`` from the service (body: a
+:class:`client.http.HttpClient`; like it, a client acts on one site: the
+service's default site (keys ``{prefix}/...``) or, with ``site=ID``, the keys
+under ``{prefix}/sites/{ID}/`` (:func:`service.wire.site_prefix`).  A ``reply_err`` from the service (body: a
 :class:`service.wire.ErrorReply`) raises the matching
 :class:`client.errors.ServiceError`; no reply at all raises
 :class:`client.errors.TransportError`.
@@ -23,7 +25,7 @@ from service import wire
 from service.zenoh_config import zenoh_reason
 
 from .errors import ServiceError, TransportError, from_body
-from .queries import build, localize_query
+from .queries import BearingsArg, bearings_value, build, check_site_id, localize_query
 from .zenoh_config import Mode, session_config
 
 if TYPE_CHECKING:
@@ -88,6 +90,12 @@ class ZenohClient:
         timeout: seconds to wait for a query's reply.
         listen: endpoints to listen on (``None``: a free loopback port for a peer).
         username, password: zenoh user/password authentication.
+        site: the site to act on (keys under ``{prefix}/sites/{site}``); ``None``: the service's default site.
+            An id that is not 1-64 of ``[A-Za-z0-9_.-]`` raises InvalidInputError (field ``site``) here.
+
+    Attributes:
+        prefix: the service's prefix (``zenoh.prefix``).
+        keys: what the client's keys start with: ``prefix``, or ``{prefix}/sites/{site}``.
     """
 
     def __init__(
@@ -99,8 +107,11 @@ class ZenohClient:
         listen: Sequence[str] | None = None,
         username: str | None = None,
         password: str | None = None,
+        site: str | None = None,
     ) -> None:
         self.prefix = prefix
+        self.site = check_site_id(site)
+        self.keys = prefix if site is None else wire.site_prefix(site, prefix)
         self.timeout = timeout
         try:
             self._session = zenoh.open(session_config(connect, listen, mode, username, password))
@@ -134,34 +145,34 @@ class ZenohClient:
 
     def localize(
         self,
-        bearings: Sequence[float | None] | wire.LocalizeQuery,
+        bearings: BearingsArg | wire.LocalizeQuery,
         unit: wire.Unit = "rad",
         metric: wire.Metric = "auto",
         robot_id: str | None = None,
     ) -> wire.Estimate:
-        """Which cell ``bearings`` were seen in: one ``get`` on ``{prefix}/localize``."""
+        """Which cell ``bearings`` (a list in the site's landmark order, or ``{landmark id: bearing}``) were seen
+        in: one ``get`` on ``{keys}/localize``."""
         query = localize_query(bearings, unit, metric, robot_id)
-        return self._query(wire.Estimate, wire.localize_key(self.prefix), query)
+        return self._query(wire.Estimate, wire.localize_key(self.keys), query)
 
     def localize_batch(self, queries: Sequence[wire.LocalizeQuery]) -> list[wire.Estimate]:
         """Answers to several queries in order, in one ``get``."""
         batch = build(wire.LocalizeBatch, queries=list(queries))
-        return list(self._query(wire.EstimateBatch, wire.localize_key(self.prefix), batch).estimates)
+        return list(self._query(wire.EstimateBatch, wire.localize_key(self.keys), batch).estimates)
 
-    def distance(
-        self, a: Sequence[float | None], b: Sequence[float | None], unit: wire.Unit = "rad"
-    ) -> wire.DistanceAnswer:
-        """Geodesic distance between two bearing vectors: one ``get`` on ``{prefix}/distance``."""
-        query = build(wire.DistanceQuery, a=list(a), b=list(b), unit=unit)
-        return self._query(wire.DistanceAnswer, wire.distance_key(self.prefix), query)
+    def distance(self, a: BearingsArg, b: BearingsArg, unit: wire.Unit = "rad") -> wire.DistanceAnswer:
+        """Geodesic distance between two bearing vectors (either form): one ``get`` on ``{keys}/distance``."""
+        query = build(wire.DistanceQuery, a=bearings_value(a), b=bearings_value(b), unit=unit)
+        return self._query(wire.DistanceAnswer, wire.distance_key(self.keys), query)
 
     def models(self) -> wire.ModelList:
-        """The service's model versions: one ``get`` on ``{prefix}/models``."""
-        return self._query(wire.ModelList, wire.models_key(self.prefix), None)
+        """The site's model versions: one ``get`` on ``{keys}/models``."""
+        return self._query(wire.ModelList, wire.models_key(self.keys), None)
 
     def subscribe_estimates(self, robot_id: str = "*", maxsize: int = 10_000) -> EstimateStream:
-        """A stream of the estimates the service publishes for ``robot_id`` (``"*"``: every robot)."""
-        stream = EstimateStream(self._session, wire.estimate_key(robot_id, self.prefix), maxsize)
+        """A stream of the estimates the service publishes for ``robot_id`` (``"*"``: every robot) in the client's
+        site (``{keys}/robot/{id}/estimate``)."""
+        stream = EstimateStream(self._session, wire.estimate_key(robot_id, self.keys), maxsize)
         self._streams.append(stream)
         return stream
 

@@ -1,5 +1,9 @@
 """``bearloc robot`` / ``python -m sim_robot``: run one simulated robot until N steps or Ctrl-C.
 
+The robot works in one site (``--site ID`` / ``--site-file FILE``, else the
+service's default site: see :mod:`sim_robot.ground`); a site with a landmark
+of unknown position cannot be simulated and is refused with one line, exit 2.
+
 Prints a status line every few seconds (``--json``: one JSON object a line,
 which ``service.demo`` reads) and a final one when it stops.  SIGINT and
 SIGTERM stop it cleanly: the liveliness token is withdrawn and the session closed.
@@ -18,7 +22,6 @@ import zlib
 from dataclasses import asdict
 from types import FrameType
 
-import numpy as np
 import zenoh
 
 from client.errors import InvalidInputError
@@ -26,9 +29,10 @@ from client.queries import build
 from service import wire
 from service.commands.arg_types import int_in
 from service.core.errors import BearlocError
-from service.core.world import World, preset
+from service.core.world import PRESETS, World
 from service.zenoh_config import zenoh_reason
 
+from .ground import resolve_ground, service_url, site_of_world_info
 from .noise import BearingSensor
 from .publisher import RobotLink
 from .robot import RobotConfig, SimRobot
@@ -50,12 +54,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--noise-deg", type=float, default=2.0, help="bearing noise std, degrees (default 2)")
     parser.add_argument("--p-unseen", type=float, default=0.0, help="probability each landmark is unseen (default 0)")
     parser.add_argument("--seed", type=int, default=None, help="random seed (default: derived from --id)")
-    parser.add_argument("--world", default="paper", help="world preset to walk in (default paper)")
+    parser.add_argument(
+        "--site",
+        metavar="ID",
+        default=None,
+        help="work in site ID: its document from the service (GET /sites/ID at --url) or --site-file, "
+        "observations and estimates on PREFIX/sites/ID/robot/... (default: the service's default site)",
+    )
+    parser.add_argument(
+        "--site-file",
+        metavar="FILE",
+        default=None,
+        help="the site document (.json / .toml) to walk in; the robot works in that site (its id)",
+    )
     parser.add_argument(
         "--url",
         default=None,
-        help="take the world from this service's GET /world instead of --world, e.g. http://127.0.0.1:8000",
+        help="the service to take the site from: GET /sites/ID with --site (default $BEARLOC_URL or "
+        "http://127.0.0.1:8000), else the default site's GET /world (without --url: the paper room)",
     )
+    parser.add_argument("--world", choices=sorted(PRESETS), default=None, help=argparse.SUPPRESS)  # the old option
     parser.add_argument(
         "--connect",
         action="append",
@@ -74,9 +92,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def world_from_info(info: wire.WorldInfo) -> World:
-    """The core :class:`World` a service describes at ``GET /world``."""
-    landmarks = np.array([(p.x, p.y) for p in info.landmarks], dtype=np.float64)
-    return World(info.width, info.height, info.rows, info.cols, landmarks, info.name)
+    """The core :class:`World` a service describes at ``GET /world`` (a landmark without x/y is NaN)."""
+    return site_of_world_info(info).world
 
 
 def seed_for(robot_id: str) -> int:
@@ -104,15 +121,6 @@ def json_report(robot_id: str, survey: bool, r: AccuracyReport, final: bool = Fa
     return json.dumps(doc)
 
 
-def _load_world(args: argparse.Namespace) -> World:
-    if args.url:
-        from client.http import HttpClient
-
-        with HttpClient(args.url) as http:
-            return world_from_info(http.world())
-    return preset(args.world)
-
-
 def run(args: argparse.Namespace) -> int:
     """Run the robot; 0 on a clean stop, 2 on bad options or an unreachable world source."""
     try:
@@ -125,12 +133,16 @@ def run(args: argparse.Namespace) -> int:
         )
         build(wire.Observation, robot_id=args.robot_id, bearings=[0.0])  # checks the id as the service will
         sensor = BearingSensor(args.noise_deg, args.p_unseen)
-        world = _load_world(args)
-    except (ValueError, BearlocError, InvalidInputError) as e:
+        ground = resolve_ground(args.site, args.site_file, args.url, args.world)
+    except BearlocError as e:  # a bad or unplaced site (its message names the file or the field)
+        print(f"bearloc robot: {e.message}", file=sys.stderr)
+        return 2
+    except (ValueError, InvalidInputError) as e:  # bad options
         print(f"bearloc robot: {e}", file=sys.stderr)
         return 2
-    except Exception as e:  # the world service could not be reached: say so, no traceback
-        print(f"bearloc robot: cannot get the world from {args.url}: {e}", file=sys.stderr)
+    except Exception as e:  # the service could not be reached or does not serve the site: say so, no traceback
+        what = "the world" if args.site is None else f"site {args.site!r}"
+        print(f"bearloc robot: cannot get {what} from {service_url(args.url)}: {e}", file=sys.stderr)
         return 2
 
     stop = threading.Event()
@@ -153,7 +165,14 @@ def run(args: argparse.Namespace) -> int:
     password = os.environ.get(PASSWORD_ENV) if args.zenoh_user else None
     try:
         link = RobotLink(
-            config.robot_id, connect, args.listen, args.mode, args.prefix, username=args.zenoh_user, password=password
+            config.robot_id,
+            connect,
+            args.listen,
+            args.mode,
+            args.prefix,
+            username=args.zenoh_user,
+            password=password,
+            site=ground.keys_site,
         )
     except (ValueError, zenoh.ZError) as e:  # credentials half given, a malformed or busy endpoint, no router
         hint = " (a client-mode robot needs its router or service up; a peer waits)" if args.mode == "client" else ""
@@ -165,7 +184,7 @@ def run(args: argparse.Namespace) -> int:
                 f"bearloc robot: no service seen on {connect} after {args.wait_service:g} s; publishing anyway",
                 file=sys.stderr,
             )
-        robot = SimRobot(config, world, sensor, link)
+        robot = SimRobot(config, ground.world, sensor, link)
         final = robot.run(args.steps, stop, emit, args.report_every)
         # Stopping now: a second Ctrl-C must not turn a clean exit into a kill (Python restores the
         # default handlers while it finalises, so it would); ignored handlers are left alone.

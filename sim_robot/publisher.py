@@ -1,14 +1,18 @@
 """The robot's zenoh side: publish observations, receive its own estimates, announce itself.
 
-One session per robot.  It declares
+One session per robot.  Its keys start with ``K``: the service's prefix
+(``bearloc``, the default site's keys) or, for a robot in site ``S``,
+``{prefix}/sites/S`` (:func:`service.wire.site_prefix`).  It declares
 
-* a publisher on ``{prefix}/robot/{id}/observation`` (reliable, ``BLOCK``
+* a publisher on ``K/robot/{id}/observation`` (reliable, ``BLOCK``
   congestion control, so the service's back-pressure slows the robot down
   instead of dropping its observations);
-* a subscriber on ``{prefix}/robot/{id}/estimate`` backed by a bounded FIFO
+* a subscriber on ``K/robot/{id}/estimate`` backed by a bounded FIFO
   channel that the robot's loop drains (the zenoh callback does no work);
-* a liveliness token ``{prefix}/robot/{id}/alive`` while it runs, so the
-  service knows which robots are up.
+* a liveliness token ``K/robot/{id}/alive`` while it runs, so the
+  service knows which robots are up (and in which site).
+
+The service's own token is ``{prefix}/service/alive`` whatever the site.
 """
 
 from __future__ import annotations
@@ -39,8 +43,13 @@ class RobotLink:
         connect: endpoints to connect to (the service's peer listener or a router).
         listen: endpoints to listen on (``None``: a free loopback port for a peer).
         mode: zenoh session mode.
-        prefix: first chunk of every key.
+        prefix: first chunk of every key (the service's ``zenoh.prefix``).
         queue_size: estimates buffered between zenoh and the robot's loop.
+        username, password: zenoh user/password authentication.
+        site: the site the robot works in (keys under ``{prefix}/sites/{site}``); ``None``: the default site.
+
+    Attributes:
+        keys: what the robot's own keys start with (``prefix`` or ``{prefix}/sites/{site}``).
     """
 
     def __init__(
@@ -53,21 +62,24 @@ class RobotLink:
         queue_size: int = 1000,
         username: str | None = None,
         password: str | None = None,
+        site: str | None = None,
     ) -> None:
         self.robot_id = robot_id
         self.prefix = prefix
+        self.site = site
+        self.keys = prefix if site is None else wire.site_prefix(site, prefix)
         self._session = zenoh.open(session_config(connect, listen, mode, username, password))
         try:
             self._publisher = self._session.declare_publisher(
-                wire.observation_key(robot_id, prefix),
+                wire.observation_key(robot_id, self.keys),
                 encoding=zenoh.Encoding.APPLICATION_JSON,
                 congestion_control=zenoh.CongestionControl.BLOCK,
                 reliability=zenoh.Reliability.RELIABLE,
             )
             self._estimates = self._session.declare_subscriber(
-                wire.estimate_key(robot_id, prefix), zenoh.handlers.FifoChannel(queue_size)
+                wire.estimate_key(robot_id, self.keys), zenoh.handlers.FifoChannel(queue_size)
             )
-            self._token = self._session.liveliness().declare_token(wire.robot_liveliness_key(robot_id, prefix))
+            self._token = self._session.liveliness().declare_token(wire.robot_liveliness_key(robot_id, self.keys))
         except BaseException:
             self._session.close()
             raise
