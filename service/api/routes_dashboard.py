@@ -1,20 +1,29 @@
-"""The live dashboard: ``GET /`` (a static page, no build step) and ``GET /events`` (server-sent events).
+"""The live dashboard: ``GET /`` (a static page, no build step) and its server-sent event streams.
 
-The page draws the room from ``GET /world`` and then follows ``/events``, a
-stream of ``state`` events, each a JSON document (see :meth:`DashboardHub.state`):
-every robot's latest estimate (cell probabilities, position, model version),
-its latest true position when the service knows it (survey robots send it),
-the active model's held-out accuracy per measure, and the running accuracy
-per measure over the newest labelled observations.
+The page lists the sites (``GET /sites``), draws the chosen one's room at its
+own aspect ratio, and follows that site's stream, ``GET /events?site=ID`` or
+``GET /sites/{site}/events`` (no site: the default one): ``state`` events, each a
+JSON document (see :meth:`DashboardHub._build_state`) with the site's id, every
+robot's latest estimate (cell probabilities, position, model version), its
+latest true position when the service knows it (survey robots send it), the
+active model's held-out accuracy per measure, the running accuracy per measure
+over the newest labelled observations, and the cells the active model cannot
+predict (``coverage.uncovered``).
 
 Where the data comes from, without touching the use cases:
 
+* one :class:`DashboardHub` per site, over that site's engine only, so an
+  estimate made by one site's engine can never reach another site's map
+  (``Sites.add_listener`` would hand every site's estimates to one function
+  that could not tell them apart);
 * estimates: ``engine.add_listener`` (the listener only stores the newest
   estimate per robot under a lock; it does no other work on the engine's thread);
 * true positions and running accuracy: each refresh reads the labelled
   observations stored since the last one (``store.observation_arrays``) and
-  scores them with ``engine.localize_batch`` under every measure, off the
-  event loop, at most every :data:`REFRESH_S`; all clients share one hub.
+  scores them with ``engine.localize`` under every measure, off the event
+  loop, at most every :data:`REFRESH_S`; all clients of a site share its hub;
+* coverage: the active snapshot's ``classifier.usable_`` (cells with too few
+  samples to be predicted), read at each refresh since online updates change it.
 
 Each stream ends after :data:`STREAM_MAX_S` seconds with a ``retry`` hint, and
 the browser's ``EventSource`` reconnects at once: uvicorn waits for open
@@ -34,13 +43,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Depends, HTTPException, Request, Response
+from fastapi import APIRouter, Depends, HTTPException, Query, Request, Response
 from fastapi.responses import FileResponse, StreamingResponse
 from starlette.concurrency import run_in_threadpool
 
 from service import wire
-from service.api.deps import get_engine
+from service.api.deps import get_engine, site_path
 from service.core.errors import BearlocError
+from service.core.site import ID_PATTERN
 from service.engine import Engine
 from service.localize import Answer, EstimateFields
 
@@ -54,6 +64,7 @@ STATIC_FILES: dict[str, str] = {
     "index.html": "text/html; charset=utf-8",
     "app.js": "text/javascript; charset=utf-8",
     "style.css": "text/css; charset=utf-8",
+    "layout.js": "text/javascript; charset=utf-8",
 }
 #: shortest time between two refreshes of the shared state, seconds
 REFRESH_S = 0.25
@@ -82,7 +93,7 @@ class _RobotView:
 
 
 class DashboardHub:
-    """State shared by every dashboard stream of one engine.
+    """State shared by every dashboard stream of one site (one engine).
 
     Thread safety: :meth:`on_event` runs on whatever thread the engine emits
     from; :meth:`refresh` runs in the thread pool; both hold ``_lock`` while
@@ -90,6 +101,7 @@ class DashboardHub:
     """
 
     def __init__(self, engine: Engine) -> None:
+        self.engine = engine
         self._engine = engine
         self._lock = threading.Lock()
         self._refresh_lock = threading.Lock()
@@ -99,6 +111,8 @@ class DashboardHub:
         self._after_id = 0
         self._scored_version: int | None = None
         self._last_refresh = 0.0
+        self._coverage: dict[str, Any] | None = None
+        self._coverage_of: object = None  # the snapshot ``_coverage`` was read from
         self.version = 0
         self._encoded = ""  # the newest state document as JSON, for the streams
         engine.add_listener(self.on_event)
@@ -122,16 +136,35 @@ class DashboardHub:
             active = next((m for m in models.models if m.active), None)
             robots = self._engine.robots()
             self._score_new_observations()
+            coverage = self._read_coverage()
             shown = _newest_robots(robots.robots, MAX_ROBOTS)
             with self._lock:
                 self._model = active
+                self._coverage = coverage
                 self._robots = {r.robot_id: self._robots.get(r.robot_id) or _RobotView() for r in shown}
                 self._encoded = json.dumps(self._build_state(robots), allow_nan=False)  # once per version, off the loop
                 self.version += 1
 
+    def _read_coverage(self) -> dict[str, Any] | None:
+        """The active snapshot's uncovered cells (``usable_`` False: too few samples to be predicted), 1-based.
+
+        Read from the snapshot rather than the stored version's summary: online
+        updates publish new snapshots (more cells usable) without a new version.
+        ``None`` before any model is active.  Recomputed only when the snapshot changes.
+        """
+        snap = self._engine.snapshot
+        if snap is None:
+            return None
+        if snap is self._coverage_of and self._coverage is not None:
+            return self._coverage
+        usable = snap.classifier.usable_
+        uncovered = [int(i) + 1 for i in range(len(usable)) if not usable[i]]
+        self._coverage_of = snap
+        return {"n_cells": len(usable), "uncovered": uncovered, "model_version": snap.version}
+
     def _score_new_observations(self) -> None:
         """Truths from the labelled observations stored since the last refresh; score them under every measure."""
-        n_landmarks = len(self._engine.world_info().landmarks)
+        n_landmarks = len(self._engine.site.landmarks)
         arrays = self._engine.store.observation_arrays(
             n_landmarks, after_id=self._after_id, labelled=True, newest=MAX_SCORED
         )  # only the newest rows: the first refresh after a restart must not read the whole history
@@ -190,8 +223,10 @@ class DashboardHub:
             )
         model = self._model
         return {
+            "site": self._engine.site.id,
             "time": time.time(),
             "model": None if model is None else model.model_dump(),
+            "coverage": self._coverage,
             "n_observations": sum(r.n_observations for r in robots.robots),
             "n_robots": len(robots.robots),
             "robots": out_robots,
@@ -219,13 +254,25 @@ _HUBS_LOCK = threading.Lock()
 
 
 def hub_for(request: Request, engine: Engine) -> DashboardHub:
-    """The app's hub, created (and registered as an engine listener) on first use."""
+    """The hub of ``engine``'s site, created (and registered as that engine's listener) on first use.
+
+    The app keeps one hub per site id (``app.state.dashboard_hubs``).  A site
+    deleted and added again has a new engine, so a hub over another engine is
+    replaced; hubs of sites no longer served are dropped, so there are never
+    more hubs than sites.
+    """
     state = request.app.state
+    site_id = engine.site.id
     with _HUBS_LOCK:
-        hub: DashboardHub | None = getattr(state, "dashboard_hub", None)
-        if hub is None:
-            hub = DashboardHub(engine)
-            state.dashboard_hub = hub
+        hubs: dict[str, DashboardHub] | None = getattr(state, "dashboard_hubs", None)
+        if hubs is None:
+            hubs = state.dashboard_hubs = {}
+        hub = hubs.get(site_id)
+        if hub is None or hub.engine is not engine:
+            served = set(request.app.state.runtime.sites.ids())
+            for gone in [k for k in hubs if k not in served]:
+                del hubs[gone]
+            hub = hubs[site_id] = DashboardHub(engine)
     return hub
 
 
@@ -246,13 +293,36 @@ def static(name: str) -> FileResponse:
 
 @router.get(
     "/events",
-    summary="Live dashboard state as server-sent events (event: state, data: JSON)",
+    summary="Live dashboard state of one site as server-sent events (event: state, data: JSON)",
     response_class=StreamingResponse,
-    responses={200: {"content": {"text/event-stream": {}}}},
+    responses={200: {"content": {"text/event-stream": {}}}, 404: {"description": "no such site"}},
 )
-async def events(request: Request, engine: EngineDep) -> Response:
-    """A stream of ``state`` events while something changes; ends after STREAM_MAX_S (EventSource reconnects)."""
-    hub = hub_for(request, engine)
+async def events(
+    request: Request,
+    site: Annotated[
+        str | None, Query(pattern=ID_PATTERN, description="site id; the default site when left out")
+    ] = None,
+) -> Response:
+    """The ``state`` events of ``?site=ID`` (else the default site) while something changes; ends after STREAM_MAX_S
+    (EventSource reconnects).  404 naming an unknown site."""
+    engine: Engine = request.app.state.runtime.sites.get(site)
+    return _stream(request, hub_for(request, engine))
+
+
+@router.get(
+    "/sites/{site}/events",
+    dependencies=[Depends(site_path)],
+    summary="Live dashboard state of one site as server-sent events (the same stream as /events?site=ID)",
+    response_class=StreamingResponse,
+    responses={200: {"content": {"text/event-stream": {}}}, 404: {"description": "no such site"}},
+)
+async def site_events(request: Request, engine: EngineDep) -> Response:
+    """The ``state`` events of ``{site}``: :func:`events` with the site in the path."""
+    return _stream(request, hub_for(request, engine))
+
+
+def _stream(request: Request, hub: DashboardHub) -> StreamingResponse:
+    """The event stream of one hub: a ``retry`` hint, then each new state document, for at most STREAM_MAX_S."""
 
     async def stream() -> AsyncIterator[str]:
         yield f"retry: {RETRY_MS}\n\n"

@@ -1,29 +1,216 @@
-"""The dashboard's event stream on a real server: a bounded document, whatever the robots."""
+"""The dashboard's event streams on a real server: a bounded document per site, and each site's data its own.
+
+Two sites on one server (the default ``paper`` and a 6 x 4 m ``lab``): estimates
+made by one site's engine must never show in another site's events, whether
+the stream is asked for as ``/events?site=ID`` or ``/sites/{site}/events``.
+The helpers here (site documents, observations for any site) also serve the
+browser test (``tests/e2e/test_dashboard_browser.py``).
+"""
 
 from __future__ import annotations
 
 import json
+import time
+from collections.abc import Iterator, Sequence
+from pathlib import Path
+from typing import Any
 
 import httpx
+import numpy as np
+import pytest
 
 from service.api.routes_dashboard import MAX_ROBOTS
-from tests.api.servers import ThreadServer, walk
+from service.core.site import Site
+from tests.api.servers import ThreadServer, settings_for, walk
+
+#: a 6 x 4 m lab of 8 x 12 cells: landmarks outside the room on three sides, one inside, one without x/y
+LAB: dict[str, Any] = {
+    "id": "lab",
+    "width": 6.0,
+    "height": 4.0,
+    "rows": 8,
+    "cols": 12,
+    "landmarks": [
+        {"id": "tag-1", "x": -0.5, "y": 1.0},
+        {"id": "tag-2", "x": 6.6, "y": 3.5},
+        {"id": "tag-3", "x": 3.0, "y": 4.4},
+        {"id": "tag-4", "x": 1.5, "y": 0.5},
+        {"id": "tag-7", "x": None, "y": None},
+    ],
+}
+#: where ``tag-7`` really is: the robots see it, the site document does not know it
+LAB_HIDDEN = {"tag-7": (3.0, -0.8)}
+#: a 20 x 2 m corridor of 2 x 20 cells, landmarks beyond both ends and one above the middle
+CORRIDOR: dict[str, Any] = {
+    "id": "corridor",
+    "width": 20.0,
+    "height": 2.0,
+    "rows": 2,
+    "cols": 20,
+    "landmarks": [
+        {"id": "c-west", "x": -0.6, "y": 1.0},
+        {"id": "c-east", "x": 20.6, "y": 1.0},
+        {"id": "c-mid", "x": 10.0, "y": 2.5},
+    ],
+}
 
 
-def _first_state(client: httpx.Client) -> dict[str, object]:
-    with client.stream("GET", "/events", timeout=30.0) as events:
+def observations_at(
+    doc: dict[str, Any],
+    robot: str,
+    n: int,
+    *,
+    cells: Sequence[int] | None = None,
+    labelled: bool = True,
+    hidden: dict[str, tuple[float, float]] | None = None,
+    seed: int = 0,
+) -> list[dict[str, Any]]:
+    """``n`` observations (JSON dicts) of ``robot`` at random spots of the site ``doc`` (only in ``cells`` when given),
+    with 0.5 degree noise; bearings to landmarks without x/y come from ``hidden`` positions.  ``labelled``: with the
+    true position."""
+    placed = {
+        **doc,
+        "landmarks": [
+            {"id": lm["id"], "x": lm["x"], "y": lm["y"]}
+            if lm["x"] is not None
+            else {"id": lm["id"], "x": (hidden or {})[lm["id"]][0], "y": (hidden or {})[lm["id"]][1]}
+            for lm in doc["landmarks"]
+        ],
+    }
+    world = Site.from_document(placed).world
+    rng = np.random.default_rng(seed)
+    wanted = list(cells) if cells is not None else list(range(1, world.n_cells + 1))
+    chosen = rng.choice(wanted, size=n)
+    cw, ch = world.cell_size
+    xy = np.array(
+        [
+            (
+                ((c - 1) % world.cols + rng.uniform(0.05, 0.95)) * cw,
+                ((c - 1) // world.cols + rng.uniform(0.05, 0.95)) * ch,
+            )
+            for c in chosen
+        ]
+    )
+    bearings = world.bearings(xy) + rng.normal(0.0, np.deg2rad(0.5), size=(n, world.n_landmarks))
+    bearings = (bearings + np.pi) % (2 * np.pi) - np.pi
+    out = []
+    for i in range(n):
+        row: dict[str, Any] = {"robot_id": robot, "t": float(i), "bearings": [float(b) for b in bearings[i]]}
+        if labelled:
+            row["position"] = {"x": float(xy[i, 0]), "y": float(xy[i, 1])}
+        out.append(row)
+    return out
+
+
+def states(client: httpx.Client, path: str, *, until: float = 6.0) -> Iterator[dict[str, Any]]:
+    """The ``state`` documents of one stream at ``path``, read for at most ``until`` seconds (one stream lasts 5 s)."""
+    end = time.monotonic() + until
+    with client.stream("GET", path, timeout=30.0) as events:
+        assert events.status_code == 200, events.read()
+        assert events.headers["content-type"].startswith("text/event-stream")
         for line in events.iter_lines():
             if line.startswith("data: "):
-                doc: dict[str, object] = json.loads(line.removeprefix("data: "))
-                return doc
-    raise AssertionError("the stream ended without a state event")
+                yield json.loads(line.removeprefix("data: "))
+            if time.monotonic() > end:
+                return
+
+
+def first_state(client: httpx.Client, path: str = "/events") -> dict[str, Any]:
+    """The first ``state`` document of the stream at ``path``."""
+    for doc in states(client, path):
+        return doc
+    raise AssertionError(f"{path} ended without a state event")
 
 
 def test_a_state_event_shows_at_most_max_robots_and_counts_them_all(server: ThreadServer, client: httpx.Client) -> None:
     """Robot ids come from clients: an event listing every id ever seen would grow without bound."""
     rows = [{**row, "robot_id": f"r{i}"} for i, row in enumerate(walk(MAX_ROBOTS + 50))]
     assert client.post("/observations", json={"observations": rows}).status_code == 202
-    doc = _first_state(client)
+    doc = first_state(client)
     robots = doc["robots"]
     assert isinstance(robots, list) and len(robots) == MAX_ROBOTS
     assert doc["n_robots"] == MAX_ROBOTS + 50
+    assert doc["site"] == "paper"
+
+
+@pytest.fixture
+def two_sites(tmp_path: Path) -> Iterator[ThreadServer]:
+    """A service with the default site ``paper`` and the ``lab``, both empty."""
+    with ThreadServer(settings_for(tmp_path / "bearloc.db", sites=[LAB], graph={"enabled": False})) as srv:
+        yield srv
+
+
+def test_each_site_streams_only_its_own_robots_and_estimates(two_sites: ThreadServer) -> None:
+    """Estimates of a robot in the lab come from the lab's engine: they show in the lab's streams (both spellings),
+    never in paper's, and paper's robot never in the lab's; each document names its site."""
+    with httpx.Client(base_url=two_sites.base_url, timeout=60.0) as c:
+        survey = observations_at(LAB, "lab-surveyor", 12 * 96, hidden=LAB_HIDDEN)
+        assert c.post("/sites/lab/observations", json={"observations": survey}).status_code == 202
+        assert c.post("/sites/lab/models/train", json={}).status_code == 200
+        # the paper room gets a robot of its own, with observations but no model (so no estimates)
+        assert c.post("/observations", json={"observations": walk(5, robot="paper-bot")}).status_code == 202
+
+        for path in ("/events", "/events?site=paper", "/events?site=lab", "/sites/lab/events", "/sites/paper/events"):
+            first_state(c, path)  # every hub exists now: estimates made from here on reach their site's hub
+        walker = observations_at(LAB, "lab-walker", 20, labelled=False, hidden=LAB_HIDDEN, seed=5)
+        assert c.post("/sites/lab/observations", json={"observations": walker}).status_code == 202
+
+        for path in ("/events?site=lab", "/sites/lab/events"):
+            doc = next(d for d in states(c, path) if _robot(d, "lab-walker") and _robot(d, "lab-walker")["estimate"])
+            assert doc["site"] == "lab"
+            assert _robot(doc, "paper-bot") is None
+            estimate = _robot(doc, "lab-walker")["estimate"]
+            assert len(estimate["probabilities"]) == 96 and estimate["model_version"] == 1
+            assert doc["model"]["version"] == 1
+            assert _robot(doc, "lab-surveyor")["truth"] is not None
+
+        for path in ("/events", "/events?site=paper", "/sites/paper/events"):
+            seen = list(states(c, path, until=1.5))
+            assert seen and all(d["site"] == "paper" for d in seen)
+            assert all(_robot(d, "lab-walker") is None and _robot(d, "lab-surveyor") is None for d in seen), path
+            assert all(d["model"] is None and d["coverage"] is None for d in seen)  # the lab's model is not paper's
+            assert any(_robot(d, "paper-bot") for d in seen)
+
+
+def test_uncovered_cells_are_the_active_snapshots_unusable_ones(two_sites: ThreadServer) -> None:
+    """``coverage.uncovered`` names exactly the cells the lab's classifier cannot predict (too few samples)."""
+    with httpx.Client(base_url=two_sites.base_url, timeout=60.0) as c:
+        survey = observations_at(LAB, "lab-surveyor", 15 * 40, cells=range(1, 41), hidden=LAB_HIDDEN)
+        assert c.post("/sites/lab/observations", json={"observations": survey}).status_code == 202
+        assert c.post("/sites/lab/models/train", json={}).status_code == 200
+        doc = first_state(c, "/sites/lab/events")
+        snap = two_sites.runtime.sites.get("lab").snapshot
+        assert snap is not None
+        expected = [i + 1 for i, ok in enumerate(snap.classifier.usable_) if not ok]
+        assert doc["coverage"] == {"n_cells": 96, "uncovered": expected, "model_version": 1}
+        assert set(range(41, 97)) <= set(expected) and len(expected) < 96
+
+
+def test_a_stream_of_an_unknown_site_is_404_and_an_odd_id_422(two_sites: ThreadServer) -> None:
+    """The site is checked before any stream starts, with the API's one error shape (an odd id in the path is an
+    unknown site, as on every ``/sites/{site}/...`` route)."""
+    with httpx.Client(base_url=two_sites.base_url, timeout=30.0) as c:
+        for path in ("/events?site=nowhere", "/sites/nowhere/events"):
+            r = c.get(path)
+            assert r.status_code == 404, (path, r.text)
+            assert "nowhere" in r.json()["detail"][0]["msg"]
+        assert c.get("/events?site=no%20such").status_code == 422
+        assert c.get("/sites/no%20such/events").status_code == c.get("/sites/no%20such/world").status_code == 404
+
+
+def test_each_site_shows_at_most_max_robots(two_sites: ThreadServer) -> None:
+    """The bound holds per site: the lab's many robots fill the lab's event, not paper's."""
+    with httpx.Client(base_url=two_sites.base_url, timeout=60.0) as c:
+        rows = [
+            {**row, "robot_id": f"b{i}"}
+            for i, row in enumerate(observations_at(LAB, "x", MAX_ROBOTS + 20, hidden=LAB_HIDDEN))
+        ]
+        assert c.post("/sites/lab/observations", json={"observations": rows}).status_code == 202
+        lab = first_state(c, "/events?site=lab")
+        assert len(lab["robots"]) == MAX_ROBOTS and lab["n_robots"] == MAX_ROBOTS + 20
+        assert first_state(c, "/events")["n_robots"] == 0
+
+
+def _robot(doc: dict[str, Any], robot_id: str) -> dict[str, Any] | None:
+    """The robot ``robot_id`` of a state document, or ``None``."""
+    return next((r for r in doc["robots"] if r["robot_id"] == robot_id), None)
