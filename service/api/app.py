@@ -15,6 +15,7 @@ from fastapi import Depends, FastAPI
 
 from service.api import errors, openapi, routes_dashboard
 from service.api.deps import site_path
+from service.api.fast_localize import LocalizeFastPath
 from service.api.middleware import BodyLimit, RequestMetrics
 from service.api.routes import info, localize, models, observations, sites
 from service.bootstrap import Runtime
@@ -49,7 +50,9 @@ def create_app(runtime: Runtime, *, manage_runtime: bool = True) -> FastAPI:
     app.include_router(routes_dashboard.router)  # GET / (dashboard page) and GET /events (live stream)
     errors.install(app)
     openapi.install(app)
-    # added last = outermost: metrics see every answer, the 413s of the body limit included
+    # added last = outermost: metrics see every answer, the 413s of the body limit included;
+    # the one-query /localize shortcut sits inside the body limit (see service/api/fast_localize.py)
+    app.add_middleware(LocalizeFastPath)
     app.add_middleware(BodyLimit, max_bytes=runtime.settings.api.max_body_bytes)
     app.add_middleware(RequestMetrics, telemetry=runtime.telemetry)
     return app
