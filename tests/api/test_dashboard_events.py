@@ -156,13 +156,13 @@ def test_each_site_streams_only_its_own_robots_and_estimates(two_sites: ThreadSe
         assert c.post("/sites/lab/observations", json={"observations": walker}).status_code == 202
 
         for path in ("/events?site=lab", "/sites/lab/events"):
-            doc = next(d for d in states(c, path) if _robot(d, "lab-walker") and _robot(d, "lab-walker")["estimate"])
+            doc = next(d for d in states(c, path) if (_robot(d, "lab-walker") or {}).get("estimate"))
             assert doc["site"] == "lab"
             assert _robot(doc, "paper-bot") is None
-            estimate = _robot(doc, "lab-walker")["estimate"]
+            estimate = (_robot(doc, "lab-walker") or {})["estimate"]
             assert len(estimate["probabilities"]) == 96 and estimate["model_version"] == 1
             assert doc["model"]["version"] == 1
-            assert _robot(doc, "lab-surveyor")["truth"] is not None
+            assert (_robot(doc, "lab-surveyor") or {}).get("truth") is not None
 
         for path in ("/events", "/events?site=paper", "/sites/paper/events"):
             seen = list(states(c, path, until=1.5))
