@@ -7,7 +7,8 @@ A site document is JSON or TOML with the same keys::
 
 The room spans ``[0, width] x [0, height]`` metres; cells are numbered ``1..rows*cols``
 row by row from ``(0, 0)`` (:class:`~service.core.world.World`).  Site and landmark
-ids are 1-64 characters of ``[A-Za-z0-9_.-]``, landmark ids unique in a site.  A
+ids are 1-64 characters of ``[A-Za-z0-9_.-]`` (a site id not ``.`` or ``..``:
+``/sites/../world`` is no path to it), landmark ids unique in a site.  A
 landmark's ``x``/``y`` may be ``null`` (unknown): the cell models never need them;
 simulation and drawing do.  The order of ``landmarks`` is the order of a bearing
 vector in the array form; the object form names landmarks by id
@@ -139,6 +140,8 @@ class Site:
         if unknown:
             raise InvalidInputError(f"unknown key {unknown[0]!r}; a site has {list(_KEYS)}", field=unknown[0])
         site_id = _identifier(doc.get("id"), "id")
+        if site_id in (".", ".."):  # a client resolves /sites/../world to /world: the site could not be reached
+            raise InvalidInputError(f"id {site_id!r} cannot be a site id: it is no URL path segment", field="id")
         width, height = _positive(doc.get("width"), "width"), _positive(doc.get("height"), "height")
         rows, cols = _count(doc.get("rows"), "rows"), _count(doc.get("cols"), "cols")
         if rows * cols > MAX_CELLS:
