@@ -53,6 +53,8 @@ BLOCK_ROWS = 2048
 Output = Literal["joint", "log_proba", "proba"]
 
 _INV_TWO_PI = 1.0 / TWO_PI
+_FLOOR_ROW = np.full(BLOCK_ROWS, EXP_FLOOR)
+_FLOOR_ROW.flags.writeable = False
 
 
 def factor_covariances(cov: NDArray[np.float64], reg: float) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -140,7 +142,7 @@ def _normalise(z: NDArray[np.float64], output: Output, out: NDArray[np.float64])
         np.copyto(dest, z)
         return
     z -= z.max(axis=0)
-    np.maximum(z, EXP_FLOOR, out=z)
+    np.maximum(z, _FLOOR_ROW[: z.shape[1]], out=z)  # a row, not a scalar: numpy's faster loop here
     if output == "proba":
         np.exp(z, out=z)
         np.multiply(z, np.reciprocal(z.sum(axis=0)), out=dest)
