@@ -14,10 +14,14 @@ def geodesic_distance(snap: Snapshot | None, q: wire.DistanceQuery, *, min_obser
     """The distance from ``q.a`` to ``q.b`` along the graph of ``snap`` (the active model), with the path's vertices.
 
     NotReadyError (409) when there is no model or it has no graph part (``min_observations`` is the
-    setting the hint names) or the graph does not connect the two vectors; 422 for a
+    setting the hint names; when training recorded why the part is missing -- e.g. no robot's observations
+    were a walk -- the message says so) or the graph does not connect the two vectors; 422 for a
     vector whose length is not the world's.
     """
     if snap is None or snap.graph is None:
+        why = _missing_graph_reason(snap)
+        if why:
+            raise NotReadyError(f"no geodesic graph: the active model has no graph part: {why}")
         raise NotReadyError(
             "no geodesic graph model yet: the active model has no graph part; store unlabelled observations "
             f"(at least graph.min_observations={min_observations}) and POST /models/train"
@@ -42,3 +46,12 @@ def geodesic_distance(snap: Snapshot | None, q: wire.DistanceQuery, *, min_obser
         path=vertices,
         model_version=snap.version,
     )
+
+
+def _missing_graph_reason(snap: Snapshot | None) -> str | None:
+    """Why training left the graph part out of ``snap`` (its report's ``graph`` note), if it said."""
+    if snap is None:
+        return None
+    report = snap.meta.get("report")
+    note = report.get("graph") if isinstance(report, dict) else None
+    return note if isinstance(note, str) and note else None

@@ -37,7 +37,7 @@ from service.snapshot import ClassifierOptions, Snapshot
 from service.store import NewObservation, Store, StoreReadOnlyError
 from service.telemetry import Telemetry
 from service.training import Trainer
-from service.versions import Versions, model_info
+from service.versions import Versions, model_info, train_answer
 
 log = logging.getLogger(__name__)
 
@@ -233,13 +233,7 @@ class Engine:
             self._trained_through = max(self._trained_through, snap.watermark)
             if req.activate:
                 self._install(snap.with_version(version))
-        return wire.TrainAnswer(
-            version=version,
-            parts=snap.parts,
-            n_observations=int(snap.meta["n_observations"]),
-            accuracy=snap.meta["accuracy"],
-            active=req.activate,
-        )
+        return train_answer(version, snap.meta, snap.parts, active=req.activate)
 
     def _train_in_background(self) -> str:
         answer = self.train(wire.TrainRequest(activate=True))

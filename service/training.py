@@ -8,10 +8,20 @@ stream per robot) and ``som`` (a SOM with the graph's metric).  It returns an
 unstored :class:`~service.snapshot.Snapshot` whose metadata holds the report
 (held-out accuracy and confusion per measure, counts per cell, why a part is
 missing); storing and activating it is the engine's job.
+
+No silent bad answers: the metadata records which cells the cell part cannot
+predict (``uncovered``, 1-based, and ``coverage``, the share of cells it can;
+a SOM-only model covers none), and training logs a warning when a cell is
+uncovered.  The walk graph learns from consecutive observations only, so every
+robot's stream must pass the walk test first
+(:mod:`service.core.graph_walk_check`): a survey posted in random order,
+robots interleaved under one id, a robot that stands still are left out of the
+graph, and ``notes`` (in the report and the train answer) says why.
 """
 
 from __future__ import annotations
 
+import logging
 import time
 from collections import Counter
 from collections.abc import Iterator
@@ -25,6 +35,7 @@ from service import wire
 from service.core.classifier import CellClassifier
 from service.core.errors import BearlocError, InvalidInputError, NotReadyError
 from service.core.graph import GeodesicGraph, build_graph
+from service.core.graph_walk_check import check_streams
 from service.core.som_model import SomModel
 from service.core.world import World
 from service.settings import Settings
@@ -35,6 +46,8 @@ from service.streamed_training import LabelledPass, accumulate, held_out_confusi
 
 #: when accuracies tie, the simpler measure wins
 _MEASURE_ORDER: tuple[str, ...] = wire.MEASURES
+
+log = logging.getLogger(__name__)
 
 #: fewest rows a robot needs among the graph's observations for its stream to count (the walk metric learns its
 #: step statistics from consecutive rows)
@@ -49,6 +62,31 @@ class _GraphRows:
     X: NDArray[np.float64]
     cells: NDArray[np.int64]
     positions: NDArray[np.float64]
+
+
+@dataclass(frozen=True)
+class _GraphPart:
+    """What :meth:`Trainer._graph` found: the graph (or ``None`` and why not), its rows, and the robots whose
+    streams failed the walk test (robot id -> why), whether or not a graph was built from the others."""
+
+    graph: GeodesicGraph | None
+    note: str | None
+    rows: _GraphRows | None
+    left_out: dict[str, str]
+
+
+def coverage_of(usable: NDArray[np.bool_]) -> tuple[list[int], float]:
+    """``(uncovered, coverage)`` of a classifier's ``usable_ (n_cells,)``: the 1-based cells it cannot predict
+    (too few labelled observations), and the share of cells it can, 0..1."""
+    uncovered = [int(c) + 1 for c in np.flatnonzero(~np.asarray(usable, dtype=bool))]
+    n = int(np.asarray(usable).size)
+    return uncovered, (n - len(uncovered)) / n if n else 0.0
+
+
+def _cell_list(cells: list[int], limit: int = 12) -> str:
+    """``"1, 2, 3 ... (84 cells)"``: a cell list short enough for one log line."""
+    shown = ", ".join(map(str, cells[:limit]))
+    return f"{shown}, ... ({len(cells)} cells)" if len(cells) > limit else shown
 
 
 def warm_graph(graph: GeodesicGraph) -> None:
@@ -83,8 +121,10 @@ class Trainer:
         upto = self.store.max_observation_id()
         labelled = self._labelled_pass(upto)  # streamed: memory bounded by one chunk, whatever is stored
         stats, n_labelled = labelled.stats, labelled.n_rows
-        cells_ok = n_labelled > 0 and bool(self.options.build(stats).usable_.any())
-        graph, graph_note, rows = self._graph(upto)
+        usable = self.options.build(stats).usable_ if n_labelled > 0 else np.zeros(self.world.n_cells, dtype=bool)
+        cells_ok = bool(usable.any())
+        part = self._graph(upto)
+        graph, graph_note, rows = part.graph, part.note, part.rows
         som, som_note = self._som(graph, rows)
         if not cells_ok and som is None:
             raise self._not_enough(labelled, graph_note or som_note)
@@ -98,8 +138,28 @@ class Trainer:
         if accuracy:
             best = max(_MEASURE_ORDER, key=lambda m: (accuracy.get(m, -1.0), -_MEASURE_ORDER.index(m)))
         report["counts"] = stats.counts.astype(int).tolist()
+        uncovered, coverage = coverage_of(usable)  # a SOM-only model: no usable cell, coverage 0
+        notes: dict[str, str] = {}
         if graph_note:
-            report["graph"] = graph_note
+            report["graph"] = notes["graph"] = graph_note
+        elif part.left_out:
+            notes["graph"] = "left out of the graph: " + "; ".join(
+                f"robot {r!r}: {w}" for r, w in part.left_out.items()
+            )
+        if part.left_out:
+            report["graph_left_out"] = part.left_out
+        if uncovered:
+            notes["cells"] = (
+                f"{len(uncovered)} of {self.world.n_cells} cells have too few labelled observations "
+                f"(model.min_samples={self.options.min_samples}) to be predicted: {_cell_list(uncovered)}"
+            )
+            log.warning(
+                "model trained with coverage %.1f%%: %s; estimates there go to other cells",
+                100 * coverage,
+                notes["cells"],
+            )
+        if part.left_out:
+            log.warning("training: %s", notes["graph"])
         if som is not None:
             report["som"] = {k: v for k, v in som_summary(som).items() if k != "neurons"}
         elif som_note and graph is not None:
@@ -112,6 +172,9 @@ class Trainer:
             "watermark": upto,
             "world": self.world.name,
             "report": report,
+            "uncovered": uncovered,
+            "coverage": coverage,
+            "notes": notes,
         }
         if som is not None:
             meta["som"] = som_summary(som)
@@ -176,19 +239,22 @@ class Trainer:
         report["confusion"] = {metric: c.astype(int).tolist() for metric, c in matrices.items()}
         return report
 
-    def _graph(self, upto: int) -> tuple[GeodesicGraph | None, str | None, _GraphRows | None]:
-        """Build the geodesic graph part from stored observations when allowed; ``(graph, why not, its rows)``.
+    def _graph(self, upto: int) -> _GraphPart:
+        """Build the geodesic graph part from stored observations when allowed (see :class:`_GraphPart`).
 
         Vertices are the newest ``graph.max_observations`` observations that see
         every landmark (labelled or not), grouped into one stream per robot, in
         the order of the robot's ``t`` when every one of its rows carries one
         (ties and robots without ``t`` in the order the rows were stored: with
         several ingest workers that order may differ from the robot's); labelled
-        positions give the metre scale when ``graph.step`` is unset.
+        positions give the metre scale when ``graph.step`` is unset.  The walk
+        method learns from consecutive rows, so each stream must pass the walk
+        test (:func:`~service.core.graph_walk_check.check_stream`); the others
+        are left out and named, and with too few rows left there is no graph.
         """
         gs = self.settings.graph
         if not gs.enabled:
-            return None, "graph disabled in settings", None
+            return _GraphPart(None, "graph disabled in settings", None, {})
         # only the rows used: SQLite filters complete rows and stops after the newest max_observations
         data = self.store.observation_arrays(
             self.world.n_landmarks, upto_id=upto, complete=True, newest=gs.max_observations
@@ -202,20 +268,33 @@ class Trainer:
             short = len(data) - complete.size
             why = f" ({short} of them from robots with fewer than {MIN_STREAM_ROWS} rows, left out)" if short else ""
             note = f"{complete.size} complete observations{why} < graph.min_observations={gs.min_observations}"
-            return None, note, None
+            return _GraphPart(None, note, None, {})
         robots = sorted({data.robot_ids[i] for i in complete})
         index = {r: k for k, r in enumerate(robots)}
         segments = np.array([index[data.robot_ids[i]] for i in complete], dtype=np.int64)
         order = np.lexsort((complete, stream_time(data.t[complete], segments), segments))  # one stream per robot
-        rows = complete[order]
+        rows, segments = complete[order], segments[order]
+        left_out: dict[str, str] = {}
+        if gs.method == "walk":  # the other methods do not read the rows' order
+            checks = check_streams(data.X[rows], segments)  # streams in segment order: robots[k] is checks[k]
+            left_out = {robots[k]: c.reason() for k, c in enumerate(checks) if not c.is_walk}
+            walking = np.array([c.is_walk for c in checks], dtype=bool)
+            rows, segments = rows[walking[segments]], segments[walking[segments]]
+            if rows.size < gs.min_observations:
+                why = "; ".join(f"robot {r!r}: {w}" for r, w in left_out.items())
+                note = (
+                    f"no walk to learn the graph from: {rows.size} observations of robots that walk "
+                    f"< graph.min_observations={gs.min_observations}; left out {why}"
+                )
+                return _GraphPart(None, note, None, left_out)
         try:
             graph = build_graph(
-                data.X[rows], segments=segments[order], positions=data.positions[rows], method=gs.method, step=gs.step
+                data.X[rows], segments=segments, positions=data.positions[rows], method=gs.method, step=gs.step
             )
         except InvalidInputError as exc:  # data the graph method cannot use: the other parts still train
-            return None, f"no graph: {exc.message}", None
+            return _GraphPart(None, f"no graph: {exc.message}", None, left_out)
         warm_graph(graph)
-        return graph, None, _GraphRows(data.X[rows], data.cells[rows], data.positions[rows])
+        return _GraphPart(graph, None, _GraphRows(data.X[rows], data.cells[rows], data.positions[rows]), left_out)
 
     def _som(self, graph: GeodesicGraph | None, rows: _GraphRows | None) -> tuple[SomModel | None, str | None]:
         """Fit the SOM part on ``graph`` when allowed; ``(som, why not)``.

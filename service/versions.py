@@ -26,6 +26,28 @@ def model_info(version: int, meta: dict[str, Any], *, active: bool) -> wire.Mode
         parts=list(meta.get("parts", [])),
         n_observations=int(meta.get("n_observations", 0)),
         accuracy=dict(meta.get("accuracy", {})),
+        uncovered=[int(c) for c in meta.get("uncovered", [])],
+        coverage=_coverage(meta),
+    )
+
+
+def _coverage(meta: dict[str, Any]) -> float | None:
+    """The stored ``coverage`` (0..1), or ``None`` for a version trained before it was recorded."""
+    value = meta.get("coverage")
+    return None if value is None else float(value)
+
+
+def train_answer(version: int, meta: dict[str, Any], parts: list[str], *, active: bool) -> wire.TrainAnswer:
+    """The answer to a training run that stored ``version`` (its metadata ``meta``, its ``parts``)."""
+    return wire.TrainAnswer(
+        version=version,
+        parts=parts,
+        n_observations=int(meta["n_observations"]),
+        accuracy=meta["accuracy"],
+        active=active,
+        uncovered=[int(c) for c in meta.get("uncovered", [])],
+        coverage=_coverage(meta),
+        notes=dict(meta.get("notes", {})),
     )
 
 
@@ -63,8 +85,9 @@ class Versions:
         return wire.ModelList(models=models, active=active)
 
     def report(self, version: int, live: Snapshot | None) -> dict[str, Any]:
-        """Held-out accuracy per measure, confusion matrices (rows = true cell) and counts per cell of ``version``;
-        with the online counts when ``live`` (the active snapshot) is that version."""
+        """Held-out accuracy per measure, confusion matrices (rows = true cell), counts per cell, the cells it
+        cannot predict (``uncovered``, ``coverage``) and the training ``notes`` of ``version``; with the online
+        counts when ``live`` (the active snapshot) is that version."""
         record = self.store.model(version)
         meta = record.meta
         out: dict[str, Any] = {
@@ -75,6 +98,9 @@ class Versions:
             "n_observations": meta.get("n_observations", 0),
             "best_metric": meta.get("best_metric"),
             "watermark": meta.get("watermark", 0),
+            "uncovered": meta.get("uncovered", []),
+            "coverage": meta.get("coverage"),
+            "notes": meta.get("notes", {}),
             **meta.get("report", {}),
         }
         if live is not None and live.version == version:

@@ -343,6 +343,14 @@ class ModelInfo(_Model):
     parts: list[str] = Field(description="what it holds, e.g. ['cells', 'graph', 'som']")
     n_observations: int
     accuracy: dict[str, float] = Field(default_factory=dict, description="held-out accuracy per measure")
+    uncovered: list[int] = Field(
+        default_factory=list,
+        description="1-based cells with too few labelled observations to be predicted (a SOM-only model: every cell)",
+    )
+    coverage: float | None = Field(
+        default=None,
+        description="share of the cells the cell part can predict, 0..1 (null: trained before it was kept)",
+    )
 
 
 class SomNeuron(_Model):
@@ -389,6 +397,15 @@ class TrainAnswer(_Model):
     n_observations: int
     accuracy: dict[str, float] = Field(default_factory=dict)
     active: bool
+    uncovered: list[int] = Field(
+        default_factory=list, description="1-based cells with too few labelled observations to be predicted"
+    )
+    coverage: float | None = Field(default=None, description="share of the cells the cell part can predict, 0..1")
+    notes: dict[str, str] = Field(
+        default_factory=dict,
+        description="per part (cells, graph): why it is missing or what it leaves out, e.g. robots whose "
+        "observations are not a walk",
+    )
 
 
 class LandmarkInfo(_Model):
