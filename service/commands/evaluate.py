@@ -1,8 +1,9 @@
 """``bearloc evaluate``: the paper's cell-accuracy table (Section 2).
 
-Defaults reproduce the paper: the ``paper`` preset, a 16 x 16 training lattice
-per cell (256, "about 250" observations), 250 random test points per cell and
-10 seeds, noise-free bearings.  Prints, per measure, the accuracy (percent) as
+Defaults reproduce the paper: the ``paper`` preset (``--site-file FILE``: any
+site whose landmarks have x/y; :mod:`service.commands.world_options`), a
+16 x 16 training lattice per cell (256, "about 250" observations), 250 random
+test points per cell and 10 seeds, noise-free bearings.  Prints, per measure, the accuracy (percent) as
 mean +- std over seeds and the most confused cell pairs; ``--json`` prints
 ``{"euclidean": {"mean": ..., "std": ..., "per_seed": [...], "most_confused": [...]}, ...}``;
 ``--sweep`` prints the markdown table of the README (noise levels x training layouts).
@@ -16,7 +17,7 @@ import sys
 from dataclasses import replace
 
 from service.commands.arg_types import float_in, int_in
-from service.commands.world_options import add_world_arguments, world_from_args
+from service.commands.world_options import add_world_arguments, is_paper_setting, world_from_args
 from service.core.errors import BearlocError, InvalidInputError
 from service.core.evaluate import ExperimentConfig, MeasureResult, most_confused, run_experiment
 from service.core.world import World
@@ -129,6 +130,6 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(as_json(results, args.top), indent=2))
     else:
-        paper_setting = args.preset == "paper" and not args.landmarks and config.noise_deg == 0
+        paper_setting = is_paper_setting(args) and config.noise_deg == 0
         print(format_table(results, world, config, args.top, paper_setting and config.train == "lattice"))
     return 0

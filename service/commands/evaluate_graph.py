@@ -1,12 +1,12 @@
 """``bearloc evaluate-graph``: how well each geodesic metric, and each SOM on it, tracks the ground.
 
-Simulates random walks in the ``paper`` preset (one noisy observation per
-step) and prints, per distance method (``euclidean`` in bearing space, the
-``knn`` geodesic, the ``paper``'s annealed ``H``, the ``walk`` metric): the
-Spearman correlation with true ground distance over random pairs, the median
-relative error after one fitted scale factor, and the build time; per SOM: the
-spread of neuron centroids from the ideal cell centres (cell units) and the
-purity.  ``--json`` prints
+Simulates random walks in the ``paper`` preset, or any site with
+``--site-file FILE`` (one noisy observation per step) and prints, per
+distance method (``euclidean`` in bearing space, the ``knn`` geodesic, the
+``paper``'s annealed ``H``, the ``walk`` metric): the Spearman correlation
+with true ground distance over random pairs, the median relative error after
+one fitted scale factor, and the build time; per SOM: the spread of neuron
+centroids from the ideal cell centres (cell units) and the purity.  ``--json`` prints
 ``{"methods": {NAME: {"spearman", "mre", "seconds", ...}}, "som": {NAME: {"spread", "purity"}}, "config": {...}}``.
 """
 
