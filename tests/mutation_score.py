@@ -69,7 +69,10 @@ def main(argv: list[str] | None = None) -> int:
         score = 100.0 * n["killed"] / tested if tested else float("nan")
         extra = f", {n['unchecked']} not checked" if n["unchecked"] else ""
         name = meta.relative_to(args.mutants).as_posix().removesuffix(".meta")
-        print(f"{name:45s} {n['killed']:4d} / {tested:4d} killed  {score:6.2f} %{extra}")
+        if tested:
+            print(f"{name:45s} {n['killed']:4d} / {tested:4d} killed  {score:6.2f} %{extra}")
+        else:
+            print(f"{name:45s} not run ({n['unchecked']} mutants)")
     tested = total["killed"] + total["lost"]
     score = 100.0 * total["killed"] / tested if tested else 0.0
     print(f"{'total':45s} {total['killed']:4d} / {tested:4d} killed  {score:6.2f} %")
