@@ -5,6 +5,8 @@
 #   docker/build-image.sh --offline  install them from a wheelhouse built here on the host with `pip wheel`
 #                                    (cached under $BEARLOC_DOCKER_CACHE, keyed by a hash of pyproject.toml);
 #                                    the build itself then needs no network at all
+#   docker/build-image.sh --wheels   only make sure that wheelhouse exists (the test builds it while
+#                                    debootstrap runs)
 #
 # Environment: IMAGE (tag, bearloc:latest), BASE_IMAGE (python:3.11-slim; any base with Python 3.11,
 # `python3 -m venv` and useradd), PYTHON (the host interpreter that runs `pip wheel`; it must be the
@@ -20,7 +22,13 @@ BASE_IMAGE=${BASE_IMAGE:-python:3.11-slim}
 PYTHON=${PYTHON:-python3}
 CACHE=${BEARLOC_DOCKER_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/bearloc-docker}
 offline=0
-[ "${1:-}" = "--offline" ] && offline=1
+wheels_only=0
+case "${1:-}" in
+  --offline) offline=1 ;;
+  --wheels) offline=1; wheels_only=1 ;;
+  "") ;;
+  *) echo "usage: $0 [--offline | --wheels]" >&2; exit 2 ;;
+esac
 
 # The classic builder when this docker CLI has no buildx (Debian's docker.io; CLI 23+ without the plugin
 # refuses BuildKit builds), BuildKit otherwise, unless DOCKER_BUILDKIT says.
@@ -60,6 +68,7 @@ PY
   rm -f "$tmp.requirements"
   if [ -e "$wheels/.complete" ]; then rm -rf "$tmp"; else rm -rf "$wheels" && mv "$tmp" "$wheels"; fi
 fi
+[ "$wheels_only" -eq 1 ] && exit 0
 tar -c --exclude=__pycache__ --exclude='*.pyc' "${sources[@]}" \
   -C "$CACHE" --exclude=.complete --transform "s,^$name,wheelhouse," "$name" \
   | docker build "${args[@]}" --build-arg WHEELHOUSE=wheelhouse -

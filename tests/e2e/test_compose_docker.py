@@ -215,14 +215,27 @@ def _base_tarball(cache: Path) -> Path:
 
 
 def _build_images(engine: Engine, cache: Path) -> None:
-    tarball = _base_tarball(cache)
-    engine.docker(
-        "import", "--change", "ENV PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin",
-        "--change", 'CMD ["/bin/bash"]', str(tarball), BASE_IMAGE, timeout=300,
-    )  # fmt: skip
+    script = str(REPO / "docker" / "build-image.sh")
     env = {**engine.env, "PYTHON": sys.executable, "BASE_IMAGE": BASE_IMAGE, "IMAGE": IMAGE}
     env["BEARLOC_DOCKER_CACHE"] = str(cache)
-    _run(["bash", str(REPO / "docker" / "build-image.sh"), "--offline"], env=env, timeout=600, cwd=REPO)
+    # the wheelhouse (pip wheel, mostly downloads) is made while debootstrap runs, when neither is cached
+    wheels = subprocess.Popen(
+        ["bash", script, "--wheels"], env=env, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        start_new_session=True,
+    )  # fmt: skip
+    try:
+        tarball = _base_tarball(cache)
+        engine.docker(
+            "import", "--change", "ENV PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin",
+            "--change", 'CMD ["/bin/bash"]', str(tarball), BASE_IMAGE, timeout=300,
+        )  # fmt: skip
+        out, _ = wheels.communicate(timeout=600)
+        assert wheels.returncode == 0, f"build-image.sh --wheels exited {wheels.returncode}\n{out[-3000:]}"
+    finally:
+        if wheels.poll() is None:  # skipped or failed: pip too, by its process group
+            os.killpg(wheels.pid, signal.SIGKILL)
+            wheels.wait()
+    _run(["bash", script, "--offline"], env=env, timeout=600, cwd=REPO)
 
 
 # -- the deployment ---------------------------------------------------------------------------------------
