@@ -52,7 +52,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.special import chdtri
 
 from .errors import InvalidInputError, NotReadyError
-from .locate import Locator
+from .locate import NONE_SEEN, NOT_FINITE, Locator
 from .metrics import GaussianCells, Output
 from .stats import CellStats, validate_bearings
 
@@ -98,9 +98,9 @@ def check_query(X: ArrayLike, n_landmarks: int) -> tuple[NDArray[np.float64], bo
         raise InvalidInputError(f"expected {n_landmarks} bearings per vector, got {got}", field="bearings")
     if not np.isfinite(a).all():
         if np.isinf(a).any():
-            raise InvalidInputError("bearings must be finite (use NaN for an unseen landmark)", field="bearings")
+            raise InvalidInputError(NOT_FINITE, field="bearings")
         if np.isnan(a).all(axis=1).any():
-            raise InvalidInputError("every bearing vector must see at least one landmark", field="bearings")
+            raise InvalidInputError(NONE_SEEN, field="bearings")
         return a, True
     return a, False
 
@@ -181,7 +181,12 @@ class CellClassifier:
 
     Learned state (after ``fit``/``partial_fit``) ends in ``_``: ``stats_``,
     ``n_landmarks_``, and the derived ``means_``, ``variances_``,
-    ``covariances_``, ``pooled_variance_``, ``usable_``, ``class_count_``.
+    ``covariances_``, ``pooled_variance_``, ``usable_``, ``class_count_``
+    (``fitted_`` is the snapshot they come from).
+
+    Inference: :meth:`predict`, :meth:`predict_proba`, :meth:`predict_log_proba`
+    and :meth:`unknown` (the numpy reference path, any number of vectors), and
+    :meth:`locator` (the compiled per-query path, both answers at once).
     """
 
     stats_: CellStats

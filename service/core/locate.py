@@ -24,15 +24,17 @@ from .metrics import GaussianCells
 Packed = tuple[NDArray[np.float64], NDArray[np.intp]]
 
 
-def row_fault(row: NDArray[np.float64]) -> InvalidInputError | None:
-    """The error refusing one bearing vector ``row`` ``(L,)`` (field ``bearings``), or ``None`` if it is fine.
+#: the refusals of a vector with an infinity / seeing no landmark (also :func:`~service.core.classifier.check_query`'s)
+NOT_FINITE = "bearings must be finite (use NaN for an unseen landmark)"
+NONE_SEEN = "every bearing vector must see at least one landmark"
 
-    The messages of :func:`service.core.classifier.check_query`: an infinity, or no landmark seen.
-    """
+
+def row_fault(row: NDArray[np.float64]) -> InvalidInputError | None:
+    """The error refusing one bearing vector ``row`` ``(L,)`` (field ``bearings``), or ``None`` if it is fine."""
     if np.isinf(row).any():
-        return InvalidInputError("bearings must be finite (use NaN for an unseen landmark)", field="bearings")
+        return InvalidInputError(NOT_FINITE, field="bearings")
     if np.isnan(row).all():
-        return InvalidInputError("every bearing vector must see at least one landmark", field="bearings")
+        return InvalidInputError(NONE_SEEN, field="bearings")
     return None
 
 
