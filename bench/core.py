@@ -3,8 +3,11 @@
 Measures (1) single-vector latency of ``predict_proba`` and (2) batch
 throughput on 100,000 vectors, on the paper's world (15 cells, 4 landmarks,
 16 x 16 training lattice per cell, noise-free bearings), and prints the ratios
-(sklearn time / bearloc time: above 1 means bearloc is faster).  Targets: at
-least 10x on both.  Run with ``make bench`` or ``python bench/core.py``.
+(sklearn time / bearloc time: above 1 means bearloc is faster), of the best
+rounds and the median round (rounds of the two alternate).  Both are
+``predict_proba`` of the numpy reference path (the service's per-query answers
+take the compiled locator instead).  Targets: at least 10x on both.  Run with
+``make bench`` or ``python -m bench.core``.
 """
 
 from __future__ import annotations
@@ -22,22 +25,37 @@ from service.core.world import paper_world
 TARGET = 10.0
 
 
-def best_of(fn: Callable[[], object], repeat: int, number: int) -> float:
-    """Best mean seconds per call over ``repeat`` rounds of ``number`` calls (least disturbed by other load)."""
-    fn()
-    best = float("inf")
+def interleaved(
+    ours: Callable[[], object], theirs: Callable[[], object], repeat: int, numbers: tuple[int, int]
+) -> tuple[float, float, float]:
+    """Mean seconds per call of ``ours`` and ``theirs``, each the best of ``repeat`` rounds of ``numbers`` calls,
+    and the median of the rounds' ratios (theirs / ours).
+
+    Each round of ``ours`` runs right before one of ``theirs``, so a spell of load
+    from other processes slows both rather than one of them.
+    """
+    ours()
+    theirs()
+    best_ours = best_theirs = float("inf")
+    ratios = []
     for _ in range(repeat):
         start = time.perf_counter()
-        for _ in range(number):
-            fn()
-        best = min(best, (time.perf_counter() - start) / number)
-    return best
+        for _ in range(numbers[0]):
+            ours()
+        a = (time.perf_counter() - start) / numbers[0]
+        start = time.perf_counter()
+        for _ in range(numbers[1]):
+            theirs()
+        b = (time.perf_counter() - start) / numbers[1]
+        best_ours, best_theirs = min(best_ours, a), min(best_theirs, b)
+        ratios.append(b / a)
+    return best_ours, best_theirs, float(np.median(ratios))
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batch", type=int, default=100_000, help="vectors in the batch test (default 100000)")
-    parser.add_argument("--repeat", type=int, default=5, help="timing rounds, best kept (default 5)")
+    parser.add_argument("--repeat", type=int, default=9, help="interleaved timing rounds (default 9)")
     args = parser.parse_args()
 
     world = paper_world()
@@ -54,27 +72,33 @@ def main() -> int:
     agree = np.mean(ours.predict(X_batch, "mahalanobis") == qda.predict(X_batch))
     max_diff = np.abs(ours.predict_proba(X_batch, "mahalanobis") - qda.predict_proba(X_batch)).max()
 
-    single_ours = best_of(lambda: ours.predict_proba(x_one, "mahalanobis"), args.repeat, 2000)
-    single_qda = best_of(lambda: qda.predict_proba(x_one), args.repeat, 300)
-    batch_ours = best_of(lambda: ours.predict_proba(X_batch, "mahalanobis"), args.repeat, 3)
-    batch_qda = best_of(lambda: qda.predict_proba(X_batch), args.repeat, 1)
-
+    single_ours, single_qda, single_median = interleaved(
+        lambda: ours.predict_proba(x_one, "mahalanobis"), lambda: qda.predict_proba(x_one), args.repeat, (2000, 300)
+    )
+    batch_ours, batch_qda, batch_median = interleaved(
+        lambda: ours.predict_proba(X_batch, "mahalanobis"), lambda: qda.predict_proba(X_batch), args.repeat, (3, 1)
+    )
     # The same comparison without the exp() of predict_proba (scikit-learn's exp() of very negative
     # log-probabilities runs into slow subnormal results; this line shows the ratio without that effect).
-    log_ours = best_of(lambda: ours.predict_log_proba(X_batch, "mahalanobis"), args.repeat, 3)
-    log_qda = best_of(lambda: qda.predict_log_proba(X_batch), args.repeat, 1)
-
+    log_ours, log_qda, _ = interleaved(
+        lambda: ours.predict_log_proba(X_batch, "mahalanobis"),
+        lambda: qda.predict_log_proba(X_batch),
+        args.repeat,
+        (3, 1),
+    )
     single_ratio = single_qda / single_ours
     batch_ratio = batch_qda / batch_ours
     print(f"data: paper world, {world.n_cells} cells, {world.n_landmarks} landmarks, batch {X_batch.shape[0]} vectors")
     print(f"agreement with QDA: predictions {100 * agree:.3f}%, max |proba diff| {max_diff:.2e}")
     print(f"single vector  bearloc {1e6 * single_ours:9.1f} us   sklearn QDA {1e6 * single_qda:9.1f} us")
-    print(f"   ratio {single_ratio:6.1f}x  (target >= {TARGET:g}x)")
+    print(
+        f"   ratio {single_ratio:6.1f}x of the best rounds, {single_median:.1f}x median round  (target >= {TARGET:g}x)"
+    )
     print(
         f"batch          bearloc {X_batch.shape[0] / batch_ours:12,.0f} vec/s   "
         f"sklearn QDA {X_batch.shape[0] / batch_qda:12,.0f} vec/s"
     )
-    print(f"   ratio {batch_ratio:6.1f}x  (target >= {TARGET:g}x)")
+    print(f"   ratio {batch_ratio:6.1f}x of the best rounds, {batch_median:.1f}x median round  (target >= {TARGET:g}x)")
     print(f"batch, log posteriors (predict_log_proba, no exp of the posterior): ratio {log_qda / log_ours:6.1f}x")
     return 0
 
