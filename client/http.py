@@ -20,7 +20,7 @@ from pydantic import BaseModel, ValidationError
 from service import wire
 
 from .errors import TransportError, from_body
-from .queries import BearingsArg, bearings_value, build, check_site_id, localize_query
+from .queries import BearingsArg, bearings_value, body_json, build, check_site_id, localize_query
 
 if TYPE_CHECKING:
     from types import TracebackType
@@ -61,7 +61,7 @@ class HttpClient:
     # -- plumbing ---------------------------------------------------------------------------
 
     def _request(self, method: str, path: str, body: BaseModel | None = None) -> httpx.Response:
-        content = body.model_dump_json().encode() if body is not None else None
+        content = body_json(body).encode() if body is not None else None
         headers = {"Content-Type": "application/json"} if content is not None else None
         try:
             response = self._http.request(method, path, content=content, headers=headers)

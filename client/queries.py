@@ -30,6 +30,16 @@ def build(model: type[_M], **fields: Any) -> _M:
         raise from_validation_error(e) from None
 
 
+def body_json(body: BaseModel) -> str:
+    """The JSON of a request body built by :func:`build` (or given as a wire model).
+
+    pydantic's serializer warns about the object form of bearings (``wire.BearingList`` is declared as a list; a
+    dict it accepted is written out as the object it is, correctly): the body passed the wire model's validation
+    already, so that warning says nothing here and would only end up on a command's stderr.
+    """
+    return body.model_dump_json(warnings=False)
+
+
 def bearings_value(bearings: BearingsArg) -> list[float | None] | dict[str, float | None]:
     """``bearings`` as the wire's ``bearings`` field takes it: a list (array form) or a dict (object form, by
     landmark id), so a mapping is never flattened into its keys."""

@@ -25,7 +25,7 @@ from service import wire
 from service.zenoh_config import zenoh_reason
 
 from .errors import ServiceError, TransportError, from_body
-from .queries import BearingsArg, bearings_value, build, check_site_id, localize_query
+from .queries import BearingsArg, bearings_value, body_json, build, check_site_id, localize_query
 from .zenoh_config import Mode, session_config
 
 if TYPE_CHECKING:
@@ -121,7 +121,7 @@ class ZenohClient:
 
     def _query(self, model: type[_M], key: str, body: BaseModel | None) -> _M:
         """One ``get`` on ``key``; the first reply decoded as ``model`` (or raised as an error)."""
-        payload = body.model_dump_json() if body is not None else None
+        payload = body_json(body) if body is not None else None
         replies = self._session.get(
             key, payload=payload, encoding=zenoh.Encoding.APPLICATION_JSON, timeout=self.timeout
         )

@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING
 import zenoh
 from pydantic import ValidationError
 
+from client.queries import body_json
 from client.zenoh_config import Mode, session_config
 from service import wire
 
@@ -100,7 +101,7 @@ class RobotLink:
 
     def publish(self, observation: wire.Observation) -> None:
         """Send one observation to the service."""
-        self._publisher.put(observation.model_dump_json())
+        self._publisher.put(body_json(observation))
 
     def received_estimates(self) -> list[wire.Estimate]:
         """Every estimate that has arrived since the last call (never blocks); malformed ones are logged and skipped."""
@@ -111,6 +112,17 @@ class RobotLink:
             except ValidationError as e:
                 log.warning("ignoring a malformed estimate on %s: %s", sample.key_expr, e)
         return out
+
+    def models(self, timeout_s: float = 2.0) -> wire.ModelList | None:
+        """The service's model versions (one ``get`` on ``{prefix}/models``), or ``None`` when no valid answer came
+        within ``timeout_s``: the robot reads the active model's coverage from it."""
+        for reply in self._session.get(wire.models_key(self.prefix), timeout=timeout_s):
+            if reply.ok is not None:
+                try:
+                    return wire.ModelList.model_validate_json(reply.ok.payload.to_bytes())
+                except ValidationError as e:
+                    log.warning("ignoring a malformed model list: %s", e)
+        return None
 
     def close(self) -> None:
         """Withdraw the liveliness token, undeclare everything and close the session."""
