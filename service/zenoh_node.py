@@ -220,8 +220,12 @@ class ZenohNode:
             for refused in rejected:
                 self._drop(key, refused)
         for site, observations in by_site.items():
-            if observations:
+            if not observations:
+                continue
+            try:
                 self._store(site, observations)
+            except Exception:  # one site's failure (counted store_failed) must not lose the next sites' samples
+                log.exception("zenoh: storing %d observations of site %s failed", len(observations), site)
 
     def _store(self, site: str | None, observations: list[wire.Observation]) -> None:
         """``engine.observe_many`` of the site in one transaction (anything it still refuses it skips and counts),

@@ -47,14 +47,14 @@ def lab_survey(n_per_cell: int, *, seed: int = 0, robot: str = "surveyor") -> li
     return [o.model_dump(mode="json", exclude_none=True) for o in observations]
 
 
-def lab_bearings(n: int, *, seed: int = 7) -> list[list[float]]:
+def lab_bearings(n: int, *, seed: int = 7) -> list[list[float | None]]:
     """``n`` noisy lab bearing vectors (array form, radians) at uniformly random spots of the room."""
     rng = np.random.default_rng(seed)
     xy = np.column_stack([rng.uniform(0, LAB_TRUTH.width, n), rng.uniform(0, LAB_TRUTH.height, n)])
-    return [list(map(float, row)) for row in noisy_bearings(LAB_TRUTH, xy, 0.02, rng)]
+    return [[float(v) for v in row] for row in noisy_bearings(LAB_TRUTH, xy, 0.02, rng)]
 
 
-def by_id(bearings: Sequence[float | None], ids: Sequence[str] = LAB_IDS) -> dict[str, float]:
+def by_id(bearings: Sequence[float | None], ids: Sequence[str] = LAB_IDS) -> dict[str, float | None]:
     """The object form of an array-form vector: ``{landmark id: bearing}``, the unseen (``None``) left out."""
     return {i: b for i, b in zip(ids, bearings, strict=True) if b is not None}
 
