@@ -51,7 +51,9 @@ def test_http_client_with_a_site_acts_on_that_sites_routes(lab: ServiceThread) -
             assert http.localize(list(by_id.values())).cell == cell  # the array form, the same answer
             partial = {k: v for k, v in by_id.items() if k != "tag-5"}  # tag-5 left out: unseen
             assert http.localize(partial, metric="naive_bayes").cell == cell
-        batch = http.localize_batch([wire.LocalizeQuery(bearings=lab_centre_bearings(c)) for c in CELLS])
+        batch = http.localize_batch(
+            [wire.LocalizeQuery.model_validate({"bearings": lab_centre_bearings(c)}) for c in CELLS]
+        )
         assert [e.cell for e in batch] == list(CELLS)
         robots = http.robots().robots
         assert [r.robot_id for r in robots] == ["lab-surveyor"] and default.robots().robots == []
@@ -86,12 +88,16 @@ def test_zenoh_client_with_a_site_uses_that_sites_keys(lab: ServiceThread) -> No
             over_zenoh = z.localize(lab_centre_bearings(cell))
             assert over_zenoh == http.localize(lab_centre_bearings(cell))  # bit for bit the REST answer
             assert over_zenoh.cell == cell
-        assert [e.cell for e in z.localize_batch([wire.LocalizeQuery(bearings=lab_centre_bearings(1))])] == [1]
+        assert [
+            e.cell for e in z.localize_batch([wire.LocalizeQuery.model_validate({"bearings": lab_centre_bearings(1)})])
+        ] == [1]
         assert z.models() == http.models()
         stream = z.subscribe_estimates("lab-pub")
         with RobotLink("lab-pub", [lab.zenoh_endpoint], site="lab") as robot:
             assert robot.wait_for_service(10)  # the service's token is the prefix's, whatever the site
-            robot.publish(wire.Observation(robot_id="lab-pub", bearings=lab_centre_bearings(42), t=1.0))
+            robot.publish(
+                wire.Observation.model_validate({"robot_id": "lab-pub", "bearings": lab_centre_bearings(42), "t": 1.0})
+            )
             est = wait_for(lambda: stream.get(timeout=0.2), "an estimate on bearloc/sites/lab/robot/lab-pub/estimate")
         assert est.cell == 42 and est.robot_id == "lab-pub" and est.t == 1.0
     with ZenohClient([lab.zenoh_endpoint]) as default:

@@ -16,6 +16,7 @@ import subprocess
 import sys
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -152,8 +153,10 @@ def test_old_world_option_still_walks_the_paper_room(service: ServiceThread) -> 
     )  # fmt: skip
     assert done.returncode == 0, done.stderr
     with HttpClient(service.url) as default:
-        rows = wait_for(
-            lambda: len(r := default.get_json("/observations?robot=old-w&limit=100")["observations"]) == 20 and r,
-            "the 20 observations stored in the default site",
-        )
+
+        def all_twenty() -> list[dict[str, Any]] | None:
+            rows: list[dict[str, Any]] = default.get_json("/observations?robot=old-w&limit=100")["observations"]
+            return rows if len(rows) == 20 else None
+
+        rows = wait_for(all_twenty, "the 20 observations stored in the default site")
     assert all(len(r["bearings"]) == 4 for r in rows)
