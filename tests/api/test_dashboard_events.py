@@ -23,7 +23,8 @@ from service.api.routes_dashboard import MAX_ROBOTS
 from service.core.site import Site
 from tests.api.servers import ThreadServer, settings_for, walk
 
-#: a 6 x 4 m lab of 8 x 12 cells: landmarks outside the room on three sides, one inside, one without x/y
+#: a 6 x 4 m lab of 8 x 12 cells: landmarks outside the room on three sides (a long id at the far right, whose
+#: label cannot go right of it), one inside, one without x/y
 LAB: dict[str, Any] = {
     "id": "lab",
     "width": 6.0,
@@ -32,7 +33,7 @@ LAB: dict[str, Any] = {
     "cols": 12,
     "landmarks": [
         {"id": "tag-1", "x": -0.5, "y": 1.0},
-        {"id": "tag-2", "x": 6.6, "y": 3.5},
+        {"id": "beacon-east-wall", "x": 6.6, "y": 3.5},
         {"id": "tag-3", "x": 3.0, "y": 4.4},
         {"id": "tag-4", "x": 1.5, "y": 0.5},
         {"id": "tag-7", "x": None, "y": None},
