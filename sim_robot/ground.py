@@ -5,7 +5,10 @@ a site document, from one of (first match wins):
 
 * ``--site-file FILE``: a JSON or TOML site document
   (:func:`service.core.site.load_site_file`); the robot works in that site
-  (its id), and ``--site`` may only repeat that id;
+  (its id), and ``--site`` may only repeat that id.  With ``--url`` too, the
+  service's document of that id must have the same room, grid and landmark
+  ids in the same order (:func:`check_same_layout`); its landmark positions
+  may differ, so a file can place landmarks the service only knows by id;
 * ``--site ID``: the document the service serves at ``GET /sites/{ID}``, from
   ``--url`` (default ``$BEARLOC_URL`` or ``http://127.0.0.1:8000``);
 * ``--url`` alone: the service's default site at ``GET /world`` (the legacy keys);
@@ -22,6 +25,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
+from client.errors import BearlocClientError
 from client.http import DEFAULT_URL, HttpClient
 from client.queries import check_site_id
 from service import wire
@@ -101,6 +105,12 @@ def resolve_ground(
         site = load_site_file(site_file)
         if site_id is not None and site_id != site.id:
             raise InvalidInputError(f"--site {site_id!r} but the site file {str(site_file)!r} is site {site.id!r}")
+        if url is not None:
+            try:
+                served = fetch_site(url, site.id)
+            except BearlocClientError as exc:  # unreachable, or no such site there: say which, in one line
+                raise InvalidInputError(f"cannot check site {site.id!r} of the site file at {url}: {exc}") from None
+            check_same_layout(site, served)
         ground = Ground(site, site.id)
     elif site_id is not None:
         check_site_id(site_id)
@@ -123,3 +133,18 @@ def refuse_unplaced(site: Site) -> None:
         f"{', '.join(missing)} {'have' if len(missing) > 1 else 'has'} no x/y "
         "(a simulated robot needs every landmark's position)"
     )
+
+
+def check_same_layout(mine: Site, served: Site) -> None:
+    """InvalidInputError unless ``served`` (the service's document) has ``mine``'s room, grid and landmark ids in
+    the same order: the robot's bearing vectors and cells must mean what the service reads them as.  Landmark
+    positions are not compared (the service may not know them; the simulation must)."""
+    differs = [
+        f"{key} {getattr(mine, key)!r} != {getattr(served, key)!r}"
+        for key in ("width", "height", "rows", "cols", "landmark_ids")
+        if getattr(mine, key) != getattr(served, key)
+    ]
+    if differs:
+        raise InvalidInputError(
+            f"the site file's site {mine.id!r} is not the service's: " + "; ".join(differs) + " (file != service)"
+        )

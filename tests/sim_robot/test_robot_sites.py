@@ -42,7 +42,7 @@ def run_robot(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(robot_cmd(*args), env=child_env(), cwd=REPO, capture_output=True, text=True, timeout=90)
 
 
-def lab_robot(http: HttpClient, robot_id: str) -> wire.RobotInfo | None:
+def robot_entry(http: HttpClient, robot_id: str) -> wire.RobotInfo | None:
     """``robot_id``'s entry in the client's site's ``GET /robots``, if any."""
     return next((r for r in http.robots().robots if r.robot_id == robot_id), None)
 
@@ -55,7 +55,7 @@ def test_survey_robot_with_site_stores_its_observations_in_that_site_only(servic
     try:
         with HttpClient(service.url, site="lab") as lab:
             seen = wait_for(
-                lambda: (r := lab_robot(lab, "lab-s1")) is not None and r.alive and r.n_observations >= 50 and r,
+                lambda: (r := robot_entry(lab, "lab-s1")) is not None and r.alive and r.n_observations >= 50 and r,
                 "lab lists lab-s1 alive with 50 observations",
             )
             assert seen
@@ -67,11 +67,11 @@ def test_survey_robot_with_site_stores_its_observations_in_that_site_only(servic
     assert final["final"] and final["robot_id"] == "lab-s1" and final["survey"]
     with HttpClient(service.url, site="lab") as lab, HttpClient(service.url) as default:
         wait_for(
-            lambda: (r := lab_robot(lab, "lab-s1")) is not None and r.n_observations == final["sent"],
+            lambda: (r := robot_entry(lab, "lab-s1")) is not None and r.n_observations == final["sent"],
             "every observation stored in lab",
         )
         rows = lab.get_json("/observations?robot=lab-s1&limit=10000")["observations"]
-        assert lab_robot(default, "lab-s1") is None
+        assert robot_entry(default, "lab-s1") is None
         assert default.get_json("/observations?robot=lab-s1")["observations"] == []
     world = lab_site().world
     assert len(rows) == final["sent"]
@@ -127,13 +127,19 @@ def test_a_site_with_unplaced_landmarks_is_refused_with_one_line(service: Servic
         (["--site-file", "MISSING"], "cannot read site file"),
         (["--site-file", "BAD"], "site file"),
         (["--world", "paper", "--site", "lab"], "--world is the old name"),
+        (["--site-file", "LAB4"], "site file's site 'lab' is not the service's: rows 4 != 8"),
+        (["--site-file", "ELSEWHERE"], "cannot check site 'elsewhere' of the site file at http"),
     ],
 )
 def test_site_option_errors_are_one_line_and_exit_2(
     service: ServiceThread, tmp_path: Path, args: list[str], says: str
 ) -> None:
+    lab4 = tmp_path / "lab4"
+    lab4.mkdir()
     files = {
         "LAB": str(write_site_file(tmp_path, LAB)),
+        "LAB4": str(write_site_file(lab4, {**LAB, "rows": 4})),
+        "ELSEWHERE": str(write_site_file(tmp_path, {**LAB, "id": "elsewhere"})),
         "MISSING": str(tmp_path / "missing.json"),
         "BAD": str(tmp_path / "bad.toml"),
     }
@@ -143,6 +149,24 @@ def test_site_option_errors_are_one_line_and_exit_2(
     assert done.returncode == 2, done.stderr
     assert says in done.stderr and done.stderr.count("\n") == 1, done.stderr
     assert "Traceback" not in done.stderr
+
+
+def test_a_site_file_can_place_landmarks_the_service_knows_by_id_only(service: ServiceThread, tmp_path: Path) -> None:
+    """The service's ``blind`` has ``tag-a`` without x/y; a site file of the same room and ids that places it lets a
+    robot survey ``blind`` (with ``--url`` the layouts are checked equal, positions aside)."""
+    placed = {**BLIND, "landmarks": [{"id": "tag-a", "x": 1.0, "y": -0.5}, BLIND["landmarks"][1]]}
+    site_file = write_site_file(tmp_path, placed)
+    done = run_robot(
+        "--id", "blind-s", "--site-file", str(site_file), "--url", service.url, "--survey",
+        "--connect", service.zenoh_endpoint, "--steps", "20", "--rate", "50", "--json",
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    with HttpClient(service.url, site="blind") as blind:
+        stored = wait_for(
+            lambda: (r := robot_entry(blind, "blind-s")) is not None and r.n_observations == 20,
+            "the 20 observations stored in blind",
+        )
+    assert stored
 
 
 def test_old_world_option_still_walks_the_paper_room(service: ServiceThread) -> None:
