@@ -11,7 +11,9 @@ reaches only this orchestrator, which then stops them in order):
 4. retrains every ``--retrain-every`` seconds while survey data keeps coming,
    and prints a status line every ``--every`` seconds: observations ingested,
    model version, each robot's recent accuracy (share of its newest 100
-   estimates in its true cell, judged by the robot itself, which knows where it is);
+   estimates in its true cell, judged by the robot itself, which knows where it is),
+   and a warning while the active model leaves cells uncovered (too few labelled
+   observations there to predict them);
 5. on Ctrl-C, SIGTERM, or after ``--seconds`` (env ``DEMO_SECONDS``) stops the
    robots (SIGTERM: each prints its final score), then the service, and prints
    a summary table.
@@ -47,6 +49,19 @@ SURVEY_IDS = ("s1", "s2")
 LOCALIZE_IDS = ("l1", "l2")
 #: how long each child gets to stop after SIGINT/SIGTERM before it is killed, seconds
 STOP_TIMEOUT_S = 15.0
+
+
+def coverage_warning(model: wire.ModelInfo) -> str | None:
+    """``WARNING model vN leaves K of its cells uncovered ...`` when ``model`` cannot predict some cells, else
+    ``None``: a robot in such a cell is always localized somewhere else, whatever the held-out accuracy says."""
+    if not model.uncovered:
+        return None
+    cells = ", ".join(map(str, model.uncovered[:10])) + (", ..." if len(model.uncovered) > 10 else "")
+    share = "" if model.coverage is None else f", coverage {100 * model.coverage:.1f}%"
+    return (
+        f"WARNING model v{model.version} leaves {len(model.uncovered)} cells uncovered ({cells}{share}): "
+        "estimates never land there"
+    )
 
 
 def _log(started: float, message: str) -> None:
@@ -237,9 +252,13 @@ class Demo:
         acc = ", ".join(f"{k} {100 * v:.1f}%" for k, v in sorted(answer.accuracy.items())) or "no held-out report"
         _log(self.started, f"trained model v{answer.version} on {answer.n_observations} observations (held-out: {acc})")
         self.last_model = next((m for m in http.models().models if m.version == answer.version), None)
+        warning = None if self.last_model is None else coverage_warning(self.last_model)
+        if warning:
+            _log(self.started, warning)
 
     def status_line(self, robots: wire.RobotList, models: wire.ModelList) -> str:
-        """Observations ingested, model version, each robot's running accuracy."""
+        """Observations ingested, model version, each robot's running accuracy; a warning at the end while the
+        active model leaves cells uncovered."""
         self.n_observations = sum(r.n_observations for r in robots.robots)
         active = next((m for m in models.models if m.active), None)
         parts = [f"observations {self.n_observations:6d}", f"model {'v' + str(active.version) if active else '-':>4}"]
@@ -248,6 +267,8 @@ class Demo:
         for name in names:
             acc = reports.get(name, {}).get("recent_accuracy")
             parts.append(f"{name} {'  -   ' if acc is None else f'{100 * acc:5.1f}%'}")
+        if active is not None and active.uncovered:
+            parts.append(f"WARNING {len(active.uncovered)} cells uncovered")
         return "  ".join(parts)
 
     def loop(self) -> None:
@@ -309,6 +330,9 @@ class Demo:
             lines.append(
                 f"last trained model v{m.version} on {m.n_observations} observations; held-out accuracy: {acc}"
             )
+            warning = coverage_warning(m)
+            if warning:
+                lines.append(warning)
         lines.append(f"observations ingested: {self.n_observations}")
         lines.append(_stop_line(codes))
         return "\n".join(lines)

@@ -101,8 +101,8 @@ def seed_for(robot_id: str) -> int:
     return zlib.crc32(robot_id.encode())
 
 
-def format_report(robot_id: str, survey: bool, r: AccuracyReport) -> str:
-    """One human-readable status line."""
+def format_report(robot_id: str, survey: bool, r: AccuracyReport, warning: str | None = None) -> str:
+    """One human-readable status line (``warning``, e.g. the model's uncovered cells, at its end)."""
     acc = "-" if math.isnan(r.accuracy) else f"{100 * r.accuracy:.1f}%"
     recent = "-" if math.isnan(r.recent_accuracy) else f"{100 * r.recent_accuracy:.1f}%"
     err = "-" if math.isnan(r.mean_error_m) else f"{r.mean_error_m:.2f} m"
@@ -110,14 +110,15 @@ def format_report(robot_id: str, survey: bool, r: AccuracyReport) -> str:
     role = "survey" if survey else "localize"
     return (
         f"{robot_id} [{role}] sent {r.sent} estimates {r.estimates} accuracy {acc} (recent {recent}) "
-        f"mean error {err} model {model}"
+        f"mean error {err} model {model}" + (f" WARNING {warning}" if warning else "")
     )
 
 
-def json_report(robot_id: str, survey: bool, r: AccuracyReport, final: bool = False) -> str:
-    """One status line as JSON (NaN written as ``null``)."""
+def json_report(robot_id: str, survey: bool, r: AccuracyReport, final: bool = False, warning: str | None = None) -> str:
+    """One status line as JSON (NaN written as ``null``; ``warning`` null when there is none)."""
     doc: dict[str, object] = {"robot_id": robot_id, "survey": survey, "final": final}
     doc.update({k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in asdict(r).items()})
+    doc["warning"] = warning
     return json.dumps(doc)
 
 
@@ -146,6 +147,7 @@ def run(args: argparse.Namespace) -> int:
         return 2
 
     stop = threading.Event()
+    robot: SimRobot | None = None
 
     def _stop(signum: int, frame: FrameType | None) -> None:
         stop.set()
@@ -154,10 +156,11 @@ def run(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, _stop)
 
     def emit(r: AccuracyReport, final: bool = False) -> None:
+        warning = robot.warning if robot is not None else None
         line = (
-            json_report(config.robot_id, config.survey, r, final)
+            json_report(config.robot_id, config.survey, r, final, warning)
             if args.json
-            else format_report(config.robot_id, config.survey, r)
+            else format_report(config.robot_id, config.survey, r, warning)
         )
         print(line, flush=True)
 

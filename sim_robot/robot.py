@@ -7,6 +7,12 @@ its own time ``t`` (seconds since it started).  A *survey* robot attaches its
 true position and cell (the service learns from those online); a localizing
 robot sends bearings only and just asks where it is.  Either way the robot
 knows the truth, so it scores every estimate it receives.
+
+It also reads, for each model version its estimates come from, that model's
+coverage from the service (``{prefix}/models`` over its link), and keeps a
+warning (:attr:`SimRobot.warning`) while the model leaves cells it cannot
+predict: an estimate never lands in an uncovered cell, so a robot there is
+always scored wrong, and the status lines say why.
 """
 
 from __future__ import annotations
@@ -26,6 +32,18 @@ from .noise import BearingSensor
 from .publisher import RobotLink
 from .tracker import AccuracyReport, AccuracyTracker, Truth
 from .walker import Walker
+
+
+def coverage_warning(info: wire.ModelInfo) -> str | None:
+    """The warning for people about model ``info``: which cells it leaves uncovered (``None`` when none)."""
+    if not info.uncovered:
+        return None
+    cells = ", ".join(map(str, info.uncovered[:10])) + (", ..." if len(info.uncovered) > 10 else "")
+    share = "" if info.coverage is None else f" (coverage {100 * info.coverage:.1f}%)"
+    return (
+        f"model v{info.version} leaves {len(info.uncovered)} cells uncovered{share}: {cells}; "
+        "estimates never land there (survey them and retrain)"
+    )
 
 
 @dataclass(frozen=True)
@@ -67,6 +85,9 @@ class SimRobot:
         self.walker = Walker(world, config.speed / config.rate, self._rng, config.turn_std)
         self.tracker = AccuracyTracker()
         self.steps = 0
+        #: the warning about the model its latest estimate came from (:func:`coverage_warning`), or ``None``
+        self.warning: str | None = None
+        self._checked_version: int | None = None
 
     def step(self, t: float) -> wire.Observation | None:
         """Move, sense and publish once at robot time ``t`` (s); returns what was sent (``None``: nothing seen)."""
@@ -87,6 +108,22 @@ class SimRobot:
         self.tracker.sent_observation(t, Truth(position.x, position.y, cell))
         self.link.publish(obs)
         return obs
+
+    def check_model(self) -> str | None:
+        """Read the coverage of the model the latest estimate came from, once per version; returns the warning.
+
+        Asks the service over the link (a link without ``models``, or no answer, leaves the warning as it is and
+        asks again next time)."""
+        version = self.tracker.model_version
+        models = getattr(self.link, "models", None)
+        if version is None or version == self._checked_version or models is None:
+            return self.warning
+        listing = models()
+        info = None if listing is None else next((m for m in listing.models if m.version == version), None)
+        if info is not None:
+            self._checked_version = version
+            self.warning = coverage_warning(info)
+        return self.warning
 
     def collect(self) -> list[wire.Estimate]:
         """Score the estimates that have arrived; returns them."""
@@ -124,6 +161,7 @@ class SimRobot:
                 next_at = now + period
             self.collect()
             if on_report is not None and now - last_report >= report_every_s:
+                self.check_model()
                 on_report(self.tracker.report())
                 last_report = now
         deadline = time.monotonic() + linger_s
@@ -131,4 +169,5 @@ class SimRobot:
             stop.wait(0.05)
             self.collect()
         self.collect()
+        self.check_model()
         return self.tracker.report()

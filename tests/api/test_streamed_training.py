@@ -122,7 +122,10 @@ def test_training_is_the_same_for_any_chunk_size_and_matches_a_read_of_everythin
         assert snap is not None and snaps[0] is not None
         for name, a in snap.stats.to_arrays().items():  # bit for bit: rows are added in the same order
             assert np.array_equal(a, snaps[0].stats.to_arrays()[name], equal_nan=True), name
-        assert snap.graph is not None and snap.graph.n_vertices == snaps[0].graph.n_vertices  # type: ignore[union-attr]
+        # the graph part the same way: these rows are random points (no walk), so none, for the same reason
+        assert snap.graph is None and snaps[0].graph is None
+        assert snap.meta["report"]["graph"] == snaps[0].meta["report"]["graph"]
+        assert "not near neighbours" in snap.meta["report"]["graph"]
 
     # the reference: every labelled row at once, split by the same rule, scored by the core's evaluate
     data = store.observation_arrays(WORLD.n_landmarks, labelled=True)
