@@ -27,7 +27,7 @@ from service.core.errors import BearlocError, NotReadyError
 from service.core.site import Site, paper_site
 from service.core.world import World
 from service.distance import geodesic_distance
-from service.ingest import UnstoredTally, prepare, to_array_form
+from service.ingest import UnstoredTally, prepare
 from service.localize import Answer, EstimateFields, Localizer, estimate_json
 from service.online import OnlineUpdates
 from service.retraining import Retrainer
@@ -128,17 +128,14 @@ class Engine:
         active = self._active
         if active is None:
             raise NotReadyError("no model is active yet: POST /models/train (or activate a version) first")
-        if all(type(q.bearings) is list for q in queries):  # the array form: as they are
-            return active.answer(queries)
-        ordered = to_array_form(self.site, queries)
-        answers: list[Answer] = [q for q in ordered if isinstance(q, BearlocError)]
-        found = iter(active.answer([q for q in ordered if not isinstance(q, BearlocError)]))
-        errors = iter(answers)
-        return [next(errors) if isinstance(q, BearlocError) else next(found) for q in ordered]
+        return active.answer(queries)
 
     def localize_json(self, queries: Sequence[wire.LocalizeQuery]) -> list[bytes | BearlocError]:
         """:meth:`localize` with each estimate as its JSON bytes (what both front doors send)."""
-        return [a if isinstance(a, BearlocError) else estimate_json(a) for a in self.localize(queries)]
+        out: list[bytes | BearlocError] = []
+        for answer in self.localize(queries):  # a plain loop: once per query on the hot path
+            out.append(answer if isinstance(answer, BearlocError) else estimate_json(answer))
+        return out
 
     def distance(self, q: wire.DistanceQuery) -> wire.DistanceAnswer:
         """Geodesic distance between two bearing vectors; NotReadyError (409) until a model holds a graph."""
@@ -285,7 +282,7 @@ class Engine:
         """Make ``snap`` the snapshot every query reads, with a localizer of its own (write lock held)."""
         best = snap.meta.get("best_metric")
         auto = str(best) if best in wire.MEASURES else self.settings.model.default_metric
-        self._active = Localizer(snap, auto, self.settings.model.unknown_level)
+        self._active = Localizer(snap, auto, self.settings.model.unknown_level, self.site)
         self.telemetry.count_snapshot()
 
     # -- world ------------------------------------------------------------------------------

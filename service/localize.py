@@ -36,6 +36,7 @@ from pydantic_core import to_json
 from service import wire
 from service.core.classifier import Locator
 from service.core.errors import BearlocError, InvalidInputError
+from service.core.site import Site
 from service.snapshot import Snapshot
 
 
@@ -124,6 +125,18 @@ def raw_to_radians(raw: NDArray[np.float64], deg: NDArray[np.bool_]) -> NDArray[
     return np.mod(a + np.pi, 2 * np.pi) - np.pi
 
 
+class _Group:
+    """The queries of one measure in one :meth:`Localizer.answer` call: where they are, their bearings (the
+    array form, as sent) and whether each is in degrees."""
+
+    __slots__ = ("deg", "idx", "rows")
+
+    def __init__(self) -> None:
+        self.idx: list[int] = []
+        self.rows: list[list[float | None]] = []
+        self.deg: list[bool] = []
+
+
 class Localizer:
     """Answers localize queries from one snapshot.
 
@@ -131,14 +144,16 @@ class Localizer:
         snapshot: the model every answer comes from (never changed: snapshots are immutable).
         auto_metric: the measure ``"auto"`` stands for on this snapshot (its best held-out measure).
         level: the unknown-place test's false-alarm level (``settings.model.unknown_level``), in ``(0, 1)``.
+        site: the site's landmark order, for bearings given by landmark id (``None``: the array form only).
     """
 
-    __slots__ = ("_K", "_cells", "_centres", "_level", "_locators", "_n", "auto_metric", "snapshot")
+    __slots__ = ("_K", "_cells", "_centres", "_level", "_locators", "_n", "_site", "auto_metric", "snapshot")
 
-    def __init__(self, snapshot: Snapshot, auto_metric: str, level: float) -> None:
+    def __init__(self, snapshot: Snapshot, auto_metric: str, level: float, site: Site | None = None) -> None:
         self.snapshot = snapshot
         self.auto_metric = auto_metric
         self._level = level
+        self._site = site
         self._n = snapshot.world.n_landmarks
         self._centres = np.ascontiguousarray(snapshot.centres)
         self._K = self._centres.shape[0]
@@ -149,19 +164,22 @@ class Localizer:
         """Each query's estimate, or the error it alone raises (in the order of ``queries``).
 
         Never raises for a query's fault; an error that concerns every query alike
-        (no usable cell yet) is each query's answer.
+        (no usable cell yet) is each query's answer.  Plain loops: this runs once
+        per query on the hot path.
         """
         n, auto = self._n, self.auto_metric
         answers: list[Answer | None] = [None] * len(queries)
-        groups: dict[str, list[int]] = {}
-        for i, q in enumerate(queries):  # plain loop: once per query on the hot path
+        groups: dict[str, _Group] = {}
+        for i, q in enumerate(queries):
             bearings = q.bearings
-            if type(bearings) is not list:  # the engine puts the object form in the site's order first
-                answers[i] = InvalidInputError("bearings by landmark id need the site's order", field="bearings")
-                continue
-            got = len(bearings)
-            if got != n:
-                answers[i] = wrong_length(n, got)
+            if type(bearings) is not list:
+                try:
+                    bearings = self._in_site_order(bearings)
+                except InvalidInputError as e:
+                    answers[i] = e
+                    continue
+            if len(bearings) != n:
+                answers[i] = wrong_length(n, len(bearings))
                 continue
             metric = q.metric
             if metric == "auto":
@@ -171,59 +189,57 @@ class Localizer:
                 continue
             group = groups.get(metric)
             if group is None:
-                groups[metric] = [i]
-            else:
-                group.append(i)
-        for metric, idx in groups.items():
-            self._answer_group(queries, idx, metric, answers)
+                group = groups[metric] = _Group()
+            group.idx.append(i)
+            group.rows.append(bearings)
+            group.deg.append(q.unit == "deg")
+        for metric, group in groups.items():
+            try:
+                fields = self._fields(queries, group, metric)
+            except BearlocError as e:  # a query at fault: each answered alone, for its own answer or reason
+                if len(group.idx) == 1:
+                    answers[group.idx[0]] = e
+                    continue
+                for i in group.idx:
+                    answers[i] = self.answer([queries[i]])[0]
+                continue
+            for i, f in zip(group.idx, fields, strict=True):
+                answers[i] = f
         return answers  # type: ignore[return-value]  # every slot is filled
 
-    def _answer_group(
-        self, queries: Sequence[BearingQuery], idx: list[int], metric: str, answers: list[Answer | None]
-    ) -> None:
-        """Fill ``answers[i]`` for the queries ``idx`` (right length, measure ``metric``): one scoring pass, or,
-        when it refuses, each query alone for its own answer or reason."""
-        group = [queries[i] for i in idx]
-        raw = np.array([q.bearings for q in group], dtype=np.float64)  # None (unseen) -> NaN
-        deg = np.array([q.unit == "deg" for q in group], dtype=np.bool_)
-        try:
-            fields = self._fields(group, raw, deg, metric)
-        except BearlocError as e:
-            if len(idx) == 1:
-                answers[idx[0]] = e
-                return
-            for i in idx:
-                self._answer_group(queries, [i], metric, answers)
-            return
-        for i, f in zip(idx, fields, strict=True):
-            answers[i] = f
+    def _in_site_order(self, bearings: wire.Bearings) -> list[float | None]:
+        """Bearings by landmark id in the site's landmark order (InvalidInputError for an id it does not have)."""
+        if self._site is None:
+            raise InvalidInputError("bearings by landmark id need the site's landmark ids", field="bearings")
+        return self._site.bearing_list(bearings)
 
-    def _fields(
-        self, group: list[BearingQuery], raw: NDArray[np.float64], deg: NDArray[np.bool_], metric: str
-    ) -> list[EstimateFields]:
-        """The estimates of ``group`` (bearings ``raw`` ``(m, L)`` as sent, ``deg`` ``(m,)``) under ``metric``."""
+    def _fields(self, queries: Sequence[BearingQuery], group: _Group, metric: str) -> list[EstimateFields]:
+        """The estimates of the queries of ``group`` under ``metric``."""
+        raw = np.array(group.rows, dtype=np.float64)  # None (unseen) -> NaN
+        deg = np.array(group.deg, dtype=np.bool_)
         som = self.snapshot.som
-        version = self.snapshot.version
         if not self._cells:
             assert som is not None, "a snapshot without usable cells has a SOM part"
-            return self._som_only(group, raw_to_radians(raw, deg), metric)
-        K = self._K
+            return self._som_only([queries[i] for i in group.idx], raw_to_radians(raw, deg), metric)
+        K, version = self._K, self.snapshot.version
         located = self._locator(metric)(raw, deg, self._centres).tolist()
-        out: list[EstimateFields] = [
-            {
-                "cell": int(row[K + 2]) + 1,
-                "probabilities": row[:K],
-                "position": {"x": row[K], "y": row[K + 1]},
-                "unknown": row[K + 3] > 0.0,
-                "metric": metric,
-                "model_version": version,
-                "robot_id": q.robot_id,
-                "t": q.t,
-                "neuron": None,
-                "neuron_probabilities": None,
-            }
-            for row, q in zip(located, group, strict=True)
-        ]
+        out: list[EstimateFields] = []
+        for i, row in zip(group.idx, located, strict=True):
+            q = queries[i]
+            out.append(
+                {
+                    "cell": int(row[K + 2]) + 1,
+                    "probabilities": row[:K],
+                    "position": {"x": row[K], "y": row[K + 1]},
+                    "unknown": row[K + 3] > 0.0,
+                    "metric": metric,
+                    "model_version": version,
+                    "robot_id": q.robot_id,
+                    "t": q.t,
+                    "neuron": None,
+                    "neuron_probabilities": None,
+                }
+            )
         if som is not None:
             P, _ = som.neuron_proba(raw_to_radians(raw, deg), metric, self._level)
             best = (np.argmax(P, axis=1) + 1).tolist()
