@@ -114,9 +114,9 @@ class RobotLink:
         return out
 
     def models(self, timeout_s: float = 2.0) -> wire.ModelList | None:
-        """The service's model versions (one ``get`` on ``{prefix}/models``), or ``None`` when no valid answer came
-        within ``timeout_s``: the robot reads the active model's coverage from it."""
-        for reply in self._session.get(wire.models_key(self.prefix), timeout=timeout_s):
+        """The model versions of the robot's site (one ``get`` on ``{keys}/models``), or ``None`` when no valid answer
+        came within ``timeout_s``: the robot reads the active model's coverage from it."""
+        for reply in self._session.get(wire.models_key(self.keys), timeout=timeout_s):
             if reply.ok is not None:
                 try:
                     return wire.ModelList.model_validate_json(reply.ok.payload.to_bytes())

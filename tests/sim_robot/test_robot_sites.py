@@ -107,6 +107,25 @@ def test_localizing_robot_with_site_file_gets_estimates_on_the_sites_keys(
     assert rows and all(r["position"] is None and len(r["bearings"]) == 5 for r in rows)
 
 
+def test_the_coverage_warning_reads_the_robots_own_sites_model(service: ServiceThread, tmp_path: Path) -> None:
+    """A robot in site ``half`` (the lab's room, surveyed in its lower 48 cells only) warns about *that* site's model
+    (read on ``bearloc/sites/half/models``), not about the default site's (which has none)."""
+    half = {**LAB, "id": "half"}
+    with HttpClient(service.url) as default:
+        default.add_site(half)
+    with HttpClient(service.url, site="half") as http:
+        http.observe([o for o in lab_survey(20) if o.cell is not None and o.cell <= 48])
+        assert http.train().version == 1
+    done = run_robot(
+        "--id", "half-l1", "--site-file", str(write_site_file(tmp_path, half)), "--connect", service.zenoh_endpoint,
+        "--steps", "60", "--rate", "40", "--speed", "2", "--json", "--report-every", "0.2",
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    final = json.loads(done.stdout.splitlines()[-1])
+    assert final["estimates"] > 30 and final["model_version"] == 1
+    assert final["warning"] is not None and "model v1 leaves 48 cells uncovered" in final["warning"]
+
+
 def test_a_site_with_unplaced_landmarks_is_refused_with_one_line(service: ServiceThread, tmp_path: Path) -> None:
     """From the service or from a file, a landmark without x/y cannot be simulated: one line, exit 2, no
     zenoh session opened (the endpoint is a closed port in client mode, which would fail differently)."""
