@@ -180,6 +180,9 @@ def test_probabilities_are_normalised_and_consistent(paper_train: Data, paper_te
         assert log_p.shape == (XT.shape[0], 15)
         np.testing.assert_allclose(np.exp(log_p).sum(axis=1), 1.0)
         np.testing.assert_array_equal(clf.predict(XT, metric), np.argmax(log_p, axis=1) + 1)
+        proba = clf.predict_proba(XT, metric)
+        shown = proba > 1e-250  # log posteriors are clipped at -700
+        np.testing.assert_allclose(np.log(proba[shown]), log_p[shown], rtol=1e-9, atol=1e-9)
         single = clf.predict_proba(XT[0], metric)
         assert single.shape == (1, 15)
 
