@@ -2,7 +2,7 @@
 (``bench/service_zenoh.py``, which exposes ``run() -> dict``).  Each prints its own ratio against a
 baseline measured in the same run.
 
-``.venv/bin/python -m bench.service [--only rest|zenoh]`` from the repository root (as a module:
+``.venv/bin/python -m bench.service [--only rest|zenoh] [--sites N]`` from the repository root (as a module:
 run as a script, this file's folder would come first on ``sys.path`` and shadow the ``service`` package).
 """
 
@@ -27,7 +27,15 @@ def main(argv: list[str] | None = None) -> int:
     """Run every benchmark part that exists (or only the one asked for)."""
     p = argparse.ArgumentParser(description="bearloc service benchmarks")
     p.add_argument("--only", choices=PARTS)
+    p.add_argument(
+        "--sites",
+        type=int,
+        default=1,
+        help="serve N trained sites and spread the load over them round robin (default 1: paper alone)",
+    )
     args = p.parse_args(argv)
+    if args.sites < 1:
+        p.error("--sites must be at least 1")
     for part in PARTS:
         if args.only and part != args.only:
             continue
@@ -36,7 +44,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"({name} not present: skipped)")
             continue
         module = importlib.import_module(name)
-        module.run()
+        module.run(sites=args.sites)
     return 0
 
 

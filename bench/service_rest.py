@@ -15,6 +15,14 @@ cannot saturate a uvicorn worker on this 2-core machine (it tops out near
 ``wrk`` (one thread, ``connections`` keep-alive connections, a fixed duration)
 drives both servers to their limit and is the figure to quote.
 
+With ``--sites N`` (default 1: the paper site alone, as above) the service
+serves N sites: ``paper`` and N-1 copies of its document (``site-2`` ...,
+given in ``BEARLOC_SITES``), each its own store file trained on its own survey
+before the service starts; the queries go round robin over ``/localize`` (the
+default site, paper) and each ``/sites/site-k/localize``.  The bare baseline is
+the same route as ever; its load generator rotates over as many (identical)
+paths, so both sides cost the client the same.
+
 Run alone: ``.venv/bin/python bench/service_rest.py`` (or via ``bench/service.py``).
 """
 
@@ -99,14 +107,65 @@ def prepare_store(db: Path) -> None:
         store.close()
 
 
+def extra_site_documents(sites: int) -> list[dict[str, Any]]:
+    """The documents of the N-1 sites served besides ``paper`` with ``--sites N``: the paper room under the ids
+    ``site-2`` ... ``site-N`` (the same landmarks, so one query body fits every site)."""
+    from service.core.site import paper_site
+
+    doc = paper_site().to_document()
+    return [{**doc, "id": f"site-{k}"} for k in range(2, sites + 1)]
+
+
+def prepare_extra_sites(db: Path, documents: list[dict[str, Any]]) -> None:
+    """Register ``documents`` in the store at ``db`` and train each of those sites on its own survey (seed = its
+    position), as :func:`prepare_store` trains paper; the service then finds them in the registry."""
+    from service import wire
+    from service.settings import Settings
+    from service.sites import Sites
+    from service.telemetry import Telemetry
+    from sim_robot.survey import survey_observations
+
+    entries: list[str | dict[str, Any]] = list(documents)
+    settings = Settings(
+        store={"path": db},  # type: ignore[arg-type]
+        zenoh={"enabled": False},  # type: ignore[arg-type]
+        graph={"enabled": False},  # type: ignore[arg-type]
+        sites=entries,
+    )
+    sites = Sites(settings, Telemetry())
+    try:
+        sites.start()
+        for k, doc in enumerate(documents, start=1):
+            engine = sites.get(doc["id"])
+            engine.observe_many(survey_observations(engine.world, 40, noise_rad=0.02, seed=k, robot_id="survey"))
+            engine.train(wire.TrainRequest())
+    finally:
+        sites.close()
+
+
+def localize_paths(documents: list[dict[str, Any]]) -> list[str]:
+    """The routes the queries go to, round robin: the default site's ``/localize``, then each extra site's."""
+    return ["/localize", *(f"/sites/{doc['id']}/localize" for doc in documents)]
+
+
 def _start(cmd: list[str], port: int, env: dict[str, str]) -> subprocess.Popen[bytes]:
     proc = subprocess.Popen(cmd, cwd=REPO, env=env)
     wait_healthy(f"http://127.0.0.1:{port}", proc)
     return proc
 
 
-def closed_loop(name: str, url: str, body: dict[str, Any], *, connections: int, requests: int, warmup: int) -> Result:
-    """``connections`` threads each send ``requests // connections`` requests back to back; latency per request."""
+def closed_loop(
+    name: str,
+    url: str,
+    body: dict[str, Any],
+    *,
+    connections: int,
+    requests: int,
+    warmup: int,
+    paths: tuple[str, ...] = ("/localize",),
+) -> Result:
+    """``connections`` threads each send ``requests // connections`` requests back to back (to each of ``paths`` in
+    turn); latency per request."""
     per = max(1, requests // connections)
     latencies: list[list[float]] = [[] for _ in range(connections)]
     errors: list[str] = []
@@ -114,13 +173,14 @@ def closed_loop(name: str, url: str, body: dict[str, Any], *, connections: int, 
 
     def worker(k: int) -> None:
         with httpx.Client(base_url=url, timeout=30.0) as c:
-            for _ in range(max(1, warmup // connections)):
-                c.post("/localize", json=body)
+            for i in range(max(1, warmup // connections)):
+                c.post(paths[i % len(paths)], json=body)
             barrier.wait()
             out = latencies[k]
-            for _ in range(per):
+            for i in range(per):
+                path = paths[(k + i) % len(paths)]
                 t0 = time.perf_counter()
-                r = c.post("/localize", json=body)
+                r = c.post(path, json=body)
                 out.append(time.perf_counter() - t0)
                 if r.status_code != 200:
                     errors.append(f"{r.status_code}: {r.text[:200]}")
@@ -151,11 +211,19 @@ def _wrk_ms(text: str, label: str) -> float:
     return float(m.group(1)) * _WRK_UNITS[m.group(2)]
 
 
-def wrk_loop(name: str, url: str, body: dict[str, Any], *, connections: int, seconds: float) -> Result:
-    """``wrk`` posts ``body`` to ``/localize`` over ``connections`` keep-alive connections for ``seconds``."""
+def wrk_loop(
+    name: str, url: str, body: dict[str, Any], *, connections: int, seconds: float, paths: tuple[str, ...] = ()
+) -> Result:
+    """``wrk`` posts ``body`` to ``/localize`` over ``connections`` keep-alive connections for ``seconds``; with
+    ``paths``, to each of them in turn (a Lua ``request`` function builds every request)."""
     with tempfile.NamedTemporaryFile("w", suffix=".lua", delete=False) as lua:
         lua.write(f'wrk.method = "POST"\nwrk.body = {json.dumps(json.dumps(body))}\n')
         lua.write('wrk.headers["Content-Type"] = "application/json"\n')
+        if paths:
+            table = ", ".join(json.dumps(p) for p in paths)
+            lua.write(f"local paths = {{{table}}}\nlocal i = 0\n")
+            lua.write("request = function()\n  i = i % #paths + 1\n")
+            lua.write("  return wrk.format(nil, paths[i])\nend\n")
     try:
         cmd = ["wrk", "-t1", f"-c{connections}", f"-d{seconds:g}s", "--latency", "-s", lua.name, url + "/localize"]
         out = subprocess.run(cmd, capture_output=True, text=True, check=True, timeout=seconds + 60).stdout
@@ -171,14 +239,25 @@ def wrk_loop(name: str, url: str, body: dict[str, Any], *, connections: int, sec
 
 
 def run(
-    *, connections: int = 4, requests: int = 4000, warmup: int = 400, rounds: int = 2, seconds: float = 8.0
+    *,
+    connections: int = 4,
+    requests: int = 4000,
+    warmup: int = 400,
+    rounds: int = 2,
+    seconds: float = 8.0,
+    sites: int = 1,
 ) -> dict[str, Any]:
     """Benchmark both servers (alternating ``rounds`` times) and print the ratio; returns the figures.
 
     With ``wrk`` installed each round lasts ``seconds`` per server over
     ``connections * 2`` connections; otherwise each round is ``requests``
-    requests from the Python client.
+    requests from the Python client.  ``sites`` > 1: the service serves that
+    many trained sites and the queries go round robin over their routes (see
+    the module docs).
     """
+    if sites < 1:
+        raise ValueError(f"sites must be at least 1, got {sites}")
+    documents = extra_site_documents(sites)
     use_wrk = shutil.which("wrk") is not None
     from service.core.world import paper_world
 
@@ -187,6 +266,12 @@ def run(
     with tempfile.TemporaryDirectory() as tmp:
         db = Path(tmp) / "bench.db"
         prepare_store(db)
+        if documents:
+            prepare_extra_sites(db, documents)
+            env["BEARLOC_SITES"] = json.dumps(documents)
+        # one path each (the default) keeps the single-site run exactly as before; else the same number of paths
+        svc_paths = tuple(localize_paths(documents)) if documents else ()
+        bare_paths = ("/localize",) * len(svc_paths)
         bare_port, svc_port = free_port(), free_port()
         bare = _start([sys.executable, __file__, "--serve-bare", str(bare_port)], bare_port, env)
         svc = _start(
@@ -194,19 +279,36 @@ def run(
         )
         try:
             results: dict[str, list[Result]] = {"bare": [], "service": []}
+            if documents:  # every site answers before timing starts
+                with httpx.Client(base_url=f"http://127.0.0.1:{svc_port}", timeout=30.0) as c:
+                    for path in svc_paths:
+                        c.post(path, json=query).raise_for_status()
             for _ in range(rounds):
-                for name, port in (("bare", bare_port), ("service", svc_port)):
+                for name, port, paths in (("bare", bare_port, bare_paths), ("service", svc_port, svc_paths)):
                     url = f"http://127.0.0.1:{port}"
                     if use_wrk:
-                        results[name].append(wrk_loop(name, url, query, connections=2 * connections, seconds=seconds))
+                        results[name].append(
+                            wrk_loop(name, url, query, connections=2 * connections, seconds=seconds, paths=paths)
+                        )
                     else:
-                        kw = {"connections": connections, "requests": requests, "warmup": warmup}
-                        results[name].append(closed_loop(name, url, query, **kw))
+                        results[name].append(
+                            closed_loop(
+                                name,
+                                url,
+                                query,
+                                connections=connections,
+                                requests=requests,
+                                warmup=warmup,
+                                paths=paths or ("/localize",),
+                            )
+                        )
         finally:
             stop_process(bare)
             stop_process(svc)
     best = {name: max(rs, key=lambda r: r.rps) for name, rs in results.items()}
     ratio = best["service"].rps / best["bare"].rps
+    if documents:
+        print(f"{sites} sites, each trained; the service's queries round robin over {', '.join(svc_paths)}")
     if use_wrk:
         shape = f"{2 * connections} connections, {seconds:g} s x {rounds} rounds"
         print(f"REST POST /localize, wrk, {shape} (best round shown)")
@@ -223,6 +325,7 @@ def run(
         "ratio": ratio,
         "load_generator": "wrk" if use_wrk else "python",
         "target": TARGET_RATIO,
+        "sites": sites,
         **{f"{n}_{k}": getattr(r, k) for n, r in best.items() for k in ("rps", "p50_ms", "p99_ms")},
     }
 
@@ -235,11 +338,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--requests", type=int, default=4000)
     p.add_argument("--rounds", type=int, default=2)
     p.add_argument("--seconds", type=float, default=8.0, help="duration of one wrk round per server")
+    p.add_argument("--sites", type=int, default=1, help="sites served and queried round robin (default 1: paper)")
     args = p.parse_args(argv)
     if args.serve_bare:
         serve_bare(args.serve_bare)
         return 0
-    run(connections=args.connections, requests=args.requests, rounds=args.rounds, seconds=args.seconds)
+    run(
+        connections=args.connections, requests=args.requests, rounds=args.rounds, seconds=args.seconds, sites=args.sites
+    )
     return 0
 
 

@@ -41,6 +41,17 @@ Three processes, as in ``bench/service_rest.py``:
    ``lost`` compares its row count with what was sent.  Target: at least
    5,000 observations/s, none lost.
 
+With ``--sites N`` (default 1: paper alone, all of the above unchanged) the
+service serves N sites: ``paper`` and N-1 copies of its document (``site-2``
+..., in ``BEARLOC_SITES``; :func:`bench.service_rest.extra_site_documents`),
+each with its own survey ingested and trained over REST under
+``/sites/{site}/``; the timed gets go round robin over ``bearloc/localize``
+(the default site) and every ``bearloc/sites/site-k/localize``, and the ingest
+publishes round robin on ``bearloc/robot/bench/observation`` and every
+``bearloc/sites/site-k/robot/bench/observation``, counting the rows of every
+site's file.  The echoes are the same as ever (their gets rotate over as many
+copies of the echo key, so the client does the same work).
+
 Run from the repository root: ``.venv/bin/python -m bench.service_zenoh [--json]``
 (or ``python -m bench.service --only zenoh``).  The machine's load matters
 (2 shared cores here): compare only numbers printed by the same run.
@@ -73,6 +84,7 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:  # run as a script: bench/ is on sys.path and bench/service.py would shadow `service`
     sys.path.insert(0, str(REPO))
 
+from bench.service_rest import extra_site_documents  # noqa: E402
 from client.local import free_port, stop_process, wait_healthy  # noqa: E402
 from service import wire  # noqa: E402
 from service.core.world import noisy_bearings, preset  # noqa: E402
@@ -146,6 +158,7 @@ class ZenohBenchResult:
     lost: int
     estimates_received: int
     synchronous: str
+    sites: int = 1
 
     def ratios(self) -> dict[int, float]:
         """Median localize rate over median bare echo rate, per window (what the target is about)."""
@@ -196,13 +209,15 @@ def _process(cmd: list[str], env: dict[str, str]) -> Iterator[subprocess.Popen[b
         stop_process(proc)
 
 
-def _train_over_rest(url: str) -> None:
-    """Ingest a survey (20 labelled observations per cell) over REST and train + activate a model."""
+def _train_over_rest(url: str, prefixes: tuple[str, ...] = ("",)) -> None:
+    """Ingest a survey (20 labelled observations per cell) over REST and train + activate a model, for the
+    default site (prefix ``""``) and each ``/sites/{site}`` prefix given (the k-th with survey seed k)."""
     with httpx.Client(base_url=url, timeout=120.0) as http:
-        r = http.post("/observations", json={"observations": _survey(20, seed=0)})
-        r.raise_for_status()
-        r = http.post("/models/train", json={})
-        r.raise_for_status()
+        for seed, prefix in enumerate(prefixes):
+            r = http.post(f"{prefix}/observations", json={"observations": _survey(20, seed=seed)})
+            r.raise_for_status()
+            r = http.post(f"{prefix}/models/train", json={})
+            r.raise_for_status()
 
 
 def _wait_answering(session: zenoh.Session, key: str, body: bytes, proc: subprocess.Popen[bytes]) -> None:
@@ -218,8 +233,11 @@ def _wait_answering(session: zenoh.Session, key: str, body: bytes, proc: subproc
     raise TimeoutError(key)
 
 
-def _timed_gets(session: zenoh.Session, key: str, body: bytes, seconds: float, window: int) -> tuple[int, float]:
-    """Gets on ``key`` with at most ``window`` outstanding for about ``seconds``; ``(gets answered, elapsed s)``.
+def _timed_gets(
+    session: zenoh.Session, keys: tuple[str, ...], body: bytes, seconds: float, window: int
+) -> tuple[int, float]:
+    """Gets on ``keys`` (each in turn) with at most ``window`` outstanding for about ``seconds``;
+    ``(gets answered, elapsed s)``.
 
     After :data:`WARMUP` untimed gets, new gets are sent until ``seconds`` have
     passed, then the outstanding ones are drained (and counted).  Every get must
@@ -231,16 +249,17 @@ def _timed_gets(session: zenoh.Session, key: str, body: bytes, seconds: float, w
     def drain(handler: zenoh.handlers.Handler[zenoh.Reply]) -> None:
         replies = list(handler)
         if len(replies) != 1 or replies[0].ok is None:
-            raise RuntimeError(f"{key}: expected one ok reply, got {replies!r}")
+            raise RuntimeError(f"{keys}: expected one ok reply, got {replies!r}")
 
-    for _ in range(WARMUP):
-        drain(session.get(key, payload=body, timeout=10))
+    m = len(keys)
+    for i in range(WARMUP):
+        drain(session.get(keys[i % m], payload=body, timeout=10))
     pending: deque[zenoh.handlers.Handler[zenoh.Reply]] = deque()
     n = 0
     start = time.perf_counter()
     end = start + seconds
     while True:
-        pending.append(session.get(key, payload=body, timeout=10))
+        pending.append(session.get(keys[n % m], payload=body, timeout=10))
         n += 1
         if len(pending) >= window:
             drain(pending.popleft())
@@ -278,27 +297,40 @@ def _stored_rows(db: Path) -> int:
         conn.close()
 
 
-def _ingest(session: zenoh.Session, db: Path, bodies: list[bytes]) -> tuple[float, float, int]:
-    """Publish ``bodies`` reliably (BLOCK); ``(publish rate, stored rate, stored)`` once the file holds them all."""
-    before = _stored_rows(db)
-    publisher = session.declare_publisher(
-        wire.observation_key("bench"),
-        congestion_control=zenoh.CongestionControl.BLOCK,
-        reliability=zenoh.Reliability.RELIABLE,
-        encoding=zenoh.Encoding.APPLICATION_JSON,
-    )
+def _ingest(
+    session: zenoh.Session, dbs: list[Path], bodies: list[bytes], prefixes: tuple[str, ...] = (wire.DEFAULT_PREFIX,)
+) -> tuple[float, float, int]:
+    """Publish ``bodies`` reliably (BLOCK), round robin on the observation key under each of ``prefixes``;
+    ``(publish rate, stored rate, stored)`` once the files ``dbs`` hold them all."""
+    before = sum(_stored_rows(db) for db in dbs)
+    publishers = [
+        session.declare_publisher(
+            wire.observation_key("bench", prefix),
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE,
+            encoding=zenoh.Encoding.APPLICATION_JSON,
+        )
+        for prefix in prefixes
+    ]
+    m = len(publishers)
     start = time.perf_counter()
-    for body in bodies:
-        publisher.put(body)
+    if m == 1:
+        publisher = publishers[0]
+        for body in bodies:
+            publisher.put(body)
+    else:
+        for i, body in enumerate(bodies):
+            publishers[i % m].put(body)
     published = time.perf_counter()
     stored, last_change, seen = 0, time.perf_counter(), -1
     while stored < len(bodies) and time.perf_counter() - last_change < 10.0:  # give up after 10 s without progress
-        stored = _stored_rows(db) - before
+        stored = sum(_stored_rows(db) for db in dbs) - before
         if stored != seen:
             seen, last_change = stored, time.perf_counter()
         time.sleep(0.01)
     done = time.perf_counter()
-    publisher.undeclare()
+    for publisher in publishers:
+        publisher.undeclare()
     return len(bodies) / (published - start), stored / (done - start), stored
 
 
@@ -310,9 +342,13 @@ def measure(
     observations: int = 30_000,
     rounds: int = ROUNDS,
     synchronous: str = "FULL",
+    sites: int = 1,
 ) -> ZenohBenchResult:
     """Start both servers, time the interleaved query rounds, then the ingest; see the module docstring."""
     db = workdir / "bench.db"
+    documents = extra_site_documents(sites)
+    extra = [doc["id"] for doc in documents]
+    dbs = [db, *(workdir / f"{db.stem}.sites" / f"{site}.db" for site in extra)]  # where Sites keeps each one
     http_port, service_port, echo_port, polled_port = free_port(), free_port(), free_port(), free_port()
     env = {
         **os.environ,
@@ -322,39 +358,43 @@ def measure(
         "BEARLOC_STORE__SYNCHRONOUS": synchronous,
         "BEARLOC_ZENOH__MULTICAST_SCOUTING": "false",
     }
+    if documents:
+        env["BEARLOC_SITES"] = json.dumps(documents)
     service_cmd = [sys.executable, "-m", "service", "--port", str(http_port), "--db", str(db)]
     service_cmd += ["--zenoh-listen", f"tcp/127.0.0.1:{service_port}"]
     echo_cmd = [sys.executable, "-m", "bench.zenoh_echo", "--key", ECHO_KEY, "--listen"]
     polled_cmd = [*echo_cmd, f"tcp/127.0.0.1:{polled_port}", "--poll-us", str(ECHO_POLL_US)]
     echo_cmd.append(f"tcp/127.0.0.1:{echo_port}")
     body = json.dumps({"bearings": _survey(1, seed=1)[0]["bearings"]}).encode()
-    localize_key = wire.localize_key()
+    localize_keys = (wire.localize_key(), *(wire.localize_key(wire.site_prefix(site)) for site in extra))
+    echo_keys = (ECHO_KEY,) * len(localize_keys)
     with (
         _process(service_cmd, env) as service,
         _process(echo_cmd, env) as echo,
         _process(polled_cmd, env) as polled,
     ):
         wait_healthy(f"http://127.0.0.1:{http_port}", service, START_TIMEOUT_S)
-        _train_over_rest(f"http://127.0.0.1:{http_port}")
+        _train_over_rest(f"http://127.0.0.1:{http_port}", ("", *(f"/sites/{site}" for site in extra)))
         with (
             zenoh.open(_client_config(service_port)) as to_service,
             zenoh.open(_client_config(echo_port)) as to_echo,
             zenoh.open(_client_config(polled_port)) as to_polled,
         ):
             servers = {  # in this order: each service round follows an echo round, its pair
-                "echo": (to_echo, ECHO_KEY, echo),
-                "localize": (to_service, localize_key, service),
-                "echo_polled": (to_polled, ECHO_KEY, polled),
+                "echo": (to_echo, echo_keys, echo),
+                "localize": (to_service, localize_keys, service),
+                "echo_polled": (to_polled, echo_keys, polled),
             }
-            for session, key, proc in servers.values():
-                _wait_answering(session, key, body, proc)
+            for session, keys, proc in servers.values():
+                for key in sorted(set(keys)):
+                    _wait_answering(session, key, body, proc)
             print(f"(service pid {service.pid}, echo pid {echo.pid}, polled echo pid {polled.pid})", flush=True)
             cases = {(name, w): server for w in windows for name, server in servers.items()}
             rates = {case: Rates([], [], []) for case in cases}
             for _ in range(rounds):  # interleaved: every server at every window, then again
-                for case, (session, key, proc) in cases.items():
+                for case, (session, keys, proc) in cases.items():
                     cpu_before = _cpu_seconds(proc.pid)
-                    n, elapsed = _timed_gets(session, key, body, seconds, window=case[1])
+                    n, elapsed = _timed_gets(session, keys, body, seconds, window=case[1])
                     cpu_after = _cpu_seconds(proc.pid)
                     rates[case].rounds.append(n / elapsed)
                     rates[case].gets.append(n)
@@ -362,10 +402,12 @@ def measure(
                         rates[case].cpu_us.append((cpu_after - cpu_before) / (n + WARMUP) * 1e6)
 
             # room for every estimate, so this channel never pushes back on the client's receive path
-            received = to_service.declare_subscriber(
-                wire.estimate_key("bench"), zenoh.handlers.FifoChannel(observations)
+            estimates = (
+                wire.estimate_key("bench") if not extra else wire.estimate_key("bench", f"{wire.DEFAULT_PREFIX}/**")
             )
-            publish_rate, ingest_rate, stored = _ingest(to_service, db, _unlabelled_bodies(observations, 2))
+            received = to_service.declare_subscriber(estimates, zenoh.handlers.FifoChannel(observations))
+            prefixes = (wire.DEFAULT_PREFIX, *(wire.site_prefix(site) for site in extra))
+            publish_rate, ingest_rate, stored = _ingest(to_service, dbs, _unlabelled_bodies(observations, 2), prefixes)
             time.sleep(0.5)  # let the last estimates arrive (informational count only)
             n_estimates = 0
             while received.handler.try_recv() is not None:
@@ -383,6 +425,7 @@ def measure(
         lost=observations - stored,
         estimates_received=n_estimates,
         synchronous=synchronous,
+        sites=sites,
     )
 
 
@@ -408,8 +451,15 @@ def report(r: ZenohBenchResult) -> str:
         )
 
     rounds = len(next(iter(r.echo.values())).rounds)
+    sites = (
+        [f"{r.sites} sites, each trained: gets and observations round robin over the default site's keys and each "
+         "bearloc/sites/site-k/ (the echoes unchanged)"]
+        if r.sites > 1
+        else []
+    )  # fmt: skip
     return "\n".join(
         [
+            *sites,
             "zenoh queries: bearloc/localize of `python -m service` vs a bare echo queryable process, same config",
             f"  (the service's query workers poll {ECHO_POLL_US} us before blocking, as does the polled echo;",
             "  the bare echo blocks at once);",
@@ -434,8 +484,12 @@ def run(
     observations: int = 30_000,
     rounds: int = ROUNDS,
     synchronous: str = "FULL",
+    sites: int = 1,
 ) -> dict[str, object]:
-    """Measure in a temporary folder, print the report, return every figure (ratios and ``ok`` included)."""
+    """Measure in a temporary folder, print the report, return every figure (ratios and ``ok`` included);
+    ``sites`` > 1 serves and spreads the load over that many sites (see the module docs)."""
+    if sites < 1:
+        raise ValueError(f"sites must be at least 1, got {sites}")
     with tempfile.TemporaryDirectory(prefix="bearloc-bench-") as tmp:
         result = measure(
             Path(tmp),
@@ -444,6 +498,7 @@ def run(
             observations=observations,
             rounds=rounds,
             synchronous=synchronous,
+            sites=sites,
         )
     print(report(result))
     return {
@@ -469,6 +524,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--observations", type=int, default=30_000, help="observations published (default 30000)")
     parser.add_argument("--rounds", type=int, default=ROUNDS, help=f"interleaved timing rounds (default {ROUNDS})")
     parser.add_argument("--synchronous", choices=["FULL", "NORMAL"], default="FULL", help="SQLite synchronous")
+    parser.add_argument("--sites", type=int, default=1, help="sites served and loaded round robin (default 1: paper)")
     parser.add_argument("--json", action="store_true", help="also print the figures as one JSON line")
     args = parser.parse_args(argv)
     figures = run(
@@ -477,6 +533,7 @@ def main(argv: list[str] | None = None) -> int:
         observations=args.observations,
         rounds=args.rounds,
         synchronous=args.synchronous,
+        sites=args.sites,
     )
     if args.json:
         print(json.dumps(figures))
