@@ -19,7 +19,8 @@ Then ``docker-compose -f docker/compose.yaml -f <stand-in> -p <unique> up -d`` (
 and the checks, in order (each test also waits for what it needs, so one can run alone). Skips, saying
 why, when not root, when dockerd / docker / docker-compose / debootstrap is missing, when the host Python
 is not 3.11 (the wheels' ABI), when dockerd does not answer within ``ENGINE_START_S``, or when debootstrap
-cannot reach a Debian mirror. Cold (no cache) about 4-5 min on 2 cores, warm about 3 min (docs/docker.md).
+cannot reach a Debian mirror. Measured on 2 shared cores (docs/docker.md): warm (rootfs and wheelhouse
+cached) 1 min 47 s on a quiet machine, 6 min under a load average of 12-17; cold 8.5-9 min under load.
 """
 
 from __future__ import annotations
