@@ -22,23 +22,13 @@ Input rules, decided once here and documented in the README:
 from __future__ import annotations
 
 import math
-import re
 from collections.abc import Sequence
 from typing import Annotated, Any, ClassVar, Literal
 
 import numpy as np
 from numpy.typing import NDArray
-from pydantic import (
-    BaseModel,
-    ConfigDict,
-    Field,
-    StrictBool,
-    ValidationError,
-    ValidatorFunctionWrapHandler,
-    WithJsonSchema,
-    WrapValidator,
-)
-from pydantic_core import InitErrorDetails, PydanticCustomError
+from pydantic import BaseModel, ConfigDict, Field, StrictBool, ValidationError
+from pydantic_core import ErrorDetails, InitErrorDetails, PydanticCustomError
 
 MAX_LANDMARKS = 64
 MAX_BATCH = 10_000
@@ -52,51 +42,45 @@ MEASURES: tuple[str, ...] = ("euclidean", "naive_bayes", "mahalanobis")
 RobotId = Annotated[str, Field(pattern=ROBOT_ID_PATTERN, description="robot name: 1-64 of [A-Za-z0-9_.-]")]
 # strict: a JSON true/false or "1.5" is not a bearing (lax mode would coerce it to a number)
 Bearing = Annotated[float | None, Field(allow_inf_nan=False, strict=True)]
-_LANDMARK_ID = re.compile(ROBOT_ID_PATTERN)
-_BEARING_SCHEMA: dict[str, Any] = {"anyOf": [{"type": "number"}, {"type": "null"}]}
-
-
-def _bearings_in_either_form(value: Any, handler: ValidatorFunctionWrapHandler) -> Any:
-    """The array form through the declared list type (its errors located at ``bearings.i``); the object form
-    ``{landmark id: bearing}`` checked here: ids of ``[A-Za-z0-9_.-]``, finite numbers or null, 1-64 entries."""
-    if not isinstance(value, dict):
-        return handler(value)
-    if not 1 <= len(value) <= MAX_LANDMARKS:
-        raise PydanticCustomError("bearings_size", "bearings must name 1 to {n} landmarks", {"n": MAX_LANDMARKS})
-    for key, b in value.items():
-        if not _LANDMARK_ID.match(key):
-            raise PydanticCustomError("landmark_id", "landmark id '{key}' is not 1-64 of [A-Za-z0-9_.-]", {"key": key})
-        if b is not None and (isinstance(b, bool) or not isinstance(b, int | float) or not math.isfinite(b)):
-            raise PydanticCustomError(
-                "bearing_type", "bearing of {key!r} must be a finite number or null", {"key": key}
-            )
-    return {k: None if b is None else float(b) for k, b in value.items()}
-
-
-#: bearings as an array in the site's landmark order, or an object by landmark id (an id left out = not seen)
+#: a landmark id: one literal chunk of a key expression, as robot ids are
+LandmarkId = Annotated[str, Field(pattern=ROBOT_ID_PATTERN)]
+#: bearings as an array in the site's landmark order (null = not seen), or an object by landmark id (an id
+#: left out or null = not seen); a plain pydantic-core union, so the common array costs no Python call
+#: (:func:`errors_without_union_tags` takes the union's member tags out of the error locations)
 BearingList = Annotated[
-    list[Bearing],
-    Field(min_length=1, max_length=MAX_LANDMARKS),
-    WrapValidator(_bearings_in_either_form),
-    WithJsonSchema(
-        {
-            "description": (
-                "bearing to each landmark in `unit`: an array in the site's landmark order (null = not seen), "
-                "or an object {landmark id: bearing} (an id left out or null = not seen)"
-            ),
-            "anyOf": [
-                {"type": "array", "items": _BEARING_SCHEMA, "minItems": 1, "maxItems": MAX_LANDMARKS},
-                {
-                    "type": "object",
-                    "additionalProperties": _BEARING_SCHEMA,
-                    "propertyNames": {"pattern": ROBOT_ID_PATTERN},
-                    "minProperties": 1,
-                    "maxProperties": MAX_LANDMARKS,
-                },
-            ],
-        }
+    Annotated[list[Bearing], Field(min_length=1, max_length=MAX_LANDMARKS)]
+    | Annotated[dict[LandmarkId, Bearing], Field(min_length=1, max_length=MAX_LANDMARKS)],
+    Field(
+        description=(
+            "bearing to each landmark in `unit`: an array in the site's landmark order (null = not seen), "
+            "or an object {landmark id: bearing} (an id left out or null = not seen)"
+        )
     ),
 ]
+_UNION_TAGS = ("list[", "dict[")
+
+
+def errors_without_union_tags(err: ValidationError) -> list[ErrorDetails]:
+    """``err.errors()`` as a client should see them: a bearings union's complaints located at ``bearings.i``
+    (or ``bearings.<id>``), only those of the form that was sent (an array's, or an object's), one "a list or an
+    object" complaint for a value that is neither."""
+    out: list[ErrorDetails] = []
+    shapes: dict[tuple[Any, ...], ErrorDetails] = {}
+    for e in err.errors(include_url=False):
+        loc = e["loc"]
+        at = next((k for k, p in enumerate(loc) if isinstance(p, str) and p.startswith(_UNION_TAGS)), None)
+        if at is None:
+            out.append(e)
+            continue
+        if e["type"] in ("list_type", "dict_type") and at == len(loc) - 1:
+            # the other form's "not a list" / "not an object": kept, once, only for a value that is neither
+            if not isinstance(e["input"], list | dict):
+                shapes.setdefault(loc[:at], {**e, "loc": loc[:at], "msg": "Input should be a list or an object"})
+            continue
+        out.append({**e, "loc": (*loc[:at], *loc[at + 1 :])})
+    return out + list(shapes.values())
+
+
 #: the bearings of one vector, either form
 Bearings = list[float | None] | dict[str, float | None]
 
@@ -242,7 +226,7 @@ class LocalizeQuery(_Bearings):
 def first_complaint(err: ValidationError) -> tuple[str | None, str]:
     """``(dotted field or None, message)`` of the first complaint in ``err``, the message saying how many more
     there are: what a one-line refusal shows."""
-    errors = err.errors(include_url=False)
+    errors = errors_without_union_tags(err)
     if not errors:
         return None, str(err)
     first = errors[0]

@@ -76,7 +76,7 @@ def load_json(payload: bytes | None) -> Any:
 def from_validation_error(err: ValidationError, where: str = "") -> RejectedInputError:
     """A :class:`RejectedInputError` naming the first field at fault (prefixed ``where``), with every complaint
     in the message; reason ``bad_cell`` when every complaint is about ``cell``, else ``schema``."""
-    errors = err.errors(include_url=False)
+    errors = wire.errors_without_union_tags(err)
     locs = [where + ".".join(str(p) for p in e["loc"]) for e in errors]
     field = locs[0] if errors and errors[0]["loc"] else (where.rstrip(".") or None)
     parts = [f"{loc or '(body)'}: {e['msg']}" for loc, e in zip(locs[:5], errors, strict=False)]

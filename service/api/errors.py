@@ -28,6 +28,7 @@ from pydantic import ValidationError
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service.core.errors import BearlocError
+from service.wire import errors_without_union_tags
 
 _CAMEL = re.compile(r"(?<!^)(?=[A-Z])")
 
@@ -73,7 +74,7 @@ def detail(loc: list[str | int], msg: str, kind: str) -> dict[str, Any]:
 def validation_error(exc: ValidationError, *, prefix: tuple[str, ...] = ("body",)) -> RequestValidationError:
     """A pydantic error raised while parsing a body by hand, located under ``prefix`` like FastAPI's own."""
     errors = []
-    for e in exc.errors(include_url=False):
+    for e in errors_without_union_tags(exc):
         item: dict[str, Any] = {"loc": (*prefix, *e["loc"]), "msg": e["msg"], "type": e["type"]}
         value = e.get("input")
         if isinstance(value, str | int | bool) or (isinstance(value, float) and math.isfinite(value)):
