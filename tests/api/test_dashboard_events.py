@@ -187,16 +187,16 @@ def test_uncovered_cells_are_the_active_snapshots_unusable_ones(two_sites: Threa
         assert set(range(41, 97)) <= set(expected) and len(expected) < 96
 
 
-def test_a_stream_of_an_unknown_site_is_404_and_an_odd_id_422(two_sites: ThreadServer) -> None:
-    """The site is checked before any stream starts, with the API's one error shape (an odd id in the path is an
-    unknown site, as on every ``/sites/{site}/...`` route)."""
+def test_a_stream_of_an_unknown_site_is_404(two_sites: ThreadServer) -> None:
+    """The site is checked before any stream starts, with the API's one error shape; an id no site can have is an
+    unknown site too, as on every ``/sites/{site}/...`` route."""
     with httpx.Client(base_url=two_sites.base_url, timeout=30.0) as c:
         for path in ("/events?site=nowhere", "/sites/nowhere/events"):
             r = c.get(path)
             assert r.status_code == 404, (path, r.text)
             assert "nowhere" in r.json()["detail"][0]["msg"]
-        assert c.get("/events?site=no%20such").status_code == 422
-        assert c.get("/sites/no%20such/events").status_code == c.get("/sites/no%20such/world").status_code == 404
+        for path in ("/events?site=no%20such", "/sites/no%20such/events", "/sites/no%20such/world"):
+            assert c.get(path).status_code == 404, path
 
 
 def test_each_site_shows_at_most_max_robots(two_sites: ThreadServer) -> None:

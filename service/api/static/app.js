@@ -1,5 +1,6 @@
 // bearloc dashboard: lists the sites (GET /sites), draws the chosen site's room at its own aspect ratio, and redraws
-// on every `state` event of that site's stream (GET /events?site=ID). No build step, no dependencies.
+// on every `state` event of that site's stream (GET /sites/{site}/events, the same as /events?site=ID).
+// No build step, no dependencies.
 // window.bearlocDashboard exposes the site, the latest state and the layout of the last drawing (the browser test
 // reads them): scale, offsets, the room's rectangle, every label's box, the cells drawn as uncovered.
 "use strict";
@@ -93,7 +94,7 @@ function draw() {
     ctx.strokeRect(x, y, cwPx, chPx);
     const text = String(cell), w = ctx.measureText(text).width;
     if (w + 6 <= cwPx && L.LABEL_H + 4 <= chPx) {
-      const box = labels.place("cell", text, () => [[x + 3, y + 2]]);
+      const box = labels.place("cell", text, () => [[x + 3, y + 2]], true);
       if (uncovered.has(cell)) backdrop(box); // readable over the hatch
       ctx.fillStyle = "#888";
       ctx.fillText(box.text, box.x, box.y + 1);
@@ -113,8 +114,9 @@ function draw() {
   };
   const { x: rx, y: ry, w: rw, h: rh } = f.room;
   axis("0", (w) => [[rx - w - 4, ry + rh + 3], [rx - w - 4, ry + rh - L.LABEL_H]]);
-  axis(metres(site.width), (w) => [[rx + rw - w, ry + rh + 3], [rx + rw + 4, ry + rh + 3], [rx + rw - w - 2, ry + rh - L.LABEL_H - 2]]);
-  axis(metres(site.height), (w) => [[rx - w - 4, ry], [rx - w - 4, ry - L.LABEL_H - 2], [rx + 3, ry - L.LABEL_H - 2]]);
+  const below = ry + rh + 3, above = ry - L.LABEL_H - 2;
+  axis(metres(site.width), (w) => [[rx + rw - w, below], [rx + rw + 4, below], [rx + rw - w - 2, ry + rh - L.LABEL_H - 2]]);
+  axis(metres(site.height), (w) => [[rx - w - 4, ry], [rx - w - 4, above], [rx + 3, above]]);
 
   // landmarks with a position; those without one are listed under the canvas
   for (const lm of site.landmarks.filter(L.isPlaced)) {
@@ -136,7 +138,9 @@ function draw() {
   const caption =
     `${site.id}: ${metres(site.width)} × ${metres(site.height)}, ${site.rows} × ${site.cols} cells of ` +
     `${metres(cw)} × ${metres(ch)}` + (hiddenCellLabels ? " (too small to number)" : "");
-  const cap = labels.place("caption", caption, (w) => [[(f.width - w) / 2, f.height - L.CAPTION_H + 3], [2, f.height - L.CAPTION_H + 3]]);
+  const capY = f.height - L.CAPTION_H + 3;
+  const cap = labels.place("caption", caption, (w) => [[(f.width - w) / 2, capY], [2, capY]]);
+  ctx.fillStyle = "#555";
   ctx.fillText(cap.text, cap.x, cap.y + 1);
 
   if (state) drawRobots(state, f, labels);
@@ -298,7 +302,7 @@ function showSite(id) {
 
 function connect(siteId) {
   const badge = document.getElementById("connection");
-  const es = new EventSource(`/events?site=${encodeURIComponent(siteId)}`);
+  const es = new EventSource(`/sites/${encodeURIComponent(siteId)}/events`); // = /events?site=ID
   source = es;
   es.addEventListener("open", () => { badge.textContent = "live"; badge.className = "badge on"; });
   es.addEventListener("error", () => { badge.textContent = "reconnecting…"; badge.className = "badge off"; });

@@ -33,8 +33,8 @@
     const availH = Math.max(40, maxH - PAD.top - PAD.bottom - CAPTION_H);
     const scale = Math.min(availW / spanX, availH / spanY);
     const drawnW = spanX * scale, drawnH = spanY * scale;
-    const width = Math.max(MIN_W, Math.ceil(drawnW + PAD.left + PAD.right));
-    const height = Math.max(MIN_H, Math.ceil(drawnH + PAD.top + PAD.bottom + CAPTION_H));
+    const width = Math.max(MIN_W, Math.ceil(drawnW + PAD.left + PAD.right - 1e-6));
+    const height = Math.max(MIN_H, Math.ceil(drawnH + PAD.top + PAD.bottom + CAPTION_H - 1e-6));
     // centred in what is left once the margins are taken (a narrow room on a canvas as wide as its caption)
     const ox = PAD.left + (width - PAD.left - PAD.right - drawnW) / 2;
     const oy = PAD.top + (height - PAD.top - PAD.bottom - CAPTION_H - drawnH) / 2;
@@ -55,6 +55,7 @@
    * the top-left corners `candidates(w)` gives for its width w, in order: the first inside the canvas and clear of every label placed before
    * wins, else the first inside the canvas, else the first clamped into it. A text wider than the canvas is
    * shortened with an ellipsis. Every box placed is kept (`boxes`) for the test and for later labels to avoid.
+   * `anywhere` skips the search for a clear place (the cell numbers: one place each, in their own cell, and many).
    */
   function labelPlacer(width, height, measure) {
     const boxes = [];
@@ -63,11 +64,13 @@
       while (t.length > 1 && measure(t) + 2 > width) t = t.slice(0, -2) + "…";
       return t;
     }
-    function place(kind, text, candidates) {
+    function place(kind, text, candidates, anywhere = false) {
       const t = fit(text);
       const w = Math.ceil(measure(t)), h = LABEL_H;
       const boxesAt = candidates(w).map(([x, y]) => ({ x, y, w, h }));
-      const clear = boxesAt.find((b) => inside(b, width, height) && !boxes.some((o) => overlaps(b, o)));
+      const clear = anywhere
+        ? undefined
+        : boxesAt.find((b) => inside(b, width, height) && !boxes.some((o) => overlaps(b, o)));
       const within = boxesAt.find((b) => inside(b, width, height));
       let box = clear || within;
       if (!box) {
