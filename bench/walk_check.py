@@ -96,23 +96,23 @@ def main() -> None:
                         rng = np.random.default_rng(seed)
                         for kind, X in streams(world, n, np.deg2rad(noise_deg), step, rng):
                             c = check_stream(X)
-                            ratios[kind].append(c.ratio)
-                            lag_ratios[kind].append(c.lag_ratio)
-                            verdicts[kind].add(c.verdict)
+                            group = f"{kind} ({'< 100' if len(X) < 100 else '>= 100'} rows)"
+                            ratios[group].append(c.ratio)
+                            lag_ratios[group].append(c.lag_ratio)
+                            verdicts[group].add(c.verdict)
                             if (kind in PASS) != c.is_walk:
                                 where = f"{world.name} {noise_deg} deg {step} m n={n} seed {seed}"
                                 wrong[kind].append(f"{where}: ratio {c.ratio:.3f} {c.verdict}")
     print(f"MAX_STEP_RATIO = {MAX_STEP_RATIO}, MAX_LAG_RATIO = {MAX_LAG_RATIO}")
-    print(f"{'stream':24s} {'must':6s} {'ratio range':>14s} {'lag ratio range':>16s} {'wrong':>6s}  verdicts")
-    for kind, r in ratios.items():
-        must = "pass" if kind in PASS else "fail"
-        print(
-            f"{kind:24s} {must:6s} {_range(r):>14s} {_range(lag_ratios[kind]):>16s} {len(wrong[kind]):6d}  "
-            f"{sorted(verdicts[kind])}"
-        )
+    print(f"{'stream':36s} {'must':6s} {'ratio range':>14s} {'lag ratio range':>16s}  verdicts")
+    for group in sorted(ratios):
+        must = "pass" if group.split(" (")[0] in PASS else "fail"
+        spans = f"{_range(ratios[group]):>14s} {_range(lag_ratios[group]):>16s}"
+        print(f"{group:36s} {must:6s} {spans}  {sorted(verdicts[group])}")
     for kind, items in wrong.items():
+        print(f"{kind}: {len(items)} wrong verdicts")
         for item in items[:5]:
-            print(f"  wrong {kind}: {item}")
+            print(f"  {item}")
 
 
 if __name__ == "__main__":

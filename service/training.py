@@ -35,7 +35,7 @@ from service import wire
 from service.core.classifier import CellClassifier
 from service.core.errors import BearlocError, InvalidInputError, NotReadyError
 from service.core.graph import GeodesicGraph, build_graph
-from service.core.graph_walk_check import check_streams
+from service.core.graph_walk_check import MAX_STEP_SCALE_SPREAD, check_streams, relative_step_scales
 from service.core.som_model import SomModel
 from service.core.world import World
 from service.settings import Settings
@@ -73,6 +73,7 @@ class _GraphPart:
     note: str | None
     rows: _GraphRows | None
     left_out: dict[str, str]
+    uneven: str | None = None
 
 
 def coverage_of(usable: NDArray[np.bool_]) -> tuple[list[int], float]:
@@ -146,6 +147,9 @@ class Trainer:
             notes["graph"] = "left out of the graph: " + "; ".join(
                 f"robot {r!r}: {w}" for r, w in part.left_out.items()
             )
+        if part.uneven:
+            notes["graph"] = f"{notes['graph']}; {part.uneven}" if "graph" in notes else part.uneven
+            log.warning("training: %s", part.uneven)
         if part.left_out:
             report["graph_left_out"] = part.left_out
         if uncovered:
@@ -294,7 +298,9 @@ class Trainer:
         except InvalidInputError as exc:  # data the graph method cannot use: the other parts still train
             return _GraphPart(None, f"no graph: {exc.message}", None, left_out)
         warm_graph(graph)
-        return _GraphPart(graph, None, _GraphRows(data.X[rows], data.cells[rows], data.positions[rows]), left_out)
+        uneven = _uneven_steps(data.X[rows], segments, [robots[k] for k in np.unique(segments)])
+        graph_rows = _GraphRows(data.X[rows], data.cells[rows], data.positions[rows])
+        return _GraphPart(graph, None, graph_rows, left_out, uneven if gs.method == "walk" else None)
 
     def _som(self, graph: GeodesicGraph | None, rows: _GraphRows | None) -> tuple[SomModel | None, str | None]:
         """Fit the SOM part on ``graph`` when allowed; ``(som, why not)``.
@@ -331,6 +337,23 @@ class Trainer:
         if not som.classifier.fitted_.any_usable:
             return None, f"no SOM neuron has model.min_samples={o.min_samples} training rows"
         return som, None
+
+
+def _uneven_steps(X: NDArray[np.float64], segments: NDArray[np.int64], robots: list[str]) -> str | None:
+    """The warning when the graph's streams (``robots``, one per segment in order) step at lengths more than
+    :data:`~service.core.graph_walk_check.MAX_STEP_SCALE_SPREAD` apart, else ``None``."""
+    if len(robots) < 2:
+        return None
+    scales = relative_step_scales(X, segments)
+    finite = scales[np.isfinite(scales)]
+    if finite.size < 2 or finite.max() <= MAX_STEP_SCALE_SPREAD * finite.min():
+        return None
+    each = ", ".join(f"{r!r} {s:.2g}" for r, s in zip(robots, scales, strict=True) if np.isfinite(s))
+    return (
+        f"the robots' steps differ in length (each robot's step over the others' where they meet: {each}); "
+        "the walk metric takes every step for the same length, so distances may be off: build the graph from "
+        "robots that walk alike"
+    )
 
 
 def stream_time(t: NDArray[np.float64], segments: NDArray[np.int64]) -> NDArray[np.float64]:

@@ -37,22 +37,30 @@ noise).  A stream is a walk when ``ratio <=`` :data:`MAX_STEP_RATIO` and
 
 Calibration (``bench/walk_check.py``: the paper room and a 6 x 4 m room of
 8 x 12 cells with five landmarks, noise 0-2 degrees, steps 0.05-0.5 m, turn std
-0.2-1 rad, streams of 50-2000 rows, several seeds).  ``ratio``: walks of 100+
-rows at most 0.65 (0.85 for 50 rows of 0.05 m steps at 2 degrees: a walk that
-moves less than its noise, judged still), surveys posted cell after cell at
-most 0.47; shuffled surveys at least 0.84, still and vibrating robots at least
-0.87 (100+ rows).  ``lag_ratio``: walks and surveys at most 1.16; interleaved
-robots at least 1.63.  See docs/science.md.
+0.2-1 rad, streams of 50-2000 rows, 4 seeds).  At 100+ rows, ``ratio``: walks
+at most 0.65, surveys posted cell after cell at most 0.41; shuffled surveys at
+least 0.88, still and vibrating robots at least 0.90.  ``lag_ratio``: walks at
+most 1.11, cell-by-cell surveys at most 1.29; interleaved robots at least 2.24
+(1.43 under 100 rows).  Of the 50-row walks, 3 of the 24 with 0.05 m steps at
+2 degrees (walks that move less than their noise) fail: left out, not wrong.
+See docs/science.md.
 
 Which of the failures it is.  A stream that does not move is named so: when
 its rows are identical (``spread`` 0), when most consecutive steps are zero
 (``still_share`` > 1/2: a noiseless robot that mostly stands), or when its
 variance is not confined to a plane.  Positions on the ground map to a 2-D
-surface in bearing space, so a stream that goes places has almost all its
-variance in two principal directions; a still robot's rows differ by sensor
-noise alone, which is the same in every one of the ``L`` directions, so its top
-two directions hold about ``2 / L`` of it (``planar`` < :data:`MIN_PLANAR`,
-judged for ``L >= 3`` only).
+surface in bearing space, so a stream that goes places has most of its variance
+in two principal directions (84 % or more in the calibration: the surface
+bends); a still robot's rows differ by sensor noise alone, which is the same in
+every one of the ``L`` directions, so its top two hold about ``2 / L`` of it
+(76 % at most in the calibration; ``planar`` < :data:`MIN_PLANAR`, judged for
+``L >= 3`` only).
+
+Streams that step differently.  The walk metric also takes every stream's
+step for the same length; :func:`relative_step_scales` compares the streams'
+step lengths where they meet, so training can say when they differ by more
+than :data:`MAX_STEP_SCALE_SPREAD` (a survey's random hops next to a walk's
+0.1 m steps: about 25 times; two walks of 0.1 and 0.3 m steps: 3.6).
 """
 
 from __future__ import annotations
@@ -86,6 +94,9 @@ ZERO_STEP_RAD = 1e-9
 
 #: more than this share of zero steps: the stream does not move
 MAX_STILL_SHARE = 0.5
+
+#: streams whose relative step scales (:func:`relative_step_scales`) differ by more than this factor are named
+MAX_STEP_SCALE_SPREAD = 4.0
 
 #: pairs of non-consecutive rows the spread is measured over (all of them when fewer exist)
 N_PAIRS = 4096
@@ -227,3 +238,40 @@ def check_streams(X: NDArray[np.float64], segments: NDArray[np.int64]) -> list[S
     starts = np.flatnonzero(np.r_[True, segments[1:] != segments[:-1]])
     bounds = np.r_[starts, len(segments)]
     return [check_stream(X[a:b]) for a, b in itertools.pairwise(bounds.tolist())]
+
+
+def relative_step_scales(X: NDArray[np.float64], segments: NDArray[np.int64], k: int = 10) -> NDArray[np.float64]:
+    """How long each stream's steps are next to the other streams' where they meet; ``(n_streams,)``.
+
+    The walk metric takes every consecutive step for one step of the same
+    length, whoever took it; streams whose steps differ in length (a survey's
+    random hops and a walk's 0.1 m steps, robots at different speeds) make its
+    metric uneven, and distances come out wrong (twice too long in one test).
+    For each step ``x_t -> x_{t+1}`` of a stream (``X (N, L)`` radians, rows
+    grouped by ``segments (N,)`` in time order) the reference is the median
+    length of the forward steps of the ``k`` nearest rows of the *other*
+    streams; a stream's scale is the median of its step lengths over their
+    references: 1 when the streams step alike, about ``s_a / s_b`` between two
+    streams of step ``s_a`` and ``s_b``.  NaN for a stream with no other stream
+    to compare with (so ``[nan]`` for one stream).
+    """
+    from .graph_parts import periodic_tree, tree_query  # graph_parts imports nothing from here
+
+    starts = np.flatnonzero(np.r_[True, segments[1:] != segments[:-1]])
+    stream = np.repeat(np.arange(len(starts)), np.diff(np.r_[starts, len(segments)]))
+    has_next = np.r_[segments[1:] == segments[:-1], False]
+    length = np.full(len(X), np.nan)
+    t = np.flatnonzero(has_next)
+    length[t] = _distances(X, t, t + 1)
+    out = np.full(len(starts), np.nan)
+    for s in range(len(starts)):
+        mine = np.flatnonzero((stream == s) & has_next)
+        others = np.flatnonzero((stream != s) & has_next)
+        if mine.size == 0 or others.size == 0:
+            continue
+        _, nb = tree_query(periodic_tree(X[others]), X[mine], k)
+        reference = np.median(length[others][nb], axis=1)
+        ok = reference > 0
+        if ok.any():
+            out[s] = float(np.median(length[mine][ok] / reference[ok]))
+    return out

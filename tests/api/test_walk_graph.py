@@ -142,3 +142,15 @@ def test_a_robot_standing_still_gives_no_graph(tmp_path: Path) -> None:
         why = trained["notes"]["graph"]
         assert "'parked'" in why and "does not move" in why and "'surveyor'" not in why
         assert "does not move" in distance_409(c)
+
+
+def test_a_survey_next_to_a_walk_is_named_for_its_uneven_steps(tmp_path: Path) -> None:
+    """A survey posted cell after cell passes the walk test, but its steps are random hops across a 1 m cell
+    next to a walk's 0.1 m steps: the train answer says the metric may be off (the graph is still built)."""
+    settings = settings_for(tmp_path / "db.sqlite", graph={"min_observations": 100, "max_observations": 400})
+    with ThreadServer(settings) as srv, httpx.Client(base_url=srv.base_url, timeout=60) as c:
+        c.post("/observations", json={"observations": survey(30) + walk(300)})
+        trained = train(c)
+        assert "graph" in trained["parts"]
+        note = trained["notes"]["graph"]
+        assert "steps differ in length" in note and "'surveyor'" in note and "'walker'" in note

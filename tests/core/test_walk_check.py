@@ -68,8 +68,20 @@ def test_robots_interleaved_under_one_id_fail(k: int) -> None:
         m = min(len(w) for w in walks)
         mixed = np.stack([w[:m] for w in walks], axis=1).reshape(k * m, -1)
         c = check_stream(mixed)
-        assert not c.is_walk and c.verdict in ("interleaved", "unordered"), c
-        assert c.reason()
+        assert c.verdict == "interleaved", c
+        assert "several robots interleaved" in c.reason()
+
+
+def test_a_convoy_under_one_id_passes_the_step_ratio_but_not_the_lag_test() -> None:
+    """Two robots on one path, the second 3 steps behind the first, interleaved: consecutive rows are only 0.3 m
+    apart (``ratio`` looks like a walk's), but rows 2 apart are 0.1 m apart."""
+    rng = np.random.default_rng(4)
+    path = random_walk(LAB, 403, 0.1, rng)
+    lead, follow = path[3:], path[:-3]
+    mixed = noisy_bearings(LAB, np.stack([lead, follow], axis=1).reshape(-1, 2), np.deg2rad(0.5), rng)
+    c = check_stream(mixed)
+    assert c.ratio < MAX_STEP_RATIO and c.lag_ratio > MAX_LAG_RATIO + 0.5
+    assert c.verdict == "interleaved"
 
 
 @pytest.mark.parametrize("world", sorted(WORLDS))
@@ -109,3 +121,17 @@ def test_the_verdict_is_reproducible_and_per_segment() -> None:
     checks = check_streams(X, segments)
     assert [c.verdict for c in checks] == ["walk", "unordered"]
     assert checks == check_streams(X, segments)  # seeded pair sample: the same data, the same numbers
+
+
+def test_relative_step_scales_compare_the_streams_where_they_meet() -> None:
+    from service.core.graph_walk_check import relative_step_scales
+
+    def scales(*parts: NDArray[np.float64]) -> NDArray[np.float64]:
+        segments = np.concatenate([np.full(len(p), i, dtype=np.int64) for i, p in enumerate(parts)])
+        return relative_step_scales(np.vstack(parts), segments)
+
+    alike = scales(_walk(LAB, 400, 0.1, 1.0, 1), _walk(LAB, 400, 0.1, 1.0, 2))
+    assert np.all(np.abs(alike - 1.0) < 0.15)
+    fast, slow = scales(_walk(LAB, 400, 0.4, 0.0, 1), _walk(LAB, 400, 0.1, 0.0, 2))
+    assert fast > 2.5 and slow < 0.4  # four times the step: about 4 and 1/4
+    assert np.isnan(scales(_walk(LAB, 100, 0.1, 1.0, 1))).all()  # one stream: nothing to compare with
