@@ -4,7 +4,7 @@ The page lists the sites (``GET /sites``), draws the chosen one's room at its
 own aspect ratio, and follows that site's stream, ``GET /events?site=ID`` or
 ``GET /sites/{site}/events`` (no site: the default one): ``state`` events, each a
 JSON document (see :meth:`DashboardHub._build_state`) with the site's id, every
-robot's latest estimate (cell probabilities, position, model version), its
+robot's latest estimate (its most probable cells, position, model version), its
 latest true position when the service knows it (survey robots send it), the
 active model's held-out accuracy per measure, the running accuracy per measure
 over the newest labelled observations, and the cells the active model cannot
@@ -43,6 +43,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any
 
+import numpy as np
 from fastapi import APIRouter, Depends, HTTPException, Request, Response
 from fastapi.responses import FileResponse, StreamingResponse
 from starlette.concurrency import run_in_threadpool
@@ -80,6 +81,9 @@ MAX_SCORED = 200
 #: most robots a ``state`` event shows (alive ones first, then the most recently seen): robot ids come from
 #: clients, and an event carrying every id ever seen would grow without bound and stall every stream
 MAX_ROBOTS = 100
+#: the most probable cells an estimate shows (``top``): a site may have up to 10,000 cells, and 100 robots' full
+#: ``probabilities`` would make every event megabytes; the page shades cells from these
+TOP_CELLS = 32
 
 
 @dataclass
@@ -88,6 +92,8 @@ class _RobotView:
 
     estimate: EstimateFields | None = None
     truth: tuple[float, float, int] | None = None
+    shown: dict[str, Any] | None = None  # ``estimate`` as a state event shows it (:func:`_compact`)
+    shown_of: EstimateFields | None = None  # the estimate ``shown`` was made from
     hits: deque[bool] = field(default_factory=lambda: deque(maxlen=ROBOT_WINDOW))
 
 
@@ -135,6 +141,7 @@ class DashboardHub:
             active = next((m for m in models.models if m.active), None)
             robots = self._engine.robots()
             self._score_new_observations()
+            self._compact_estimates()
             coverage = self._read_coverage()
             shown = _newest_robots(robots.robots, MAX_ROBOTS)
             with self._lock:
@@ -143,6 +150,14 @@ class DashboardHub:
                 self._robots = {r.robot_id: self._robots.get(r.robot_id) or _RobotView() for r in shown}
                 self._encoded = json.dumps(self._build_state(robots), allow_nan=False)  # once per version, off the loop
                 self.version += 1
+
+    def _compact_estimates(self) -> None:
+        """Each robot's newest estimate as an event shows it, made once per estimate and outside ``_lock`` (it is
+        O(cells) per robot; the engine's listener must not wait on it)."""
+        with self._lock:
+            pending = [(v, v.estimate) for v in self._robots.values() if v.estimate is not v.shown_of]
+        for view, est in pending:
+            view.shown, view.shown_of = (None if est is None else _compact(est)), est
 
     def _read_coverage(self) -> dict[str, Any] | None:
         """The active snapshot's uncovered cells (``usable_`` False: too few samples to be predicted), 1-based.
@@ -207,7 +222,6 @@ class DashboardHub:
         for robot_id in sorted(self._robots):
             view = self._robots[robot_id]
             r = info.get(robot_id)
-            est = view.estimate
             out_robots.append(
                 {
                     "robot_id": robot_id,
@@ -216,7 +230,7 @@ class DashboardHub:
                     "truth": None
                     if view.truth is None
                     else {"x": view.truth[0], "y": view.truth[1], "cell": view.truth[2]},
-                    "estimate": est,
+                    "estimate": view.shown,
                     "running": _share(view.hits),
                 }
             )
@@ -236,6 +250,21 @@ class DashboardHub:
         """``(version, the document as JSON)``: encoded once per version for every stream ("" before the first)."""
         with self._lock:
             return self.version, self._encoded
+
+
+def _compact(est: EstimateFields) -> dict[str, Any]:
+    """An estimate as a state event shows it: every field but ``probabilities`` and ``neuron_probabilities``, plus
+    ``top``, the :data:`TOP_CELLS` most probable cells as ``[cell, P]`` pairs, most probable first, zeros left out
+    (``None`` for a model without cells)."""
+    out: dict[str, Any] = {k: v for k, v in est.items() if k not in ("probabilities", "neuron_probabilities")}
+    probs = est["probabilities"]
+    if probs is None:
+        out["top"] = None
+        return out
+    p = np.asarray(probs, dtype=np.float64)
+    best = np.argsort(-p, kind="stable")[:TOP_CELLS]  # most probable first; of equal ones the lower cell
+    out["top"] = [[int(i) + 1, float(p[i])] for i in best if p[i] > 0]
+    return out
 
 
 def _cell(answer: Answer) -> int | None:

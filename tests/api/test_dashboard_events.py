@@ -19,7 +19,7 @@ import httpx
 import numpy as np
 import pytest
 
-from service.api.routes_dashboard import MAX_ROBOTS
+from service.api.routes_dashboard import MAX_ROBOTS, TOP_CELLS, _compact
 from service.core.site import Site
 from tests.api.servers import ThreadServer, settings_for, walk
 
@@ -161,7 +161,12 @@ def test_each_site_streams_only_its_own_robots_and_estimates(two_sites: ThreadSe
             assert doc["site"] == "lab"
             assert _robot(doc, "paper-bot") is None
             estimate = (_robot(doc, "lab-walker") or {})["estimate"]
-            assert len(estimate["probabilities"]) == 96 and estimate["model_version"] == 1
+            assert estimate["model_version"] == 1 and "probabilities" not in estimate
+            top = estimate["top"]  # the most probable cells, not all 96: an event stays small on a big site
+            assert 0 < len(top) <= TOP_CELLS and top[0][0] == estimate["cell"]
+            assert [pr for _, pr in top] == sorted((pr for _, pr in top), reverse=True) and sum(
+                pr for _, pr in top
+            ) <= 1 + 1e-9
             assert doc["model"]["version"] == 1
             assert (_robot(doc, "lab-surveyor") or {}).get("truth") is not None
 
@@ -215,3 +220,17 @@ def test_each_site_shows_at_most_max_robots(two_sites: ThreadServer) -> None:
 def _robot(doc: dict[str, Any], robot_id: str) -> dict[str, Any] | None:
     """The robot ``robot_id`` of a state document, or ``None``."""
     return next((r for r in doc["robots"] if r["robot_id"] == robot_id), None)
+
+
+def test_an_estimate_shows_its_most_probable_cells_only() -> None:
+    """On a 10,000-cell site an event shows :data:`TOP_CELLS` cells per robot, most probable first, not 10,000."""
+    probs = [0.0] * 10_000
+    for cell, pr in ((7, 0.5), (9_999, 0.3), (42, 0.1), (43, 0.1)):
+        probs[cell - 1] = pr
+    est: Any = {"cell": 7, "probabilities": probs, "neuron_probabilities": [1.0], "robot_id": "r", "position": None}
+    shown = _compact(est)
+    assert shown["top"] == [[7, 0.5], [9_999, 0.3], [42, 0.1], [43, 0.1]]  # zeros left out, ties by cell
+    assert "probabilities" not in shown and "neuron_probabilities" not in shown and shown["cell"] == 7
+    spread: Any = {**est, "probabilities": [1e-4] * 10_000}
+    assert [c for c, _ in _compact(spread)["top"]] == list(range(1, TOP_CELLS + 1))
+    assert _compact({**est, "probabilities": None})["top"] is None  # type: ignore[typeddict-item]

@@ -71,7 +71,7 @@ function draw() {
   const cw = site.width / site.cols, ch = site.height / site.rows;
   const cwPx = cw * f.scale, chPx = ch * f.scale;
   const shadedRobot = chosenRobot(state);
-  const probs = shadedRobot && shadedRobot.estimate ? shadedRobot.estimate.probabilities : null; // null: SOM only
+  const probs = probabilitiesOf(shadedRobot, site.rows * site.cols);
   const pmax = probs ? Math.max(...probs) : 1;
   const uncovered = new Set(state && state.coverage ? state.coverage.uncovered : []);
   const shaded = [];
@@ -207,11 +207,20 @@ function backdrop(box) {
   ctx.fillRect(box.x - 1, box.y, box.w + 2, box.h);
 }
 
+/** P(cell) of a robot's estimate, from its `top` cells (the rest are near 0); null without one (a SOM-only model). */
+function probabilitiesOf(robot, nCells) {
+  const top = robot && robot.estimate ? robot.estimate.top : null;
+  if (!top || !top.length) return null;
+  const probs = new Float64Array(nCells);
+  for (const [cell, p] of top) if (cell >= 1 && cell <= nCells) probs[cell - 1] = p;
+  return probs;
+}
+
 function chosenRobot(state) {
   if (!state || !state.robots.length) return null;
   const wanted = robotSelect.value;
   if (wanted) return state.robots.find((r) => r.robot_id === wanted) || null;
-  return state.robots.find((r) => r.estimate && r.estimate.probabilities) || null;
+  return state.robots.find((r) => r.estimate && r.estimate.top) || null;
 }
 
 // -- side panel -------------------------------------------------------------------------------
