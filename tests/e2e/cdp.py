@@ -3,7 +3,9 @@
 Starts ``chromium --headless --remote-debugging-port=0`` with a throw-away
 profile, finds the page target, and talks to it over the DevTools WebSocket
 (``websockets`` sync client).  Every console error, uncaught exception and
-browser log error the page produces is collected in :attr:`Browser.errors`.
+browser log error the page produces is collected in :attr:`Browser.errors`, and
+the URL of every request the page makes in :attr:`Browser.requests` (so a test
+can tell that the page loads nothing from outside its server: no CDN).
 """
 
 from __future__ import annotations
@@ -50,6 +52,7 @@ class Browser:
         if binary is None:
             raise RuntimeError("chromium is not installed")
         self.errors: list[str] = []
+        self.requests: list[str] = []
         self._ids = itertools.count(1)
         self.proc = subprocess.Popen(
             [binary, *CHROMIUM_FLAGS, f"--user-data-dir={profile}", "about:blank"],
@@ -64,7 +67,7 @@ class Browser:
         self.ws: ClientConnection = self._stack.enter_context(
             connect(page_ws, max_size=64 << 20, open_timeout=deadline_s)
         )
-        for domain in ("Runtime", "Log", "Page"):
+        for domain in ("Runtime", "Log", "Page", "Network"):
             self.call(f"{domain}.enable")
 
     def _devtools_url(self, deadline_s: float) -> str:
@@ -106,6 +109,8 @@ class Browser:
             self.errors.append(
                 "console: " + " ".join(str(a.get("value", a.get("description"))) for a in params["args"])
             )
+        elif method == "Network.requestWillBeSent":
+            self.requests.append(str(params.get("request", {}).get("url", "")))
         elif method == "Log.entryAdded" and params.get("entry", {}).get("level") == "error":
             entry = params["entry"]
             self.errors.append(f"log: {entry.get('text')} {entry.get('url', '')}")

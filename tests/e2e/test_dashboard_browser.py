@@ -303,6 +303,11 @@ def test_each_site_is_drawn_at_its_aspect_with_every_label_inside(three_sites: T
         for d in (lab, corridor, paper, again):
             assert d["errors"] == []
         assert browser.errors == []
+        # nothing from outside the service: no CDN, no external script, style or font
+        browser.evaluate("1")  # collect the events that arrived meanwhile
+        assert any(url.endswith("/static/layout.js") for url in browser.requests), browser.requests
+        outside = [u for u in browser.requests if not u.startswith((three_sites.base_url, "data:", "about:"))]
+        assert outside == [], outside
 
 
 def paper_doc(c: httpx.Client) -> dict[str, Any]:
