@@ -147,11 +147,12 @@ class Trainer:
             notes["graph"] = "left out of the graph: " + "; ".join(
                 f"robot {r!r}: {w}" for r, w in part.left_out.items()
             )
+        if part.left_out:
+            report["graph_left_out"] = part.left_out
+            log.warning("training: %s", notes["graph"])
         if part.uneven:
             notes["graph"] = f"{notes['graph']}; {part.uneven}" if "graph" in notes else part.uneven
             log.warning("training: %s", part.uneven)
-        if part.left_out:
-            report["graph_left_out"] = part.left_out
         if uncovered:
             notes["cells"] = (
                 f"{len(uncovered)} of {self.world.n_cells} cells have too few labelled observations "
@@ -162,8 +163,6 @@ class Trainer:
                 100 * coverage,
                 notes["cells"],
             )
-        if part.left_out:
-            log.warning("training: %s", notes["graph"])
         if som is not None:
             report["som"] = {k: v for k, v in som_summary(som).items() if k != "neurons"}
         elif som_note and graph is not None:
