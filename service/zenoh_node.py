@@ -37,6 +37,8 @@ import re
 import threading
 import time
 from collections.abc import Callable, Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from functools import partial
 from typing import TYPE_CHECKING, Any
 
@@ -67,6 +69,16 @@ LOCALIZE_COALESCE = 64
 #: how long :meth:`ZenohNode.close` waits for each worker thread, seconds
 JOIN_TIMEOUT_S = 10.0
 _ROBOT_ID = re.compile(wire.ROBOT_ID_PATTERN)
+#: most sites whose ingest transactions one batch runs at once (:attr:`ZenohNode._store_pool`)
+STORE_THREADS = 8
+
+
+@dataclass
+class _Group:
+    """The observations of one batch for one site's engine, in order, and the prefix each estimate goes under."""
+
+    observations: list[wire.Observation]
+    prefixes: list[str]
 
 
 # -- the node ------------------------------------------------------------------------------
@@ -93,6 +105,8 @@ class ZenohNode:
         self._threads: list[threading.Thread] = []
         self._closed = False
         self._log_drop = DropLog()
+        # stores the sites of one ingest batch at once (started with the workers, stopped after them)
+        self._store_pool: ThreadPoolExecutor | None = None
 
     # lifecycle ------------------------------------------------------------------------
 
@@ -123,6 +137,7 @@ class ZenohNode:
             wire.robot_liveliness_wildcard(every), zenoh.handlers.FifoChannel(size), history=True
         )
         self._entities += [observations, robots]
+        self._store_pool = ThreadPoolExecutor(STORE_THREADS, thread_name_prefix="zenoh-store")
         for i in range(self._settings.workers):
             self._spawn(f"zenoh-ingest-{i}", self._ingest_loop, observations.handler)
         self._spawn("zenoh-liveliness", self._liveliness_loop, robots.handler)
@@ -165,6 +180,9 @@ class ZenohNode:
             if thread.is_alive():
                 log.error("zenoh: worker %s did not stop within %.0f s", thread.name, JOIN_TIMEOUT_S)
         self._threads.clear()
+        if self._store_pool is not None:
+            self._store_pool.shutdown(wait=True)
+            self._store_pool = None
         if self._session is not None:
             _quietly(self._session.close)
             self._session = None
@@ -194,14 +212,18 @@ class ZenohNode:
                 log.exception("zenoh: ingest of %d samples failed", len(samples))
 
     def _ingest(self, samples: Sequence[zenoh.Sample]) -> None:
-        """Decode, store (one transaction), publish the estimates.
+        """Decode, store (one transaction per site), publish the estimates.
 
         Each sample is decoded on its own: a refused one (or a refused observation
         of a batch) is counted and logged with its reason, and one that fails on a
         bug is logged with its traceback and counted as ``internal_error``; the
-        others of the batch are stored either way.
+        others of the batch are stored either way.  The observations of each
+        site's engine are stored together, in the order they came; when a batch
+        holds several sites, their transactions run at once on the store pool
+        (each site has its own SQLite file, so one commit's fsync need not wait
+        for another's), and one site's failure loses no other site's observations.
         """
-        by_site: dict[str | None, list[wire.Observation]] = {}  # the samples of each site's keys, in order
+        groups: dict[Engine, _Group] = {}  # per site's engine: its observations, and each one's estimate prefix
         for sample in samples:
             key = str(sample.key_expr)
             site = wire.site_from_key(key, self._prefix)
@@ -216,33 +238,44 @@ class ZenohNode:
                 log.exception("zenoh: decoding a sample on %s failed", key)
                 self._telemetry.count_bad_sample(SOURCE, "internal_error")
                 continue
-            by_site.setdefault(site, []).extend(good)
+            if good:
+                group = groups.get(engine)
+                if group is None:
+                    group = groups[engine] = _Group([], [])
+                group.observations.extend(good)
+                prefix = self._prefix if site is None else wire.site_prefix(site, self._prefix)
+                group.prefixes.extend([prefix] * len(good))
             for refused in rejected:
                 self._drop(key, refused)
-        for site, observations in by_site.items():
-            if not observations:
-                continue
-            try:
-                self._store(site, observations)
-            except Exception:  # one site's failure (counted store_failed) must not lose the next sites' samples
-                log.exception("zenoh: storing %d observations of site %s failed", len(observations), site)
+        if len(groups) == 1:
+            ((engine, group),) = groups.items()
+            self._store(engine, group)
+        elif groups:
+            pool = self._store_pool
+            if pool is None:  # closing: store them one after the other
+                for engine, group in groups.items():
+                    self._store(engine, group)
+            else:
+                for done in [pool.submit(self._store, engine, group) for engine, group in groups.items()]:
+                    done.result()
 
-    def _store(self, site: str | None, observations: list[wire.Observation]) -> None:
-        """``engine.observe_many`` of the site in one transaction (anything it still refuses it skips and counts),
-        then the estimates put on the site's keys.
+    def _store(self, engine: Engine, group: _Group) -> None:
+        """``engine.observe_many`` of one site's observations in one transaction (anything it still refuses it
+        skips and counts), then each estimate put under its observation's prefix (the legacy keys' or the site's).
+        Never raises: a store failure is logged and each observation counted ``store_failed``.
 
         A read-only store still answers (estimates from the active model are
         published) but keeps nothing: counted as ``store_read_only`` drops.
         """
-        engine = self._sites.get(site)
+        observations = group.observations
         try:
             estimates = engine.observe_many(observations, source=SOURCE, on_invalid="skip", on_read_only="answer")
         except Exception:
+            log.exception("zenoh: storing %d observations of site %s failed", len(observations), engine.site.id)
             for _ in observations:
                 self._telemetry.count_bad_sample(SOURCE, "store_failed")
-            raise
-        prefix = self._prefix if site is None else wire.site_prefix(site, self._prefix)
-        for obs, est in zip(observations, estimates, strict=True):
+            return
+        for obs, est, prefix in zip(observations, estimates, group.prefixes, strict=True):
             if est is not None:
                 self._publish_estimate(prefix, obs.robot_id, est)
 
@@ -301,13 +334,14 @@ class ZenohNode:
         an ``ErrorReply``."""
         receiver = self._query_receiver(channel)
         fixed = _fixed_reply_key(key)
+        name = key.rsplit("/", 1)[1]
         while True:
             try:
                 (query,) = receiver.take(1)
             except zenoh.ZError:
                 return
             started = time.perf_counter()
-            target = self._target(query, fixed)
+            target = self._target(query, fixed, name)
             if isinstance(target, wire.ErrorReply):
                 ok = send(query, target, zenoh.KeyExpr(key))
             else:
@@ -316,19 +350,25 @@ class ZenohNode:
             self._count(key, int(ok), int(not ok), started)
 
     def _target(
-        self, query: zenoh.Query, fixed: zenoh.KeyExpr | None
+        self, query: zenoh.Query, fixed: zenoh.KeyExpr | None, name: str
     ) -> tuple[Engine, zenoh.KeyExpr] | wire.ErrorReply:
         """The engine a query is for and the key to answer on: the queryable's own key (``fixed``, the default
-        site's), else the site named in the query's key; the refusal of a key naming no single known site."""
+        site's), else the site named in the query's key and that site's key of this queryable (``name``:
+        ``localize``...), so a wildcard get on one site (``P/sites/lab/*``) gets each answer on its own key as
+        ``P/*`` does; the refusal of a key naming no single known site."""
         if fixed is not None:
             return self._sites.default, fixed
         key = str(query.key_expr)
-        if "*" in key:
+        site = wire.site_from_key(key, self._prefix)
+        if site is None or "*" in site:
             return RejectedInputError("no_site", f"{key!r} names no single site", field="site").reply()
         try:
-            return self._engine_of(wire.site_from_key(key, self._prefix)), query.key_expr
+            engine = self._engine_of(site)
         except RejectedInputError as r:
             return r.reply()
+        if "*" not in key:
+            return engine, query.key_expr
+        return engine, zenoh.KeyExpr(f"{wire.site_prefix(site, self._prefix)}/{name}")
 
     def _localize_loop(self, channel: zenoh.handlers.Handler[zenoh.Query], key: str) -> None:
         """Answer localize queries; the ones already waiting in the channel are answered as a group.
@@ -343,6 +383,7 @@ class ZenohNode:
         """
         receiver = self._query_receiver(channel)
         fixed = _fixed_reply_key(key)
+        name = key.rsplit("/", 1)[1]
         while True:
             try:
                 queries = receiver.take(LOCALIZE_COALESCE)
@@ -350,7 +391,7 @@ class ZenohNode:
                 return
             started = time.perf_counter()
             try:
-                ok = self._answer_localize(queries, fixed)
+                ok = self._answer_localize(queries, fixed, name)
             except Exception:  # a bug must not stop the worker; unanswered queries end empty when dropped
                 log.exception("zenoh: localize group of %d queries failed", len(queries))
                 continue
@@ -360,14 +401,14 @@ class ZenohNode:
         """A query worker's receiver: it polls ``settings.query_poll_us`` before blocking (see channel_poll)."""
         return PollingReceiver(channel, self._settings.query_poll_us / 1e6)
 
-    def _answer_localize(self, queries: list[zenoh.Query], fixed: zenoh.KeyExpr | None) -> int:
+    def _answer_localize(self, queries: list[zenoh.Query], fixed: zenoh.KeyExpr | None, name: str) -> int:
         """Parse every query, answer the single ones of each site together, reply to each; the count of ok answers.
         Plain loops (no comprehension or generator): this runs once per group on the hot path."""
         answers: list[bytes | wire.ErrorReply] = []
         reply_keys: list[zenoh.KeyExpr] = []
         singles: dict[Engine, tuple[list[int], list[wire.LocalizeQuery]]] = {}  # per site: where, what
         for query in queries:
-            target = self._target(query, fixed)
+            target = self._target(query, fixed, name)
             if isinstance(target, wire.ErrorReply):
                 answers.append(target)
                 reply_keys.append(query.key_expr)

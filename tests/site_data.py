@@ -8,7 +8,7 @@ really is, so the cell models learn it from the data alone.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -54,8 +54,13 @@ def lab_bearings(n: int, *, seed: int = 7) -> list[list[float | None]]:
     return [[float(v) for v in row] for row in noisy_bearings(LAB_TRUTH, xy, 0.02, rng)]
 
 
-def by_id(bearings: Sequence[float | None], ids: Sequence[str] = LAB_IDS) -> dict[str, float | None]:
-    """The object form of an array-form vector: ``{landmark id: bearing}``, the unseen (``None``) left out."""
+def by_id(
+    bearings: Sequence[float | None] | Mapping[str, float | None], ids: Sequence[str] = LAB_IDS
+) -> dict[str, float | None]:
+    """The object form of an array-form vector: ``{landmark id: bearing}``, the unseen (``None``) left out (an
+    object form as it is)."""
+    if isinstance(bearings, Mapping):
+        return dict(bearings)
     return {i: b for i, b in zip(ids, bearings, strict=True) if b is not None}
 
 

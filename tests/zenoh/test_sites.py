@@ -215,10 +215,32 @@ def test_an_unknown_sites_query_is_a_404_reply_err(both: Service, session: zenoh
     assert (err.status, err.field) == (404, "site") and "unknown site 'nope'" in err.error, err
 
 
-def test_a_get_on_every_site_at_once_is_refused_not_answered_by_one(both: Service, session: zenoh.Session) -> None:
-    replies = list(session.get(wire.site_prefix("*") + "/models", timeout=DEADLINE_S))
-    assert len(replies) == 1 and replies[0].err is not None
-    assert err_json(replies[0]).field == "site"
+def test_a_wildcard_get_on_one_site_gets_each_answer_on_that_sites_own_key(
+    both: Service, session: zenoh.Session
+) -> None:
+    """``get bearloc/sites/lab/*`` reaches the lab's localize, distance and models, as ``get bearloc/*`` reaches the
+    default site's: each answer on its queryable's key for the lab (distance refuses the localize body)."""
+    lab = _lab(both)
+    q = wire.LocalizeQuery(bearings=lab_bearings(1, seed=13)[0])
+    replies = list(session.get(f"{LAB}/*", payload=q.model_dump_json(), timeout=DEADLINE_S))
+    answers = {str(r.ok.key_expr): bytes(r.ok.payload.to_bytes()) for r in replies if r.ok is not None}
+    assert set(answers) == {wire.localize_key(LAB), f"{LAB}/models"}, replies
+    assert answers[wire.localize_key(LAB)] == _one(lab, q)
+    assert wire.ModelList.model_validate_json(answers[f"{LAB}/models"]) == lab.list_models()
+    assert sum(r.err is not None for r in replies) == 1
+    for every in (wire.site_prefix("*") + "/models", wire.site_prefix("la$*") + "/models"):
+        (refused,) = list(session.get(every, timeout=DEADLINE_S))
+        assert err_json(refused).field == "site", every
+
+
+def test_a_robots_liveliness_token_on_a_sites_key_marks_it_alive_there(both: Service) -> None:
+    lab = _lab(both)
+    with connect(both.port) as robot:
+        token = robot.liveliness().declare_token(wire.robot_liveliness_key("rover-1", LAB))
+        wait_for(lambda: any(r.robot_id == "rover-1" and r.alive for r in lab.robots().robots), "rover-1 alive")
+        assert "rover-1" not in {r.robot_id for r in both.engine.robots().robots}
+        token.undeclare()
+        wait_for(lambda: not any(r.alive for r in lab.robots().robots if r.robot_id == "rover-1"), "rover-1 gone")
 
 
 # -- the default site and sites added later ---------------------------------------------------
