@@ -234,3 +234,21 @@ def test_an_estimate_shows_its_most_probable_cells_only() -> None:
     spread: Any = {**est, "probabilities": [1e-4] * 10_000}
     assert [c for c, _ in _compact(spread)["top"]] == list(range(1, TOP_CELLS + 1))
     assert _compact({**est, "probabilities": None})["top"] is None  # type: ignore[typeddict-item]
+
+
+def test_a_site_deleted_and_added_again_streams_from_its_new_engine(two_sites: ThreadServer) -> None:
+    """A hub follows one engine: after ``DELETE /sites/x`` and a new ``POST /sites`` under the same id, the stream
+    shows the new site's (empty) state, not the robots of the one deleted; the hubs never outnumber the sites."""
+    doc = {**CORRIDOR, "id": "annex"}
+    with httpx.Client(base_url=two_sites.base_url, timeout=60.0) as c:
+        assert c.post("/sites", json=doc).status_code == 201
+        rows = observations_at(doc, "old-bot", 5)
+        assert c.post("/sites/annex/observations", json={"observations": rows}).status_code == 202
+        assert [r["robot_id"] for r in first_state(c, "/sites/annex/events")["robots"]] == ["old-bot"]
+        assert c.delete("/sites/annex", params={"purge": "true"}).status_code == 204
+        assert c.post("/sites", json={**doc, "width": 30.0}).status_code == 201
+        again = first_state(c, "/sites/annex/events")
+        assert again["site"] == "annex" and again["robots"] == [] and again["n_robots"] == 0
+        assert c.delete("/sites/annex", params={"purge": "true"}).status_code == 204
+        first_state(c, "/events?site=lab")  # a new hub prunes the hubs of sites no longer served
+        assert set(two_sites.app.state.dashboard_hubs) <= set(two_sites.runtime.sites.ids())
