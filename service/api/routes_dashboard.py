@@ -106,8 +106,7 @@ class DashboardHub:
     """
 
     def __init__(self, engine: Engine) -> None:
-        self.engine = engine
-        self._engine = engine
+        self.engine = engine  # the one engine this hub listens to and reads (a site's, never another's)
         self._lock = threading.Lock()
         self._refresh_lock = threading.Lock()
         self._robots: dict[str, _RobotView] = {}
@@ -137,9 +136,9 @@ class DashboardHub:
             if now - self._last_refresh < REFRESH_S:
                 return
             self._last_refresh = now
-            models = self._engine.list_models()
+            models = self.engine.list_models()
             active = next((m for m in models.models if m.active), None)
-            robots = self._engine.robots()
+            robots = self.engine.robots()
             self._score_new_observations()
             self._compact_estimates()
             coverage = self._read_coverage()
@@ -166,7 +165,7 @@ class DashboardHub:
         updates publish new snapshots (more cells usable) without a new version.
         ``None`` before any model is active.  Recomputed only when the snapshot changes.
         """
-        snap = self._engine.snapshot
+        snap = self.engine.snapshot
         if snap is None:
             return None
         if snap is self._coverage_of and self._coverage is not None:
@@ -178,8 +177,8 @@ class DashboardHub:
 
     def _score_new_observations(self) -> None:
         """Truths from the labelled observations stored since the last refresh; score them under every measure."""
-        n_landmarks = len(self._engine.site.landmarks)
-        arrays = self._engine.store.observation_arrays(
+        n_landmarks = len(self.engine.site.landmarks)
+        arrays = self.engine.store.observation_arrays(
             n_landmarks, after_id=self._after_id, labelled=True, newest=MAX_SCORED
         )  # only the newest rows: the first refresh after a restart must not read the whole history
         if len(arrays) == 0:
@@ -190,7 +189,7 @@ class DashboardHub:
                 x, y = arrays.positions[i]
                 if not math.isnan(x):
                     self._robots.setdefault(robot_id, _RobotView()).truth = (float(x), float(y), int(arrays.cells[i]))
-        if not self._engine.ready:
+        if not self.engine.ready:
             return
         queries = []
         rows = range(len(arrays))
@@ -202,7 +201,7 @@ class DashboardHub:
         if not queries:
             return
         try:
-            estimates = self._engine.localize(queries)
+            estimates = self.engine.localize(queries)
         except BearlocError:
             return  # the model went away or cannot score yet: no running accuracy this time
         k = len(wire.MEASURES) + 1
@@ -236,7 +235,7 @@ class DashboardHub:
             )
         model = self._model
         return {
-            "site": self._engine.site.id,
+            "site": self.engine.site.id,
             "time": time.time(),
             "model": None if model is None else model.model_dump(),
             "coverage": self._coverage,
