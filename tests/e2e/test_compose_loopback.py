@@ -30,7 +30,9 @@ from tests.e2e.harness import DEADLINE_S, REPO, child_env, free_port, start_serv
 
 DOCKER = REPO / "docker"
 ROBOT_LINE = re.compile(
-    r"^(?P<id>\S+) \[(?P<role>\w+)\] sent (?P<sent>\d+) estimates (?P<est>\d+) .* model (?P<model>\S+)$"
+    # a status line may end in a warning after the model (e.g. "WARNING model v5 leaves 7 cells uncovered ...")
+    r"^(?P<id>\S+) \[(?P<role>\w+)\] sent (?P<sent>\d+) estimates (?P<est>\d+) .*? model (?P<model>\S+)"
+    r"(?: WARNING .*)?$"
 )
 
 
