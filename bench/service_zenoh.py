@@ -301,8 +301,24 @@ def _ingest(
     session: zenoh.Session, dbs: list[Path], bodies: list[bytes], prefixes: tuple[str, ...] = (wire.DEFAULT_PREFIX,)
 ) -> tuple[float, float, int]:
     """Publish ``bodies`` reliably (BLOCK), round robin on the observation key under each of ``prefixes``;
-    ``(publish rate, stored rate, stored)`` once the files ``dbs`` hold them all."""
-    before = sum(_stored_rows(db) for db in dbs)
+    ``(publish rate, stored rate, stored)`` once the files ``dbs`` hold them all.
+
+    One file (the default) is counted as ever, through a new read-only connection each poll; several files
+    through one read-only connection each, kept open (a connection costs about 1.5 ms to open here: ten of them
+    each poll would take a core's worth of CPU from the service being measured)."""
+    kept: list[sqlite3.Connection] = []
+    if len(dbs) == 1:
+        db = dbs[0]
+
+        def rows() -> int:
+            return _stored_rows(db)
+    else:
+        kept = [sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=5.0) for db in dbs]
+
+        def rows() -> int:
+            return sum(int(c.execute("SELECT COUNT(*) FROM observations").fetchone()[0]) for c in kept)
+
+    before = rows()
     publishers = [
         session.declare_publisher(
             wire.observation_key("bench", prefix),
@@ -324,13 +340,15 @@ def _ingest(
     published = time.perf_counter()
     stored, last_change, seen = 0, time.perf_counter(), -1
     while stored < len(bodies) and time.perf_counter() - last_change < 10.0:  # give up after 10 s without progress
-        stored = sum(_stored_rows(db) for db in dbs) - before
+        stored = rows() - before
         if stored != seen:
             seen, last_change = stored, time.perf_counter()
         time.sleep(0.01)
     done = time.perf_counter()
     for publisher in publishers:
         publisher.undeclare()
+    for conn in kept:
+        conn.close()
     return len(bodies) / (published - start), stored / (done - start), stored
 
 
