@@ -350,8 +350,8 @@ def _uneven_steps(X: NDArray[np.float64], segments: NDArray[np.int64], robots: l
     each = ", ".join(f"{r!r} {s:.2g}" for r, s in zip(robots, scales, strict=True) if np.isfinite(s))
     return (
         f"the robots' steps differ in length (each robot's step over the others' where they meet: {each}); "
-        "the walk metric takes every step for the same length, so distances may be off: build the graph from "
-        "robots that walk alike"
+        "the walk metric evens them out where the streams meet, but distances may still be off by a quarter: "
+        "build the graph from robots that walk alike"
     )
 
 

@@ -26,6 +26,15 @@ changes, projected on the local normal space (pure noise) and tangent plane
 clipped to ``[0.7, 8]`` steps (fitted on the paper preset, see
 ``bench/graph.py``).
 
+Several streams.  The metric takes every step for one length, but robots do
+not all step alike (a survey's random hops inside a cell next to a walk's
+0.1 m steps; robots at different speeds).  Pooled unchanged, the longer steps
+dominate where they are and the metric is uneven across the room (distances
+twice too long in one test).  So each stream's step velocities are first
+divided by its step length relative to the other streams' where they meet
+(:func:`~service.core.graph_walk_check.relative_step_scales`; 1 for a lone
+stream or streams that step alike).
+
 Scale.  Smoothing shortens steps (a turning walk averages to a shorter
 displacement), so the metric is first in "smoothed steps";
 :mod:`.graph_walk_scale` finds the native length of one raw step from the
@@ -52,6 +61,7 @@ from .graph_parts import (
     unique_edges,
     wrapped_diff,
 )
+from .graph_walk_check import relative_step_scales
 from .graph_walk_scale import raw_step_length
 
 #: median of a chi-square variable with one degree of freedom (robust variance from squares)
@@ -187,19 +197,32 @@ def walk_graph(
         else:
             smooth = _PILOT_SMOOTH
     S = smooth_segments(X, segments, smooth)
-    lam, U = local_covariances(S, step_velocities(S, segments), k_cov)
+    vel = _even_steps(step_velocities(S, segments), S, segments)
+    lam, U = local_covariances(S, vel, k_cov)
     M = metric_tensors(lam, U, normal_weight)
     if L >= 3:
         noise_var, _ = noise_and_signal(X, segments, U)
     else:
         noise_var = float(np.var(wrapped_residual(X, S)))
-    c, rho = raw_step_length(step_velocities(S, segments), M, segments, smooth, noise_var)
+    c, rho = raw_step_length(vel, M, segments, smooth, noise_var)
     steps_per_unit = 1.0 / c
     edges, weights = _metric_knn_edges(S, M, segments, k)
     info.update(
         smooth=float(smooth), noise_deg=float(np.rad2deg(np.sqrt(noise_var))), steps_per_unit=steps_per_unit, rho=rho
     )
     return GraphParts(S, M, edges, weights, steps_per_unit, info)
+
+
+def _even_steps(vel: NDArray[np.float64], S: NDArray[np.float64], segments: NDArray[np.int64]) -> NDArray[np.float64]:
+    """``vel (N, L)`` (per-row step velocities of the smoothed bearings ``S``) with each stream's steps divided
+    by their length relative to the other streams' where they meet; unchanged for a single stream."""
+    starts = segment_starts(segments)
+    if starts.sum() < 2:
+        return vel
+    scales = relative_step_scales(S, segments)
+    scales = np.where(np.isfinite(scales) & (scales > 0), scales, 1.0)
+    stream = np.cumsum(starts) - 1
+    return vel / scales[stream][:, None]
 
 
 def _metric_knn_edges(

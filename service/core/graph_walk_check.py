@@ -58,7 +58,8 @@ every one of the ``L`` directions, so its top two hold about ``2 / L`` of it
 
 Streams that step differently.  The walk metric also takes every stream's
 step for the same length; :func:`relative_step_scales` compares the streams'
-step lengths where they meet, so training can say when they differ by more
+step lengths where they meet; the walk metric divides each stream's steps by
+its scale (:mod:`.graph_walk`), and training says when they differ by more
 than :data:`MAX_STEP_SCALE_SPREAD` (a survey's random hops next to a walk's
 0.1 m steps: about 25 times; two walks of 0.1 and 0.3 m steps: 3.6).
 """
@@ -73,6 +74,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .angles import wrap
+from .graph_parts import periodic_tree, tree_query
 
 #: a stream is a walk when its median consecutive step is at most this share of its median pair distance
 MAX_STEP_RATIO = 0.75
@@ -255,8 +257,6 @@ def relative_step_scales(X: NDArray[np.float64], segments: NDArray[np.int64], k:
     streams of step ``s_a`` and ``s_b``.  NaN for a stream with no other stream
     to compare with (so ``[nan]`` for one stream).
     """
-    from .graph_parts import periodic_tree, tree_query  # graph_parts imports nothing from here
-
     starts = np.flatnonzero(np.r_[True, segments[1:] != segments[:-1]])
     stream = np.repeat(np.arange(len(starts)), np.diff(np.r_[starts, len(segments)]))
     has_next = np.r_[segments[1:] == segments[:-1], False]

@@ -144,9 +144,10 @@ def test_a_robot_standing_still_gives_no_graph(tmp_path: Path) -> None:
         assert "does not move" in distance_409(c)
 
 
-def test_a_survey_next_to_a_walk_is_named_for_its_uneven_steps(tmp_path: Path) -> None:
+def test_a_survey_next_to_a_walk_is_named_for_its_uneven_steps_and_evened_out(tmp_path: Path) -> None:
     """A survey posted cell after cell passes the walk test, but its steps are random hops across a 1 m cell
-    next to a walk's 0.1 m steps: the train answer says the metric may be off (the graph is still built)."""
+    next to a walk's 0.1 m steps: the train answer says so, and the walk metric rescales each stream's steps
+    to the others' (without that, these distances came out 2.0-2.3 times the straight line)."""
     settings = settings_for(tmp_path / "db.sqlite", graph={"min_observations": 100, "max_observations": 400})
     with ThreadServer(settings) as srv, httpx.Client(base_url=srv.base_url, timeout=60) as c:
         c.post("/observations", json={"observations": survey(30) + walk(300)})
@@ -154,3 +155,7 @@ def test_a_survey_next_to_a_walk_is_named_for_its_uneven_steps(tmp_path: Path) -
         assert "graph" in trained["parts"]
         note = trained["notes"]["graph"]
         assert "steps differ in length" in note and "'surveyor'" in note and "'walker'" in note
+        for (ax, ay), (bx, by) in [((0.5, 0.5), (2.5, 4.5)), ((0.5, 1.0), (2.5, 1.5)), ((1.5, 0.5), (1.5, 4.5))]:
+            answer = c.post("/distance", json={"a": bearings_at(ax, ay), "b": bearings_at(bx, by)}).json()
+            straight = math.hypot(bx - ax, by - ay)
+            assert 0.7 * straight < answer["distance"] < 1.35 * straight, (straight, answer["distance"])
