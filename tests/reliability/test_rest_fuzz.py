@@ -39,7 +39,8 @@ from tests.api.servers import ThreadServer
 
 __all__ = ["trained"]  # the module-scoped trained server of tests/api, reused here
 
-#: examples per operation and generation mode; 16 operations x 2 modes stay under a minute on 2 cores
+#: examples per operation and generation mode; about 35 operations (the default site's and /sites/{site}/...)
+#: x 2 modes take one to two minutes on 2 cores
 EXAMPLES_PER_MODE = 50
 #: the checks every answer must pass: no 5xx, and conformance to the document
 CHECKS: list[Callable[..., Any]] = [
@@ -91,6 +92,7 @@ def _fuzz_operation(op: Any, mode: GenerationMode, base_url: str, failures: list
     return ran
 
 
+@pytest.mark.timeout(600)
 def test_every_operation_answers_without_5xx_and_as_documented(
     trained: ThreadServer, schema: schemathesis.BaseSchema, capsys: pytest.CaptureFixture[str]
 ) -> None:
