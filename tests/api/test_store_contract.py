@@ -1,0 +1,542 @@
+"""The store's contract, query by query, on real SQLite files and without a server (fast: mutmut runs it).
+
+Every filter, bound, limit and ordering of the observation queries; chunked
+iteration; robot summaries; model versions and activations; site records; the
+writer's pragmas; and read-only mode.  Root ignores permission bits, so read-only
+conditions are made here by answering ``os.access(..., W_OK)`` with ``False``
+for chosen paths (and ``os.statvfs`` with a read-only flag for a read-only file
+system): that is exactly what the store looks at.  The real conditions (an
+immutable file, a read-only tmpfs) are in ``tests/reliability/test_read_only_store.py``.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Iterator
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+import pytest
+
+from service.core.errors import NotFoundError
+from service.store import (
+    ModelRecord,
+    NewObservation,
+    RobotSummary,
+    SiteRecord,
+    Store,
+    StoreOpenError,
+    StoreReadOnlyError,
+    StoreUnavailableError,
+    WriterPragmas,
+    unwritable_reason,
+)
+from service.store import access as store_access
+from service.store import connections as store_connections
+from service.store import repository as store_repository
+
+_REAL_ACCESS = os.access
+
+
+def _new(
+    robot: str = "r",
+    cell: int | None = None,
+    bearings: tuple[float, ...] = (0.1, 0.2, 0.3),
+    position: tuple[float, float] | None = None,
+    t: float | None = 1.0,
+    source: str = "test",
+) -> NewObservation:
+    return NewObservation(robot, t, np.array(bearings, dtype=np.float64), position, cell, source)
+
+
+@pytest.fixture
+def store(tmp_path: Path) -> Iterator[Store]:
+    s = Store(tmp_path / "s.db")
+    yield s
+    s.close()
+
+
+class _Clock:
+    """A settable ``time`` module for the store's modules: ``monotonic`` and ``time`` return ``now``."""
+
+    def __init__(self) -> None:
+        self.now = 1000.0
+
+    def monotonic(self) -> float:
+        return self.now
+
+    def time(self) -> float:
+        return self.now
+
+
+@pytest.fixture
+def clock(monkeypatch: pytest.MonkeyPatch) -> _Clock:
+    c = _Clock()
+    monkeypatch.setattr(store_connections, "time", c)
+    monkeypatch.setattr(store_repository, "time", c)
+    return c
+
+
+class _Denied:
+    """``os.access`` that says "not writable" for the paths in ``paths`` (and is the real one otherwise)."""
+
+    def __init__(self) -> None:
+        self.paths: set[Path] = set()
+
+    def __call__(self, path: Any, mode: int, *args: Any, **kwargs: Any) -> bool:
+        if mode & os.W_OK and Path(path) in self.paths:
+            return False
+        return _REAL_ACCESS(path, mode, *args, **kwargs)
+
+
+@pytest.fixture
+def denied(monkeypatch: pytest.MonkeyPatch) -> _Denied:
+    d = _Denied()
+    monkeypatch.setattr(os, "access", d)
+    return d
+
+
+def _not_writable(p: Path) -> str:
+    return f"{p} is not writable (immutable file or no write permission)"
+
+
+# -- observations: counts, ids, listing -------------------------------------------------------------
+
+
+def test_ids_count_and_max_id(store: Store) -> None:
+    assert store.max_observation_id() == 0
+    assert store.count_observations() == 0
+    assert store.add_observations([]) == []
+    assert store.add_observations([_new(cell=1), _new(), _new(cell=2)]) == [1, 2, 3]
+    assert store.add_observations([_new(), _new()]) == [4, 5]
+    assert store.max_observation_id() == 5
+    assert store.count_observations() == 5
+    assert store.count_observations(labelled=True) == 2
+    assert store.count_observations(labelled=False) == 3
+
+
+def test_list_observations_newest_first_limited_and_by_robot(store: Store, clock: _Clock) -> None:
+    clock.now = 50.0
+    store.add_observations(
+        [
+            _new("a", cell=3, bearings=(0.5, np.nan, -1.0), position=(1.5, -2.5), t=7.0, source="rest"),
+            _new("b", t=None, source="zenoh"),
+            _new("a", t=9.0),
+        ]
+    )
+    got = store.list_observations()
+    assert [o.id for o in got] == [3, 2, 1]
+    first = got[2]
+    assert first.robot_id == "a" and first.t == 7.0 and first.received == 50.0
+    assert first.bearings == [0.5, None, -1.0]
+    assert first.position == (1.5, -2.5) and first.cell == 3 and first.source == "rest"
+    assert got[1].position is None and got[1].cell is None and got[1].t is None and got[1].source == "zenoh"
+    assert [o.id for o in store.list_observations(limit=2)] == [3, 2]
+    assert [o.id for o in store.list_observations(limit=1)] == [3]
+    assert [o.id for o in store.list_observations("a")] == [3, 1]
+    assert [o.id for o in store.list_observations("a", limit=1)] == [3]
+    assert [o.id for o in store.list_observations(robot_id="b")] == [2]
+    assert store.list_observations("nobody") == []
+
+
+# -- observation_arrays: filters, bounds, limits, columns --------------------------------------------
+
+
+def _fill(store: Store) -> None:
+    """Ids 1..8: 1 labelled complete, 2 unlabelled incomplete, 3 other world, 4 labelled incomplete,
+    5 unlabelled complete, 6 labelled complete, 7 unlabelled complete, 8 labelled complete."""
+    store.add_observations(
+        [
+            _new("a", cell=1, bearings=(0.1, 0.2, 0.3), position=(1.0, 2.0), t=10.0),
+            _new("b", bearings=(0.4, np.nan, 0.6), t=None),
+            _new("a", cell=2, bearings=(0.1, 0.2)),
+            _new("c", cell=4, bearings=(np.nan, 0.8, 0.9), position=(3.0, 4.0)),
+            _new("a", bearings=(1.0, 1.1, 1.2), t=11.0),
+            _new("b", cell=6, bearings=(1.3, 1.4, 1.5), position=(5.0, 6.0), t=12.0),
+            _new("a", bearings=(1.6, 1.7, 1.8), t=13.0),
+            _new("c", cell=8, bearings=(1.9, 2.0, 2.1), position=(7.0, 8.0), t=14.0),
+        ]
+    )
+
+
+def _ids(a: Any) -> list[int]:
+    return [int(i) for i in a.ids]
+
+
+def test_observation_arrays_columns(store: Store) -> None:
+    _fill(store)
+    a = store.observation_arrays(3)
+    assert _ids(a) == [1, 2, 4, 5, 6, 7, 8] and len(a) == 7
+    assert a.ids.dtype == np.int64 and a.X.dtype == np.float64 and a.cells.dtype == np.int64
+    assert a.X.shape == (7, 3) and a.positions.shape == (7, 2) and a.t.shape == (7,)
+    np.testing.assert_array_equal(a.X[0], [0.1, 0.2, 0.3])
+    np.testing.assert_array_equal(a.X[1], [0.4, np.nan, 0.6])
+    np.testing.assert_array_equal(a.X[6], [1.9, 2.0, 2.1])
+    assert a.cells.tolist() == [1, 0, 4, 0, 6, 0, 8]
+    np.testing.assert_array_equal(a.positions[0], [1.0, 2.0])
+    np.testing.assert_array_equal(a.positions[1], [np.nan, np.nan])
+    np.testing.assert_array_equal(a.positions[2], [3.0, 4.0])
+    assert a.robot_ids == ["a", "b", "c", "a", "b", "a", "c"]
+    np.testing.assert_array_equal(a.t, [10.0, np.nan, 1.0, 11.0, 12.0, 13.0, 14.0])
+    two = store.observation_arrays(2)
+    assert _ids(two) == [3] and two.X.shape == (1, 2)
+    empty = store.observation_arrays(5)
+    assert len(empty) == 0 and empty.X.shape == (0, 5) and empty.positions.shape == (0, 2) and empty.t.shape == (0,)
+    assert empty.robot_ids == [] and empty.cells.shape == (0,)
+
+
+def test_observation_arrays_filters_and_bounds(store: Store) -> None:
+    _fill(store)
+    assert _ids(store.observation_arrays(3, after_id=2)) == [4, 5, 6, 7, 8]
+    assert _ids(store.observation_arrays(3, after_id=1)) == [2, 4, 5, 6, 7, 8]
+    assert _ids(store.observation_arrays(3, upto_id=5)) == [1, 2, 4, 5]
+    assert _ids(store.observation_arrays(3, upto_id=4)) == [1, 2, 4]
+    assert _ids(store.observation_arrays(3, after_id=4, upto_id=6)) == [5, 6]
+    assert _ids(store.observation_arrays(3, upto_id=0)) == []
+    assert _ids(store.observation_arrays(3, labelled=True)) == [1, 4, 6, 8]
+    assert _ids(store.observation_arrays(3, labelled=False)) == [2, 5, 7]
+    assert _ids(store.observation_arrays(3, complete=True)) == [1, 5, 6, 7, 8]
+    assert _ids(store.observation_arrays(3, complete=True, labelled=True)) == [1, 6, 8]
+    assert _ids(store.observation_arrays(3, complete=True, labelled=False, after_id=5)) == [7]
+
+
+def test_observation_arrays_newest_and_oldest(store: Store) -> None:
+    _fill(store)
+    assert _ids(store.observation_arrays(3, newest=3)) == [6, 7, 8]  # the newest three, oldest first
+    assert _ids(store.observation_arrays(3, newest=1)) == [8]
+    assert _ids(store.observation_arrays(3, newest=2, labelled=True)) == [6, 8]
+    assert _ids(store.observation_arrays(3, newest=2, complete=True, upto_id=6)) == [5, 6]
+    assert _ids(store.observation_arrays(3, newest=100)) == [1, 2, 4, 5, 6, 7, 8]
+    assert _ids(store.observation_arrays(3, oldest=3)) == [1, 2, 4]
+    assert _ids(store.observation_arrays(3, oldest=1, after_id=4)) == [5]
+    assert _ids(store.observation_arrays(3, oldest=2, labelled=False)) == [2, 5]
+    with pytest.raises(ValueError, match=r"^give newest or oldest, not both$"):
+        store.observation_arrays(3, newest=1, oldest=1)
+
+
+def test_iter_observation_arrays_chunks(store: Store) -> None:
+    _fill(store)
+
+    def chunks(**kw: Any) -> list[list[int]]:
+        return [_ids(c) for c in store.iter_observation_arrays(3, **kw)]
+
+    assert chunks(chunk_rows=3) == [[1, 2, 4], [5, 6, 7], [8]]
+    assert chunks(chunk_rows=7) == [[1, 2, 4, 5, 6, 7, 8]]
+    assert chunks(chunk_rows=1) == [[1], [2], [4], [5], [6], [7], [8]]
+    assert chunks(chunk_rows=2, after_id=4) == [[5, 6], [7, 8]]
+    assert chunks(chunk_rows=2, upto_id=5) == [[1, 2], [4, 5]]
+    assert chunks(chunk_rows=2, after_id=1, upto_id=6) == [[2, 4], [5, 6]]
+    assert chunks(chunk_rows=2, labelled=True) == [[1, 4], [6, 8]]
+    assert chunks(chunk_rows=5, labelled=False) == [[2, 5, 7]]
+    assert chunks(chunk_rows=2, after_id=8) == []
+    assert [_ids(c) for c in store.iter_observation_arrays(2, chunk_rows=4)] == [[3]]
+    assert [_ids(c) for c in store.iter_observation_arrays(4, chunk_rows=4)] == []  # no empty chunk
+    for bad in (0, -1):
+        with pytest.raises(ValueError, match=rf"^chunk_rows must be at least 1, got {bad}$"):
+            next(store.iter_observation_arrays(3, chunk_rows=bad))
+
+
+def test_iter_observation_arrays_does_not_chase_rows_stored_meanwhile(store: Store) -> None:
+    _fill(store)
+    it = store.iter_observation_arrays(3, chunk_rows=4)
+    assert _ids(next(it)) == [1, 2, 4, 5]
+    store.add_observations([_new(), _new()])  # ids 9 and 10, after iteration started
+    assert [_ids(c) for c in it] == [[6, 7, 8]]
+
+
+def test_robot_summaries(store: Store, clock: _Clock) -> None:
+    assert store.robot_summaries() == []
+    clock.now = 10.0
+    store.add_observations([_new("b"), _new("a")])
+    clock.now = 30.0
+    store.add_observations([_new("b")])
+    clock.now = 20.0
+    store.add_observations([_new("c"), _new("b")])
+    assert store.robot_summaries() == [
+        RobotSummary(robot_id="a", last_seen=10.0, n_observations=1),
+        RobotSummary(robot_id="b", last_seen=30.0, n_observations=3),
+        RobotSummary(robot_id="c", last_seen=20.0, n_observations=1),
+    ]
+
+
+# -- model versions and activations -----------------------------------------------------------------
+
+
+def _not_found(exc: pytest.ExceptionInfo[NotFoundError], message: str, field: str) -> None:
+    assert str(exc.value) == f"{field}: {message}"
+    assert exc.value.field == field
+
+
+def test_model_versions(store: Store, clock: _Clock) -> None:
+    assert store.list_models() == [] and store.active_version() is None and store.previous_active() is None
+    clock.now = 77.0
+    assert store.add_model(b"one", {"created": 5.5, "k": [1, 2]}, activate=False) == 1
+    assert store.active_version() is None
+    assert store.add_model(b"two", {"name": "x"}, activate=True) == 2
+    assert store.active_version() == 2
+    assert store.model(1) == ModelRecord(version=1, created=5.5, meta={"created": 5.5, "k": [1, 2]})
+    assert store.model(2) == ModelRecord(version=2, created=77.0, meta={"name": "x"})
+    assert store.list_models() == [store.model(1), store.model(2)]
+    assert store.model_blob(1) == b"one" and store.model_blob(2) == b"two"
+    assert isinstance(store.model_blob(1), bytes)
+    for call in (store.model, store.model_blob, store.delete_model, store.set_active):
+        with pytest.raises(NotFoundError) as exc:
+            call(9)
+        _not_found(exc, "no model version 9", "version")
+    assert store.active_version() == 2  # a refused activation changes nothing
+    store.delete_model(1)
+    assert [m.version for m in store.list_models()] == [2]
+    with pytest.raises(NotFoundError):
+        store.model(1)
+    assert store.add_model(b"three", {}, activate=False) == 3  # numbers are never reused
+
+
+def test_activation_history_and_previous_active(store: Store) -> None:
+    for i in range(1, 4):
+        store.add_model(b"m%d" % i, {"created": float(i)}, activate=False)
+    assert store.previous_active() is None
+    store.set_active(1)
+    assert store.active_version() == 1 and store.previous_active() is None
+    store.set_active(2)
+    assert store.active_version() == 2 and store.previous_active() == 1
+    store.set_active(3)
+    assert store.previous_active() == 2
+    store.set_active(2)  # back to 2: the previous one is 3, the most recent other
+    assert store.active_version() == 2 and store.previous_active() == 3
+    store.delete_model(3)
+    assert store.previous_active() == 1  # 3 is gone: the next most recent that still exists
+    store.delete_model(1)
+    assert store.previous_active() is None
+
+
+# -- sites ------------------------------------------------------------------------------------------
+
+
+def test_site_records(store: Store, clock: _Clock) -> None:
+    assert store.list_sites() == []
+    clock.now = 5.0
+    store.add_site("zeta", {"name": "Z", "cells": [1, 2]}, "zeta.db")
+    store.add_site("alpha", {"name": "A"}, "")  # same time: by id
+    clock.now = 4.0
+    store.add_site("mid", {}, "m.db")  # earlier time: first
+    assert store.list_sites() == [
+        SiteRecord(site_id="mid", document={}, file="m.db"),
+        SiteRecord(site_id="alpha", document={"name": "A"}, file=""),
+        SiteRecord(site_id="zeta", document={"name": "Z", "cells": [1, 2]}, file="zeta.db"),
+    ]
+    with pytest.raises(StoreUnavailableError):
+        store.add_site("mid", {}, "again.db")  # ids are unique
+    store.delete_site("alpha")
+    assert [s.site_id for s in store.list_sites()] == ["mid", "zeta"]
+    with pytest.raises(NotFoundError) as exc:
+        store.delete_site("alpha")
+    _not_found(exc, "unknown site 'alpha'", "site")
+
+
+# -- the writer's pragmas and closing ------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("synchronous", ["FULL", "NORMAL"])
+def test_writer_pragmas_and_reader_pragma(tmp_path: Path, synchronous: str) -> None:
+    store = Store(tmp_path / "p.db", synchronous=synchronous, busy_timeout_ms=1234)
+    try:
+        assert store.pragmas() == WriterPragmas(journal_mode="wal", synchronous=synchronous)
+        assert store.pragma("busy_timeout") == 1234
+        assert store.pragma("journal_mode") == "wal"
+        with pytest.raises(ValueError, match=r"^bad pragma name 'x; DROP TABLE models'$"):
+            store.pragma("x; DROP TABLE models")
+    finally:
+        store.close()
+    store.close()  # twice is fine
+    with pytest.raises(RuntimeError, match=r"^store is closed$"):
+        store.pragmas()
+    with pytest.raises(RuntimeError, match=r"^store is closed$"):
+        store.count_observations()
+    with pytest.raises(RuntimeError, match=r"^store is closed$"):
+        store.add_observations([_new()])
+
+
+def test_bad_synchronous_and_unopenable_files(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match=r"^synchronous must be FULL or NORMAL, got 'OFF'$"):
+        Store(tmp_path / "x.db", synchronous="OFF")
+    bad = tmp_path / "junk.db"
+    bad.write_bytes(b"this is not a database, just some bytes " * 100)
+    with pytest.raises(StoreOpenError) as exc:
+        Store(bad)
+    assert str(exc.value) == f"cannot open the store {bad}: file is not a database"
+    assert exc.value.path == bad and exc.value.reason == "file is not a database"
+
+
+# -- read-only mode -----------------------------------------------------------------------------------
+
+
+def test_unwritable_reason(tmp_path: Path, denied: _Denied, monkeypatch: pytest.MonkeyPatch) -> None:
+    db = tmp_path / "u.db"
+    assert unwritable_reason(db) is None  # missing, folder writable
+    denied.paths.add(tmp_path)
+    assert unwritable_reason(db) == _not_writable(tmp_path)  # missing, folder not writable
+    db.write_bytes(b"")
+    assert unwritable_reason(db) == _not_writable(tmp_path)  # no -wal / -shm and the folder cannot make them
+    wal, shm = tmp_path / "u.db-wal", tmp_path / "u.db-shm"
+    wal.write_bytes(b"")
+    assert unwritable_reason(db) == _not_writable(tmp_path)  # the -shm is still missing
+    shm.write_bytes(b"")
+    assert unwritable_reason(db) is None  # both there and writable: the folder does not matter
+    denied.paths.add(shm)
+    assert unwritable_reason(db) == _not_writable(shm)
+    denied.paths.discard(shm)
+    denied.paths.add(wal)
+    assert unwritable_reason(db) == _not_writable(wal)
+    denied.paths.add(db)
+    assert unwritable_reason(db) == _not_writable(db)
+    denied.paths.clear()
+    shm.unlink()
+    assert unwritable_reason(db) is None  # a missing -shm the folder can create
+    # a read-only file system is named as such
+    monkeypatch.setattr(store_access.os, "statvfs", lambda p: SimpleNamespace(f_flag=os.ST_RDONLY))
+    denied.paths.add(db)
+    assert unwritable_reason(db) == f"{tmp_path} is on a read-only file system"
+    assert store_access.describe_unwritable(tmp_path) == f"{tmp_path} is on a read-only file system"
+    monkeypatch.setattr(store_access.os, "statvfs", lambda p: SimpleNamespace(f_flag=0))
+    assert store_access.describe_unwritable(tmp_path) == _not_writable(tmp_path)
+
+
+def _written(tmp_path: Path) -> Path:
+    db = tmp_path / "ro.db"
+    s = Store(db)
+    s.add_observations([_new(cell=1), _new()])
+    s.add_model(b"blob", {"created": 1.0}, activate=True)
+    s.close()
+    return db
+
+
+def _files(db: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in sorted(db.parent.iterdir()) if p.name.startswith(db.name)}
+
+
+def test_opened_read_only_serves_reads_refuses_writes_and_recovers(
+    tmp_path: Path, denied: _Denied, clock: _Clock, caplog: pytest.LogCaptureFixture
+) -> None:
+    db = _written(tmp_path)
+    denied.paths.add(db)
+    reason = _not_writable(db)
+    with caplog.at_level(logging.WARNING, logger="service.store"):
+        store = Store(db, probe_every_s=10.0)
+    try:
+        assert store.read_only == reason
+        assert any("is read-only" in r.getMessage() and "mode=ro" in r.getMessage() for r in caplog.records)
+        before = _files(db)
+        assert store.count_observations() == 2 and store.count_observations(labelled=True) == 1
+        assert store.model_blob(1) == b"blob" and store.active_version() == 1
+        assert store.pragma("query_only") == 1
+        writes = [
+            lambda: store.add_observations([_new()]),
+            lambda: store.add_model(b"x", {}, activate=True),
+            lambda: store.set_active(1),
+            lambda: store.delete_model(1),
+            lambda: store.add_site("s", {}, ""),
+            lambda: store.delete_site("s"),
+            store.require_writable,
+            store.check_writable,
+            store.pragmas,
+        ]
+        for write in writes:
+            with pytest.raises(StoreReadOnlyError) as exc:
+                write()
+            assert exc.value.path == db and exc.value.reason == reason and exc.value.status == 503
+            assert str(exc.value) == f"store {db} is read-only ({reason}): reads are served, writes are refused"
+        assert store.add_observations([]) == []  # nothing to write: nothing refused
+        assert _files(db) == before  # byte-identical
+        denied.paths.clear()  # writable again, but no probe is due yet
+        clock.now += 9.9
+        with pytest.raises(StoreReadOnlyError):
+            store.add_observations([_new()])
+        with pytest.raises(StoreReadOnlyError):
+            store.require_writable()
+        assert store.read_only == reason
+        clock.now += 0.1  # exactly probe_every_s after the open
+        store.require_writable()
+        assert store.read_only is None
+        assert store.pragma("query_only") == 0  # this thread's reader was reopened as a normal one
+        assert store.pragmas() == WriterPragmas(journal_mode="wal", synchronous="FULL")
+        assert store.add_observations([_new()]) == [3]
+        store.check_writable()
+    finally:
+        store.close()
+
+
+def test_a_store_that_turns_read_only_and_back_while_running(tmp_path: Path, denied: _Denied, clock: _Clock) -> None:
+    db = tmp_path / "live.db"
+    store = Store(db, probe_every_s=10.0)
+    try:
+        store.add_observations([_new()])
+        denied.paths.add(db)
+        clock.now += 9.0
+        store.check_writable()  # no look due yet: still writable
+        assert store.read_only is None
+        clock.now += 1.0
+        with pytest.raises(StoreReadOnlyError):
+            store.check_writable()
+        assert store.read_only == _not_writable(db)
+        assert store.count_observations() == 1
+        denied.paths.clear()
+        clock.now += 5.0  # the switch restarted the clock: no probe due
+        with pytest.raises(StoreReadOnlyError):
+            store.add_observations([_new()])
+        clock.now += 5.0
+        assert store.add_observations([_new()]) == [2]  # the write attempt probed, found it writable
+        assert store.read_only is None
+        store.check_writable()
+        assert store.count_observations() == 2
+    finally:
+        store.close()
+
+
+def test_still_unwritable_at_the_probe_keeps_the_new_reason(tmp_path: Path, denied: _Denied, clock: _Clock) -> None:
+    db = _written(tmp_path)
+    denied.paths.add(db)
+    store = Store(db, probe_every_s=1.0)
+    try:
+        denied.paths.clear()
+        denied.paths.add(tmp_path)  # the file is writable now, the folder not, and the -shm is missing
+        (tmp_path / "ro.db-shm").unlink(missing_ok=True)
+        clock.now += 1.0
+        with pytest.raises(StoreReadOnlyError) as exc:
+            store.require_writable()
+        assert exc.value.reason == _not_writable(tmp_path)
+        assert store.read_only == _not_writable(tmp_path)
+    finally:
+        store.close()
+
+
+def test_a_missing_file_in_an_unwritable_folder_refuses_to_start(tmp_path: Path, denied: _Denied) -> None:
+    db = tmp_path / "none.db"
+    denied.paths.add(tmp_path)
+    with pytest.raises(StoreOpenError) as exc:
+        Store(db)
+    reason = _not_writable(tmp_path)
+    assert exc.value.path == db
+    assert exc.value.reason == f"no such file, and it cannot be created: {reason}"
+    assert str(exc.value) == (
+        f"cannot open the store {db}: no such file, and it cannot be created: {reason}"
+        f" ({tmp_path} is not writable: read-only file or file system?)"
+    )
+    assert not db.exists()
+
+
+def test_an_unwritable_file_that_is_not_a_store_cannot_be_read_either(tmp_path: Path, denied: _Denied) -> None:
+    db = tmp_path / "junk.db"
+    db.write_bytes(b"not sqlite " * 200)
+    denied.paths.add(db)
+    with pytest.raises(StoreOpenError) as exc:
+        Store(db)
+    message = str(exc.value)
+    assert message.startswith(
+        f"cannot open the store {db}: read-only ({_not_writable(db)}) and cannot be read either: "
+    )
+    assert "mode=ro: file is not a database" in message
+    assert "immutable=1: file is not a database" in message
+    assert message.endswith(f" ({db} is not writable: read-only file or file system?)")
