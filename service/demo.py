@@ -547,6 +547,8 @@ def _stopped_cleanly(code: int) -> bool:
 
 def _stop_line(codes: Sequence[tuple[str, int]]) -> str:
     """The summary's last line: ``stopped cleanly: ...`` naming every process, or which ones failed and how."""
+    if not codes:  # --attach: the processes are someone else's
+        return "stopped cleanly: no processes of its own (attached)"
     names = ", ".join(name for name, _ in codes)
     failed = [f"{name} (exit status {code})" for name, code in codes if not _stopped_cleanly(code)]
     return f"failed to stop cleanly: {', '.join(failed)}" if failed else f"stopped cleanly: {names}"
