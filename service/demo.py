@@ -156,7 +156,7 @@ class SiteRun:
         id: the site id (its routes are ``/sites/{id}/...``).
         number: 1-based position among the demo's sites; its robots are ``s{number}`` (survey) and
             ``l{number}`` (localizing), so robot ids stay unique across sites in the summary and the pid lines.
-        last_train: monotonic time of the last training attempt (0: none yet).
+        last_train: monotonic time the last training attempt ended (0: none yet); the next waits from there.
         last_model: the newest model the demo trained here, as ``GET /sites/{id}/models`` describes it.
         n_observations: observations of the site's robots, from the last poll.
         localizers_started: whether its localizing robot was started (after its first model).
