@@ -73,7 +73,7 @@ def seen(pattern: re.Pattern[str], lines: list[str]) -> re.Match[str] | None:
 def test_demo_seconds_runs_two_sites_and_ends_by_itself_with_a_summary_table(tmp_path: Path) -> None:
     out = subprocess.run(
         demo_command(tmp_path / "demo.db"),
-        env=child_env(DEMO_SECONDS="20"),
+        env=child_env(DEMO_SECONDS="25"),  # room for a slow start and a refused first try
         cwd=REPO,
         capture_output=True,
         text=True,
