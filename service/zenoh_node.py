@@ -145,16 +145,14 @@ class ZenohNode:
             "distance": self._answer_distance,
             "models": self._answer_models,
         }
-        for keys in ((p, "default"), (wire.site_prefix("*", p), "sites")):
-            prefix, which = keys
-            localize = session.declare_queryable(wire.localize_key(prefix), zenoh.handlers.FifoChannel(size))
-            self._entities.append(localize)
-            self._spawn(f"zenoh-localize-{which}", self._localize_loop, localize.handler, wire.localize_key(prefix))
-            for name, answer in answers.items():
-                key = f"{prefix}/{name}"
-                queryable = session.declare_queryable(key, zenoh.handlers.FifoChannel(size))
-                self._entities.append(queryable)
-                self._spawn(f"zenoh-{name}-{which}", self._query_loop, queryable.handler, key, answer)
+        # one queryable (and worker) per kind for every site: P/localize is the default site's, P/sites/S/localize S's
+        localize = session.declare_queryable(wire.localize_key(every), zenoh.handlers.FifoChannel(size))
+        self._entities.append(localize)
+        self._spawn("zenoh-query-localize", self._localize_loop, localize.handler, wire.localize_key(p))
+        for name, answer in answers.items():
+            queryable = session.declare_queryable(f"{every}/{name}", zenoh.handlers.FifoChannel(size))
+            self._entities.append(queryable)
+            self._spawn(f"zenoh-query-{name}", self._query_loop, queryable.handler, f"{p}/{name}", answer)
         self._token = session.liveliness().declare_token(wire.service_liveliness_key(p))
 
     def _spawn(self, name: str, target: Callable[..., None], *args: Any) -> None:
@@ -333,7 +331,6 @@ class ZenohNode:
         """Answer each query on ``key`` with ``answer(its site's engine, payload)`` as JSON, or ``reply_err`` with
         an ``ErrorReply``."""
         receiver = self._query_receiver(channel)
-        fixed = _fixed_reply_key(key)
         name = key.rsplit("/", 1)[1]
         while True:
             try:
@@ -341,7 +338,7 @@ class ZenohNode:
             except zenoh.ZError:
                 return
             started = time.perf_counter()
-            target = self._target(query, fixed, name)
+            target = self._target(query, name)
             if isinstance(target, wire.ErrorReply):
                 ok = send(query, target, zenoh.KeyExpr(key))
             else:
@@ -349,26 +346,34 @@ class ZenohNode:
                 ok = send(query, compute(partial(answer, engine, payload(query))), reply_key)
             self._count(key, int(ok), int(not ok), started)
 
-    def _target(
-        self, query: zenoh.Query, fixed: zenoh.KeyExpr | None, name: str
-    ) -> tuple[Engine, zenoh.KeyExpr] | wire.ErrorReply:
-        """The engine a query is for and the key to answer on: the queryable's own key (``fixed``, the default
-        site's), else the site named in the query's key and that site's key of this queryable (``name``:
-        ``localize``...), so a wildcard get on one site (``P/sites/lab/*``) gets each answer on its own key as
-        ``P/*`` does; the refusal of a key naming no single known site."""
-        if fixed is not None:
-            return self._sites.default, fixed
-        key = str(query.key_expr)
-        site = wire.site_from_key(key, self._prefix)
-        if site is None or "*" in site:
-            return RejectedInputError("no_site", f"{key!r} names no single site", field="site").reply()
-        try:
-            engine = self._engine_of(site)
-        except RejectedInputError as r:
-            return r.reply()
-        if "*" not in key:
-            return engine, query.key_expr
-        return engine, zenoh.KeyExpr(f"{wire.site_prefix(site, self._prefix)}/{name}")
+    def _target(self, query: zenoh.Query, name: str) -> tuple[Engine, zenoh.KeyExpr] | wire.ErrorReply:
+        """The engine a query of this queryable (``name``: ``localize``...) is for, and the key to answer on.
+
+        ``P/name`` is the default site's and ``P/sites/S/name`` site S's, answered on that key; a wildcard get
+        is answered on the key of the one site it names: the default site's when it reaches ``P/name``
+        (``P/*``), else the site in it (``P/sites/lab/*``), each answer on the queryable's own key for that
+        site.  A key naming no single known site is refused.
+        """
+        key = query.key_expr
+        default = zenoh.KeyExpr(f"{self._prefix}/{name}")
+        text = str(key)
+        if "*" not in text and "$" not in text:
+            site = wire.site_from_key(text, self._prefix)
+            if text == str(default) or (site is not None and text == f"{wire.site_prefix(site, self._prefix)}/{name}"):
+                try:
+                    return self._engine_of(site), key
+                except RejectedInputError as r:
+                    return r.reply()
+        elif key.intersects(default):
+            return self._sites.default, default
+        else:
+            site = wire.site_from_key(text, self._prefix)
+            if site is not None and "*" not in site and "$" not in site:
+                try:
+                    return self._engine_of(site), zenoh.KeyExpr(f"{wire.site_prefix(site, self._prefix)}/{name}")
+                except RejectedInputError as r:
+                    return r.reply()
+        return RejectedInputError("no_site", f"{text!r} names no single site", field="site").reply()
 
     def _localize_loop(self, channel: zenoh.handlers.Handler[zenoh.Query], key: str) -> None:
         """Answer localize queries; the ones already waiting in the channel are answered as a group.
@@ -382,7 +387,6 @@ class ZenohNode:
         counted in the metrics once, after its last reply.
         """
         receiver = self._query_receiver(channel)
-        fixed = _fixed_reply_key(key)
         name = key.rsplit("/", 1)[1]
         while True:
             try:
@@ -391,7 +395,7 @@ class ZenohNode:
                 return
             started = time.perf_counter()
             try:
-                ok = self._answer_localize(queries, fixed, name)
+                ok = self._answer_localize(queries, name)
             except Exception:  # a bug must not stop the worker; unanswered queries end empty when dropped
                 log.exception("zenoh: localize group of %d queries failed", len(queries))
                 continue
@@ -401,14 +405,14 @@ class ZenohNode:
         """A query worker's receiver: it polls ``settings.query_poll_us`` before blocking (see channel_poll)."""
         return PollingReceiver(channel, self._settings.query_poll_us / 1e6)
 
-    def _answer_localize(self, queries: list[zenoh.Query], fixed: zenoh.KeyExpr | None, name: str) -> int:
+    def _answer_localize(self, queries: list[zenoh.Query], name: str) -> int:
         """Parse every query, answer the single ones of each site together, reply to each; the count of ok answers.
         Plain loops (no comprehension or generator): this runs once per group on the hot path."""
         answers: list[bytes | wire.ErrorReply] = []
         reply_keys: list[zenoh.KeyExpr] = []
         singles: dict[Engine, tuple[list[int], list[wire.LocalizeQuery]]] = {}  # per site: where, what
         for query in queries:
-            target = self._target(query, fixed, name)
+            target = self._target(query, name)
             if isinstance(target, wire.ErrorReply):
                 answers.append(target)
                 reply_keys.append(query.key_expr)
@@ -466,12 +470,6 @@ def _check_key_shape(key: str, prefix: str, site: str | None) -> None:
     depth = 3 if site is None else 5
     if key.count("/") != prefix.count("/") + depth:
         raise RejectedInputError("bad_key", f"{key!r} is not a robot's observation key", field="key")
-
-
-def _fixed_reply_key(key: str) -> zenoh.KeyExpr | None:
-    """The key a queryable answers on: its own (the default site's keys), or ``None`` for a per-site wildcard
-    (each answer on the key its query named)."""
-    return None if "*" in key else zenoh.KeyExpr(key)
 
 
 def _batch(engine: Engine, request: wire.LocalizeBatch) -> bytes:
