@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import logging
 import os
+import sqlite3
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 from types import SimpleNamespace
@@ -427,7 +429,11 @@ def test_opened_read_only_serves_reads_refuses_writes_and_recovers(
         store = Store(db, probe_every_s=10.0)
     try:
         assert store.read_only == reason
-        assert any("is read-only" in r.getMessage() and "mode=ro" in r.getMessage() for r in caplog.records)
+        assert [r.getMessage() for r in caplog.records] == [
+            f"store {db} is read-only ({reason}): opened with mode=ro; serving reads, refusing writes,"
+            " looking again every 10 s"
+        ]
+        caplog.clear()
         before = _files(db)
         assert store.count_observations() == 2 and store.count_observations(labelled=True) == 1
         assert store.model_blob(1) == b"blob" and store.active_version() == 1
@@ -458,8 +464,12 @@ def test_opened_read_only_serves_reads_refuses_writes_and_recovers(
             store.require_writable()
         assert store.read_only == reason
         clock.now += 0.1  # exactly probe_every_s after the open
-        store.require_writable()
+        with caplog.at_level(logging.WARNING, logger="service.store"):
+            store.require_writable()
         assert store.read_only is None
+        assert [r.getMessage() for r in caplog.records] == [
+            f"store {db} is writable again (was: {reason}): writes resume"
+        ]
         assert store.pragma("query_only") == 0  # this thread's reader was reopened as a normal one
         assert store.pragmas() == WriterPragmas(journal_mode="wal", synchronous="FULL")
         assert store.add_observations([_new()]) == [3]
@@ -468,7 +478,9 @@ def test_opened_read_only_serves_reads_refuses_writes_and_recovers(
         store.close()
 
 
-def test_a_store_that_turns_read_only_and_back_while_running(tmp_path: Path, denied: _Denied, clock: _Clock) -> None:
+def test_a_store_that_turns_read_only_and_back_while_running(
+    tmp_path: Path, denied: _Denied, clock: _Clock, caplog: pytest.LogCaptureFixture
+) -> None:
     db = tmp_path / "live.db"
     store = Store(db, probe_every_s=10.0)
     try:
@@ -478,8 +490,15 @@ def test_a_store_that_turns_read_only_and_back_while_running(tmp_path: Path, den
         store.check_writable()  # no look due yet: still writable
         assert store.read_only is None
         clock.now += 1.0
-        with pytest.raises(StoreReadOnlyError):
-            store.check_writable()
+        with caplog.at_level(logging.WARNING, logger="service.store"):
+            with pytest.raises(StoreReadOnlyError):
+                store.check_writable()
+            clock.now += 10.0
+            with pytest.raises(StoreReadOnlyError):
+                store.check_writable()  # still unwritable: no second warning
+        assert [r.getMessage() for r in caplog.records] == [
+            f"store {db} became read-only ({_not_writable(db)}): serving reads, refusing writes"
+        ]
         assert store.read_only == _not_writable(db)
         assert store.count_observations() == 1
         denied.paths.clear()
@@ -540,3 +559,40 @@ def test_an_unwritable_file_that_is_not_a_store_cannot_be_read_either(tmp_path: 
     assert "mode=ro: file is not a database" in message
     assert "immutable=1: file is not a database" in message
     assert message.endswith(f" ({db} is not writable: read-only file or file system?)")
+
+
+def test_an_unwritable_file_with_committed_rows_in_its_wal_is_not_opened_immutable(
+    tmp_path: Path, denied: _Denied
+) -> None:
+    db = tmp_path / "w.db"
+    db.write_bytes(b"not sqlite " * 200)
+    (tmp_path / "w.db-wal").write_bytes(b"x" * 64)
+    denied.paths.add(db)
+    with pytest.raises(StoreOpenError) as exc:
+        Store(db)
+    assert "mode=ro: file is not a database; " in str(exc.value)
+    assert "immutable=1: not used, the -wal file holds committed rows the main file lacks" in str(exc.value)
+
+
+def test_an_unwritable_sqlite_file_that_is_not_a_bearloc_store_is_refused(tmp_path: Path, denied: _Denied) -> None:
+    db = tmp_path / "other.db"
+    conn = sqlite3.connect(db)
+    conn.execute("CREATE TABLE t (x)")
+    conn.commit()
+    conn.close()
+    denied.paths.add(db)
+    with pytest.raises(StoreOpenError) as exc:
+        Store(db)
+    assert "mode=ro: no such table: state; immutable=1: no such table: state" in str(exc.value)
+
+
+def test_read_connections_of_ended_threads_are_closed(store: Store) -> None:
+    store.add_observations([_new()])
+    counts: list[int] = []
+    for _ in range(3):
+        worker = threading.Thread(target=lambda: counts.append(store.count_observations()))
+        worker.start()
+        worker.join()
+    assert counts == [1, 1, 1]
+    assert store.count_observations() == 1
+    assert len(store._db._readers) == 1  # only this thread's: each ended thread's was closed
