@@ -1,14 +1,11 @@
-"""The service's use cases: both front doors (REST and zenoh) call only these.
+"""One site's use cases: both front doors (REST and zenoh) call only these.
 
-The engine is a facade over parts with one job each: :class:`~service.localize.Localizer`
-(answers from the active snapshot), :class:`~service.training.Trainer` (a new
-version from the store), :class:`~service.online.OnlineUpdates` (labelled
-observations folded into the active model, published as snapshots),
-:class:`~service.retraining.Retrainer` (background training),
-:class:`~service.versions.Versions` (stored models) and
-:class:`~service.robots.RobotTable`.  It holds the one mutable reference every
-query reads without a lock: the active :class:`Localizer`, whose snapshot is
-immutable; training, activation and online updates swap it whole.
+A facade over parts with one job each: :class:`~service.localize.Localizer` (answers from the active
+snapshot), :class:`~service.training.Trainer` (a new version from the store),
+:class:`~service.online.OnlineUpdates` (labelled observations folded in, published as snapshots),
+:class:`~service.retraining.Retrainer` (background training), :class:`~service.versions.Versions`
+(stored models) and :class:`~service.robots.RobotTable`.  It holds the one mutable reference every query
+reads without a lock: the active :class:`Localizer`, whose snapshot is immutable and swapped whole.
 
 Model versions and online updates: a trained version ``v`` records the id of
 the newest observation it saw (its *watermark*); the active model is "version
@@ -80,6 +77,7 @@ class Engine:
         """Restore the active model (version + replayed observations) and the robot table; start publishing."""
         self._robots.restore((r.robot_id, r.last_seen, r.n_observations) for r in self.store.robot_summaries())
         self._trained_through = self._versions.trained_through()
+        self.telemetry.set_model_version(self.site.id, 0)
         active = self.store.active_version()
         if active is not None:
             with self._online.lock:
@@ -275,7 +273,7 @@ class Engine:
         """Make ``snap`` the active model after replaying observations newer than its watermark (write lock held)."""
         snap = self._online.install(snap, self._trainer.labelled_chunks(after_id=snap.watermark))
         self._swap(snap)
-        self.telemetry.set_model_version(snap.version)
+        self.telemetry.set_model_version(self.site.id, snap.version)
         self._emit("model", model_info(snap.version, snap.meta, active=True))
 
     def _swap(self, snap: Snapshot) -> None:

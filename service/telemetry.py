@@ -117,7 +117,9 @@ class Telemetry:
         self._query_latency = GroupedHistogram(
             "bearloc_zenoh_query_duration_seconds", "zenoh query latency, seconds", "key", LATENCY_BUCKETS, r
         )
-        self._model_version = Gauge("bearloc_model_version", "active model version (0 = none)", registry=r)
+        self._model_version = Gauge(
+            "bearloc_model_version", "active model version of each site (0 = none)", ["site"], registry=r
+        )
         self._request_children: dict[tuple[str, str, int], tuple[Any, Any]] = {}
         self._query_counters: dict[tuple[str, bool], Any] = {}
         self._snapshots = Counter(
@@ -158,9 +160,9 @@ class Telemetry:
         counter.inc(n)
         self._query_latency.observe(key, seconds, n)
 
-    def set_model_version(self, version: int) -> None:
-        """The active model version is now ``version`` (0 when none)."""
-        self._model_version.set(version)
+    def set_model_version(self, site: str, version: int) -> None:
+        """The active model version of ``site`` is now ``version`` (0 when none)."""
+        self._model_version.labels(site=site).set(version)
 
     def count_snapshot(self) -> None:
         """A new snapshot was published."""

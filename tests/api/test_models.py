@@ -42,7 +42,7 @@ def test_version_life_cycle(client: httpx.Client) -> None:
     assert [m["version"] for m in client.get("/models").json()["models"]] == [1]
     assert client.post("/models/rollback").status_code == 409  # nothing earlier left
     metrics = client.get("/metrics").text
-    assert "bearloc_model_version 1.0" in metrics
+    assert 'bearloc_model_version{site="paper"} 1.0' in metrics
 
 
 def test_report(tclient: httpx.Client) -> None:

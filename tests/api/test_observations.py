@@ -71,7 +71,7 @@ def test_metrics_count_requests_ingest_and_model(client: httpx.Client) -> None:
     assert 'bearloc_http_requests_total{method="POST",route="/observations",status="202"} 1.0' in text
     assert 'bearloc_http_requests_total{method="GET",route="/models/{version}/report",status="404"} 1.0' in text
     assert 'bearloc_http_request_duration_seconds_count{method="POST",route="/observations"} 1.0' in text
-    assert "bearloc_model_version 0.0" in text
+    assert 'bearloc_model_version{site="paper"} 0.0' in text
 
 
 def test_openapi_documents_the_hand_parsed_bodies(client: httpx.Client) -> None:
