@@ -9,6 +9,7 @@ so, when it is absent.
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
@@ -35,7 +36,9 @@ def test_docker_compose_config_accepts_the_file() -> None:
     assert out.returncode == 0, out.stderr
     resolved = yaml.safe_load(out.stdout)
     services = resolved["services"]
-    assert set(services) == {"router", "service", "trainer", "robot-survey", "robot-localize"}
+    assert set(services) == {
+        "router", "service", "trainer", "robot-survey", "robot-localize", "robot-lab-survey", "robot-lab-localize",
+    }  # fmt: skip
     assert services["router"]["image"].startswith("eclipse/zenoh:")
     assert services["service"]["build"]["dockerfile"] == "docker/Dockerfile"
     # long syntax ({target: 8000, ...}), or "HOST_IP:PUBLISHED:TARGET/tcp" with a host ip (BEARLOC_BIND)
@@ -45,10 +48,31 @@ def test_docker_compose_config_accepts_the_file() -> None:
     ]
     assert 8000 in targets
     assert any(v["target"] == "/data" and v["type"] == "volume" for v in _volumes(services["service"]))
-    for name in ("robot-survey", "robot-localize"):
+    for name in ("robot-survey", "robot-localize", "robot-lab-survey", "robot-lab-localize"):
         command = services[name]["command"]
         assert command[command.index("--connect") + 1] == "tcp/router:7447"
     assert services["service"]["environment"]["BEARLOC_ZENOH__CONNECT"] == '["tcp/router:7447"]'
+    # the lab: its document mounted into the service (docker/sites/), served by BEARLOC_SITES
+    mount = next(v for v in _volumes(services["service"]) if v["target"] == "/etc/bearloc/sites")
+    assert mount["type"] == "bind" and Path(mount["source"]).resolve() == (DOCKER / "sites").resolve()
+    assert json.loads(services["service"]["environment"]["BEARLOC_SITES"]) == ["/etc/bearloc/sites/lab.json"]
+    for name, role in (("robot-lab-survey", "survey"), ("robot-lab-localize", "localize")):
+        command = services[name]["command"]
+        assert (
+            command[command.index("--site") + 1] == "lab"
+            and command[command.index("--url") + 1] == "http://service:8000"
+        )
+        assert ("--survey" in command) == (role == "survey")
+        # the robot takes the site's document from the service, so it starts once the service is healthy
+        assert services[name]["depends_on"]["service"]["condition"] == "service_healthy"
+
+
+def test_the_compose_lab_site_is_the_shipped_lab() -> None:
+    """docker/sites/lab.json, mounted into the service, is a copy of the package's lab: they must not drift."""
+    mounted = json.loads((DOCKER / "sites" / "lab.json").read_text())
+    shipped = json.loads((REPO / "service" / "core" / "sites" / "lab.json").read_text())
+    assert mounted == shipped
+    assert mounted["id"] == "lab"
 
 
 def _volumes(service: dict[str, object]) -> list[dict[str, str]]:
