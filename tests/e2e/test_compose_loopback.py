@@ -5,8 +5,10 @@ from ``docker/zenoh-router.json5`` (only its listen endpoint moved to a free
 loopback port).  The service, trainer and robot commands are read from
 ``docker/compose.yaml`` and run as subprocesses with the compose hostnames
 (``router``, ``service``) replaced by 127.0.0.1 and free ports, and ``/data``
-by a temporary folder.  Every zenoh session is a *client* of the router, as in
+by a temporary folder (the lab's site document stays where compose mounts it
+from, ``docker/sites/``).  Every zenoh session is a *client* of the router, as in
 compose, so the only way an estimate can reach a robot is through the router.
+Both sites run: the paper's room (r1 surveys, r2 localizes) and the lab (r3, r4).
 """
 
 from __future__ import annotations
@@ -29,6 +31,16 @@ from service.core.world import paper_world
 from tests.e2e.harness import DEADLINE_S, REPO, child_env, free_port, start_service_process, wait_for
 
 DOCKER = REPO / "docker"
+#: the compose services of the robots: (site, robot id, role)
+ROBOTS = {
+    "robot-survey": ("paper", "r1", "survey"),
+    "robot-localize": ("paper", "r2", "localize"),
+    "robot-lab-survey": ("lab", "r3", "survey"),
+    "robot-lab-localize": ("lab", "r4", "localize"),
+}
+SITES = ("paper", "lab")
+#: where compose mounts docker/sites/ in the service container
+SITES_MOUNT = "/etc/bearloc/sites/"
 ROBOT_LINE = re.compile(
     # a status line may end in a warning after the model (e.g. "WARNING model v5 leaves 7 cells uncovered ...")
     r"^(?P<id>\S+) \[(?P<role>\w+)\] sent (?P<sent>\d+) estimates (?P<est>\d+) .*? model (?P<model>\S+)"
@@ -56,6 +68,7 @@ def localise(value: str, ports: dict[str, int], data: Path) -> str:
     """A compose value with the container names and paths mapped onto loopback and ``data``."""
     value = value.replace("router:7447", f"127.0.0.1:{ports['router']}")
     value = value.replace("service:8000", f"127.0.0.1:{ports['api']}")
+    value = value.replace(SITES_MOUNT, f"{DOCKER / 'sites'}/")
     return value.replace("/data/", f"{data}/")
 
 
@@ -105,7 +118,7 @@ def test_estimates_flow_from_robots_through_the_router_to_the_service_and_back(t
         )
         try:
             outputs: dict[str, Lines] = {}
-            for name in ("trainer", "robot-survey", "robot-localize"):
+            for name in ("trainer", *ROBOTS):
                 proc = subprocess.Popen(
                     argv(services[name]["command"], ports, tmp_path),
                     env=child_env(), cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
@@ -113,19 +126,27 @@ def test_estimates_flow_from_robots_through_the_router_to_the_service_and_back(t
                 procs.append(proc)
                 outputs[name] = Lines(proc)
 
-            def localizer_got_estimates() -> dict[str, str] | None:
-                status = outputs["robot-localize"].robot_status()
-                return status if status and int(status["est"]) > 0 and status["model"] != "-" else None
+            def localizers_got_estimates() -> dict[str, dict[str, str] | None] | None:
+                out = {}
+                for name, (_, _, role) in ROBOTS.items():
+                    status = outputs[name].robot_status()
+                    if role == "localize" and not (status and int(status["est"]) > 0 and status["model"] != "-"):
+                        return None
+                    out[name] = status
+                return out
 
-            status = wait_for(localizer_got_estimates, "estimates reach the localizing robot", deadline_s=90)
-            assert status["id"] == "r2" and status["role"] == "localize"
-            survey = outputs["robot-survey"].robot_status()
-            assert survey is not None and survey["id"] == "r1" and int(survey["sent"]) > 0
+            statuses = wait_for(localizers_got_estimates, "estimates reach both localizing robots", deadline_s=150)
+            for name, (_, robot_id, role) in ROBOTS.items():
+                status = statuses[name]
+                assert status is not None and status["id"] == robot_id and status["role"] == role, (name, status)
+                assert int(status["sent"]) > 0
 
-            with HttpClient(url) as http:
-                robots = {r.robot_id: r for r in http.robots().robots}
-                assert robots["r1"].alive and robots["r2"].alive  # liveliness tokens seen through the router
-                assert http.models().active is not None
+            for site in SITES:
+                with HttpClient(url, site=site) as http:
+                    robots = {r.robot_id: r for r in http.robots().robots}
+                    for robot_id in (r for s, r, _ in ROBOTS.values() if s == site):
+                        assert robots[robot_id].alive, (site, robot_id)  # liveliness tokens seen through the router
+                    assert http.models().active is not None, site
             # a query through the router gets the same answer as over HTTP
             world = paper_world()
             bearings = [float(v) for v in world.bearings(world.cell_centres()[6])]
@@ -134,7 +155,7 @@ def test_estimates_flow_from_robots_through_the_router_to_the_service_and_back(t
         finally:
             codes = [stop_process(p, DEADLINE_S, sig=signal.SIGINT) for p in procs]
             service_code = stop_process(service, DEADLINE_S)
-    assert codes == [0, 0, 0], "\n".join(f"--- {n}\n" + "\n".join(o.lines[-20:]) for n, o in outputs.items())
+    assert codes == [0] * len(procs), "\n".join(f"--- {n}\n" + "\n".join(o.lines[-20:]) for n, o in outputs.items())
     # uvicorn shuts down gracefully on SIGTERM, then re-raises the signal, so a clean stop reads -SIGTERM
     assert service_code in (0, -signal.SIGTERM)
     assert "Traceback" not in (tmp_path / "svc.log").read_text()
