@@ -128,14 +128,16 @@ class Sites:
                 return existing, False
             self.main.require_writable()
             file = self._file_of(site.id)
-            engine = self._open(site, file)
+            _remove_files(self.main.path.parent / file)  # left by a removal that crashed before deleting them
+            engine = self._open(site, file, publish=False)
             try:
                 self.main.add_site(site.id, site.to_document(), file)
+                if self._started:
+                    engine.start()
             except BaseException:
                 self._drop(engine)
                 raise
-            if self._started:
-                engine.start()
+            self._publish(engine)  # visible only once registered and started
             return engine, True
 
     def remove(self, site_id: str, *, purge: bool) -> None:
@@ -156,8 +158,7 @@ class Sites:
             self.main.delete_site(site_id)
             path = engine.store.path
             self._drop(engine)
-        for suffix in ("", "-wal", "-shm"):
-            Path(f"{path}{suffix}").unlink(missing_ok=True)
+            _remove_files(path)
 
     # -- internals --------------------------------------------------------------------------
 
@@ -185,7 +186,8 @@ class Sites:
         """Where a site's data lives, relative to the main store's folder."""
         return f"{self.main.path.stem}.sites/{site_id}.db"
 
-    def _open(self, site: Site, file: str) -> Engine:
+    def _open(self, site: Site, file: str, *, publish: bool = True) -> Engine:
+        """The engine of ``site`` over its store file (``""``: the main store); served at once when ``publish``."""
         if file:
             s = self.settings.store
             store = Store(self.main.path.parent / file, synchronous=s.synchronous, busy_timeout_ms=s.busy_timeout_ms)
@@ -194,14 +196,24 @@ class Sites:
         engine = Engine(store, self.settings, self.telemetry, site=site)
         for fn in self._listeners:
             engine.add_listener(fn)
-        self._engines = {**self._engines, site.id: engine}  # one reference swap: readers never lock
+        if publish:
+            self._publish(engine)
         return engine
+
+    def _publish(self, engine: Engine) -> None:
+        self._engines = {**self._engines, engine.site.id: engine}  # one reference swap: readers never lock
 
     def _drop(self, engine: Engine) -> None:
         self._engines = {k: e for k, e in self._engines.items() if e is not engine}
         engine.close()
         if engine.store is not self.main:
             engine.store.close()
+
+
+def _remove_files(path: Path) -> None:
+    """Delete a site's SQLite file and its WAL and shared-memory files (those that exist)."""
+    for suffix in ("", "-wal", "-shm"):
+        Path(f"{path}{suffix}").unlink(missing_ok=True)
 
 
 def _configured(entry: str | dict[str, Any]) -> Site:

@@ -39,7 +39,7 @@ def _taken_port() -> Iterator[int]:
 @pytest.mark.parametrize(
     ("args", "says"),
     [
-        (["--world", "nope", "--no-zenoh"], "unknown world preset 'nope'"),
+        (["--default-site", "nope", "--no-zenoh"], "default_site 'nope' is not a site"),
         (["--log-level", "bogus", "--no-zenoh"], "log_level"),
         (["--zenoh-listen", "garbage"], "cannot open the zenoh session on ['garbage']"),
     ],

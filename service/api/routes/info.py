@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from typing import Annotated
 
-from fastapi import APIRouter, Depends, Response
+from fastapi import APIRouter, Depends, Request, Response
 
 from service import wire
 from service.api.deps import get_engine, json_response
@@ -49,24 +49,28 @@ async def healthz() -> dict[str, str]:
     responses={503: {"description": "not ready: the store is read-only or unavailable (the body says which)"}},
     summary="Readiness: the store answers; says whether a model is active",
 )
-def readyz(engine: EngineDep) -> Response:
-    """200 when the store answers (ingest works), 503 otherwise; ``model_version`` is null until a model is active.
+def readyz(request: Request, engine: EngineDep) -> Response:
+    """200 when every site's store answers (ingest works), 503 otherwise; ``model_version`` (the default site's)
+    is null until a model is active.
 
     A read-only store (file, folder or file system not writable) is 503 with an
-    ``error`` starting ``store read-only:`` while reads are still served; it
-    turns 200 by itself once the file can be written again.
+    ``error`` starting ``store read-only:`` (naming the site when it is not the
+    default one) while reads are still served; it turns 200 by itself once the
+    file can be written again.
     """
-    try:
-        engine.store.max_observation_id()
-        engine.store.check_writable()
-    except StoreReadOnlyError as exc:
-        snap = engine.snapshot
-        serving = "no model active" if snap is None else f"serving reads from model version {snap.version}"
-        reply = wire.ErrorReply(error=f"store read-only: {exc}; {serving}", field="store", status=503)
-        return json_response(reply, status_code=503)
-    except StoreUnavailableError as exc:  # any other store failure means "not ready", with its reason
-        reply = wire.ErrorReply(error=exc.message, field="store", status=503)
-        return json_response(reply, status_code=503)
+    for site in request.app.state.runtime.sites:
+        which = "" if site is engine else f" of site {site.site.id!r}"
+        try:
+            site.store.max_observation_id()
+            site.store.check_writable()
+        except StoreReadOnlyError as exc:
+            snap = site.snapshot
+            serving = "no model active" if snap is None else f"serving reads from model version {snap.version}"
+            reply = wire.ErrorReply(error=f"store read-only{which}: {exc}; {serving}", field="store", status=503)
+            return json_response(reply, status_code=503)
+        except StoreUnavailableError as exc:  # any other store failure means "not ready", with its reason
+            reply = wire.ErrorReply(error=exc.message + which, field="store", status=503)
+            return json_response(reply, status_code=503)
     snap = engine.snapshot
     body = {"ready": True, "model_version": None if snap is None else snap.version}
     return Response(content=json.dumps(body), media_type="application/json")
