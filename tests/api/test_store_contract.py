@@ -39,6 +39,7 @@ from service.store import (
 from service.store import access as store_access
 from service.store import connections as store_connections
 from service.store import repository as store_repository
+from service.store.schema import bearings_complete, encode_bearings
 
 _REAL_ACCESS = os.access
 
@@ -596,3 +597,60 @@ def test_read_connections_of_ended_threads_are_closed(store: Store) -> None:
     assert counts == [1, 1, 1]
     assert store.count_observations() == 1
     assert len(store._db._readers) == 1  # only this thread's: each ended thread's was closed
+
+
+def test_list_observations_default_limit_is_100(store: Store) -> None:
+    store.add_observations([_new() for _ in range(101)])
+    got = store.list_observations()
+    assert len(got) == 100 and got[0].id == 101 and got[-1].id == 2
+
+
+def test_bearings_complete_refuses_what_is_not_a_blob_of_float64() -> None:
+    assert bearings_complete(None) == 0
+    assert bearings_complete(b"\x00" * 7) == 0
+    assert bearings_complete(b"\x00" * 9) == 0
+    assert bearings_complete(encode_bearings(np.array([0.1, 0.2]))) == 1
+    assert bearings_complete(encode_bearings(np.array([0.1, np.nan]))) == 0
+    assert bearings_complete(b"") == 1  # no bearing is unseen
+
+
+def test_pragma_failures_and_odd_values(store: Store, monkeypatch: pytest.MonkeyPatch) -> None:
+    assert store.pragma("no_such_pragma") is None  # SQLite answers an unknown pragma with no row
+
+    class FakeWriter:
+        def __init__(self, level: int | None) -> None:
+            self.level = level
+
+        def execute(self, sql: str) -> Any:
+            if self.level is None:
+                raise sqlite3.OperationalError("boom")
+            return SimpleNamespace(fetchone=lambda: ("wal",) if "journal" in sql else (self.level,))
+
+        def close(self) -> None:
+            pass
+
+    real = store._db._writer
+    try:
+        monkeypatch.setattr(store._db, "_writer", FakeWriter(7))
+        assert store.pragmas() == WriterPragmas(journal_mode="wal", synchronous="7")
+        monkeypatch.setattr(store._db, "_writer", FakeWriter(1))
+        assert store.pragmas() == WriterPragmas(journal_mode="wal", synchronous="NORMAL")
+        monkeypatch.setattr(store._db, "_writer", FakeWriter(None))
+        with pytest.raises(StoreUnavailableError) as exc:
+            store.pragmas()
+        assert exc.value.reason == "boom"
+    finally:
+        monkeypatch.setattr(store._db, "_writer", real)
+
+
+def test_an_empty_sqlite_message_is_replaced_by_the_error_class() -> None:
+    assert StoreUnavailableError.from_sqlite(sqlite3.OperationalError()).reason == "OperationalError"
+    assert StoreUnavailableError.from_sqlite(sqlite3.DatabaseError("x y")).reason == "x y"
+
+
+def test_describe_unwritable_when_statvfs_fails(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    def fail(p: Any) -> Any:
+        raise OSError("no statvfs here")
+
+    monkeypatch.setattr(store_access.os, "statvfs", fail)
+    assert store_access.describe_unwritable(tmp_path / "f.db") == _not_writable(tmp_path / "f.db")
