@@ -3,22 +3,15 @@
 What it does, as subprocesses it owns (each in its own session, so a Ctrl-C
 reaches only this orchestrator, which then stops them in order):
 
-1. starts the service (``python -m service``: REST on 127.0.0.1, embedded
-   SQLite in a fresh demo database, a zenoh peer listening on tcp/127.0.0.1)
-   serving two *sites*: the paper's room (its default site) and a second room
-   of another shape, the shipped 6 x 4 m lab (``--site FILE`` serves others
-   instead);
-2. starts, in each site, a *survey* robot (it sends its true position: online
-   training data), which fetches its site's document from the service;
+1. starts the service (REST on 127.0.0.1, a fresh SQLite demo database, a zenoh peer on tcp/127.0.0.1)
+   serving two *sites*: the paper's room (the default) and the shipped 6 x 4 m lab (``--site FILE``: others);
+2. starts, in each site, a *survey* robot (it sends its true position: online training data);
 3. once a site's survey has stored ``--train-at`` labelled observations, trains
    that site's first model (``POST /sites/{site}/models/train``), then starts a
    *localizing* robot there (bearings only);
-4. retrains each site every ``--retrain-every`` seconds while survey data keeps
-   coming, and prints a status line per site every ``--every`` seconds:
-   observations ingested, model version, each robot's recent accuracy (share of
-   its newest 100 estimates in its true cell, judged by the robot itself, which
-   knows where it is), and a warning while the active model leaves cells
-   uncovered (too few labelled observations there to predict them);
+4. retrains each site every ``--retrain-every`` seconds, and prints a status line per site every ``--every``
+   seconds: observations, model version, each robot's recent accuracy (share of its newest 100 estimates in
+   its true cell, judged by the robot, which knows where it is), a warning while cells are uncovered;
 5. on Ctrl-C, SIGTERM, or after ``--seconds`` (env ``DEMO_SECONDS``) stops the
    robots (SIGTERM: each prints its final score), then the service, and prints
    a summary table with each robot's site and each site's model.
@@ -32,34 +25,27 @@ a site added later is found) once that site has ``--train-at`` observations.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import os
 import signal
-import socket
 import subprocess
 import sys
 import threading
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 from types import FrameType
-from typing import IO, Any
+from typing import IO
 
 from client.errors import BearlocClientError
 from client.http import HttpClient
-from client.local import free_port
 from service import wire
-from service.core.errors import BearlocError
-from service.core.site import load_site_file
+from service.demo_children import Child, pick_port, robot_table, stop_line, stopped_cleanly
+from service.demo_options import add_arguments
+from service.demo_sites import PAPER_SITE, SiteRun, coverage_warning, demo_sites
 
-#: the site the service serves without ``--site`` (its default site, the paper's room)
-PAPER_SITE = "paper"
 #: the second room the demo serves unless ``--site`` names others: shipped with the package
 LAB_SITE_FILE = Path(__file__).parent / "core" / "sites" / "lab.json"
-#: how long each child gets to stop after SIGINT/SIGTERM before it is killed, seconds
-STOP_TIMEOUT_S = 15.0
 #: seconds between the status loop's polls of each site's robots (training and localizers wait on them)
 POLL_S = 0.5
 #: how long one training may take (the graph and the SOM of a big site on a busy machine), seconds
@@ -68,118 +54,8 @@ TRAIN_TIMEOUT_S = 120.0
 SITES_EVERY_S = 5.0
 
 
-def coverage_warning(model: wire.ModelInfo) -> str | None:
-    """``WARNING model vN leaves K of its cells uncovered ...`` when ``model`` cannot predict some cells, else
-    ``None``: a robot in such a cell is always localized somewhere else, whatever the held-out accuracy says."""
-    if not model.uncovered:
-        return None
-    cells = ", ".join(map(str, model.uncovered[:10])) + (", ..." if len(model.uncovered) > 10 else "")
-    share = "" if model.coverage is None else f", coverage {100 * model.coverage:.1f}%"
-    return (
-        f"WARNING model v{model.version} leaves {len(model.uncovered)} cells uncovered ({cells}{share}): "
-        "estimates never land there"
-    )
-
-
 def _log(started: float, message: str) -> None:
     print(f"[{time.monotonic() - started:5.0f}s] {message}", flush=True)
-
-
-def _port_is_free(port: int) -> bool:
-    with socket.socket() as s:
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-    return True
-
-
-def pick_port(wanted: int) -> int:
-    """``wanted`` when it is free on 127.0.0.1, otherwise any free port (``0`` also means any)."""
-    return wanted if wanted and _port_is_free(wanted) else free_port()
-
-
-@dataclass
-class Child:
-    """A subprocess the demo started, the site it works in (robots), and the newest JSON status line it printed."""
-
-    name: str
-    role: str
-    proc: subprocess.Popen[str]
-    site: str | None = None
-    report: dict[str, Any] = field(default_factory=dict)
-    reader: threading.Thread | None = None
-
-    def follow(self, passthrough: IO[str] | None) -> None:
-        """Read the child's stdout in a thread: JSON lines become ``report``, anything else is passed through."""
-
-        def read() -> None:
-            assert self.proc.stdout is not None
-            for line in self.proc.stdout:
-                try:
-                    doc = json.loads(line)
-                except ValueError:
-                    doc = None
-                if isinstance(doc, dict):
-                    self.report = doc
-                elif passthrough is not None and line.strip():
-                    print(f"  {self.name}: {line.rstrip()}", file=passthrough, flush=True)
-
-        self.reader = threading.Thread(target=read, name=f"demo-read-{self.name}", daemon=True)
-        self.reader.start()
-
-    def stop(self, sig: int | None = signal.SIGINT, timeout: float = STOP_TIMEOUT_S) -> int:
-        """Signal the child (once: ``sig=None`` when it was already signalled), wait, kill it after ``timeout``.
-
-        A second signal must not follow the first: Python restores the default
-        handlers while it finalises, so a late second SIGINT would kill a child
-        that is already exiting cleanly.  Returns the exit status.
-        """
-        if self.proc.poll() is None:
-            if sig is not None:
-                self.proc.send_signal(sig)
-            try:
-                self.proc.wait(timeout=timeout)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        if self.reader is not None:
-            self.reader.join(timeout=5)
-        return int(self.proc.returncode)
-
-
-@dataclass
-class SiteRun:
-    """One site's share of the demo: its robots' numbering, its training clock, its newest model and counts.
-
-    Attributes:
-        id: the site id (its routes are ``/sites/{id}/...``).
-        number: 1-based position among the demo's sites; its robots are ``s{number}`` (survey) and
-            ``l{number}`` (localizing), so robot ids stay unique across sites in the summary and the pid lines.
-        last_train: monotonic time the last training attempt ended (0: none yet); the next waits from there.
-        last_model: the newest model the demo trained here, as ``GET /sites/{id}/models`` describes it.
-        n_observations: observations of the site's robots, from the last poll.
-        localizers_started: whether its localizing robot was started (after its first model).
-        training: the thread of its training in flight, if any (:meth:`Demo.train`).
-    """
-
-    id: str
-    number: int
-    last_train: float = 0.0
-    last_model: wire.ModelInfo | None = None
-    n_observations: int = 0
-    localizers_started: bool = False
-    training: threading.Thread | None = field(default=None, repr=False)
-
-    @property
-    def survey_id(self) -> str:
-        """The id of the site's survey robot."""
-        return f"s{self.number}"
-
-    @property
-    def localize_id(self) -> str:
-        """The id of the site's localizing robot."""
-        return f"l{self.number}"
 
 
 class Demo:
@@ -498,28 +374,7 @@ class Demo:
     def summary(self, codes: Sequence[tuple[str, int]]) -> str:
         """The closing table: per robot its site, role, sent, estimates, accuracy, mean error; then each site's
         model and observations; the exit statuses last."""
-        rows = [("robot", "site", "role", "sent", "estimates", "accuracy", "last 100", "mean error", "model")]
-        for c in self.children:
-            if c.role == "service":
-                continue
-            r = c.report
-            acc, recent, err = r.get("accuracy"), r.get("recent_accuracy"), r.get("mean_error_m")
-            rows.append(
-                (
-                    c.name,
-                    c.site or "-",
-                    c.role,
-                    str(r.get("sent", 0)),
-                    str(r.get("estimates", 0)),
-                    "-" if acc is None else f"{100 * acc:.1f}%",
-                    "-" if recent is None else f"{100 * recent:.1f}%",
-                    "-" if err is None else f"{err:.2f} m",
-                    "-" if r.get("model_version") is None else f"v{r['model_version']}",
-                )
-            )
-        widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
-        lines = ["  ".join(cell.ljust(w) for cell, w in zip(row, widths, strict=True)).rstrip() for row in rows]
-        lines.insert(1, "  ".join("-" * w for w in widths))
+        lines = robot_table(self.children)
         lines.append("")
         for run in self.sites.values():
             m = run.last_model
@@ -536,88 +391,8 @@ class Demo:
                 lines.append(warning)
         per_site = ", ".join(f"{run.id} {run.n_observations}" for run in self.sites.values())
         lines.append(f"observations ingested: {self.n_observations}" + (f" ({per_site})" if per_site else ""))
-        lines.append(_stop_line(codes))
+        lines.append(stop_line(codes))
         return "\n".join(lines)
-
-
-def _stopped_cleanly(code: int) -> bool:
-    """Whether a child's exit status is a clean stop: 0, or ended by the demo's own SIGTERM / SIGINT."""
-    return code in (0, -signal.SIGTERM, -signal.SIGINT)
-
-
-def _stop_line(codes: Sequence[tuple[str, int]]) -> str:
-    """The summary's last line: ``stopped cleanly: ...`` naming every process, or which ones failed and how."""
-    if not codes:  # --attach: the processes are someone else's
-        return "stopped cleanly: no processes of its own (attached)"
-    names = ", ".join(name for name, _ in codes)
-    failed = [f"{name} (exit status {code})" for name, code in codes if not _stopped_cleanly(code)]
-    return f"failed to stop cleanly: {', '.join(failed)}" if failed else f"stopped cleanly: {names}"
-
-
-def demo_sites(files: Sequence[Path]) -> list[str]:
-    """The ids of the sites in ``files``, checked before anything starts (RuntimeError saying which file and
-    why): each must parse, be no second ``paper`` or a repeated id, and place every landmark (robots simulate
-    bearings from the positions)."""
-    ids: list[str] = []
-    for path in files:
-        try:
-            site = load_site_file(path)
-        except BearlocError as e:
-            raise RuntimeError(e.message) from None
-        if site.id == PAPER_SITE or site.id in ids:
-            raise RuntimeError(f"site file {str(path)!r}: the demo already serves a site {site.id!r}")
-        if not site.placed:
-            raise RuntimeError(
-                f"site file {str(path)!r}: every landmark needs x and y for the simulated robots to walk there"
-            )
-        ids.append(site.id)
-    return ids
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """The demo's options (defaults suit a laptop)."""
-    env_seconds = os.environ.get("DEMO_SECONDS", "")
-    parser.add_argument(
-        "--seconds",
-        type=float,
-        default=float(env_seconds) if env_seconds else 0.0,
-        help="stop by itself after this many seconds (default $DEMO_SECONDS, or run until Ctrl-C)",
-    )
-    parser.add_argument("--port", type=int, default=8000, help="REST port (default 8000; a free one if taken)")
-    parser.add_argument("--zenoh-port", type=int, default=7447, help="zenoh port (default 7447; a free one if taken)")
-    parser.add_argument(
-        "--db", default="data/demo.db", help="the demo's SQLite file, emptied at start (default data/demo.db)"
-    )
-    parser.add_argument(
-        "--site",
-        dest="site_files",
-        action="append",
-        type=Path,
-        metavar="FILE",
-        default=None,
-        help="a site document (.json / .toml, every landmark placed) to serve beside the paper room, with its own "
-        "robots; repeatable (default: the shipped 6 x 4 m lab, service/core/sites/lab.json)",
-    )
-    parser.add_argument(
-        "--rate", type=float, default=10.0, help="observations per second per localizing robot (default 10)"
-    )
-    parser.add_argument("--speed", type=float, default=1.0, help="localizing robot speed, m/s (default 1.0)")
-    # A survey must cross every cell often enough (model.min_samples labelled observations in each): the lab's
-    # 96 cells of 0.5 m take a slow walker minutes, so the surveyors walk and send faster by default.
-    parser.add_argument(
-        "--survey-rate", type=float, default=30.0, help="observations per second per survey robot (default 30)"
-    )
-    parser.add_argument("--survey-speed", type=float, default=2.0, help="survey robot speed, m/s (default 2.0)")
-    parser.add_argument("--noise-deg", type=float, default=2.0, help="bearing noise std, degrees (default 2)")
-    parser.add_argument("--p-unseen", type=float, default=0.05, help="probability a landmark is unseen (default 0.05)")
-    parser.add_argument(
-        "--train-at", type=int, default=150, help="labelled observations a site needs before its first training"
-    )
-    parser.add_argument("--retrain-every", type=float, default=10.0, help="seconds between retrainings (0: never)")
-    parser.add_argument("--every", type=float, default=3.0, help="seconds between status lines (default 3)")
-    parser.add_argument(
-        "--attach", metavar="URL", default=None, help="no processes: train/report every site of this service"
-    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -658,7 +433,7 @@ def run(args: argparse.Namespace) -> int:
             codes = demo.stop_all()
     print()
     print(demo.summary(codes), flush=True)
-    return 0 if all(_stopped_cleanly(code) for _, code in codes) else 1
+    return 0 if all(stopped_cleanly(code) for _, code in codes) else 1
 
 
 def main() -> int:
