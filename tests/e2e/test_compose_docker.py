@@ -16,7 +16,8 @@
   ``docker/zenoh-router.json5``.
 
 Then ``docker-compose -f docker/compose.yaml -f <stand-in> -p <unique> up -d`` (Debian's docker-compose)
-and the checks, in order (each test also waits for what it needs, so one can run alone). Skips, saying
+and the checks, in order (each test also waits for what it needs, so one can run alone), every one for both
+sites the compose file runs (the paper's room and the lab, its document mounted from ``docker/sites/``). Skips, saying
 why, when not root, when dockerd / docker / docker-compose / debootstrap is missing, when the host Python
 is not 3.11 (the wheels' ABI), when dockerd does not answer within ``ENGINE_START_S``, or when debootstrap
 cannot reach a Debian mirror. Measured on 2 shared cores (docs/docker.md): warm (rootfs and wheelhouse
@@ -37,6 +38,7 @@ import tempfile
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -46,9 +48,10 @@ import pytest
 from client.http import HttpClient
 from client.local import free_port
 from service import wire
-from service.core.world import paper_world
+from service.core.site import load_site_file
+from service.core.world import World, paper_world
 from tests.e2e.harness import REPO, wait_for
-from tests.e2e.test_compose_loopback import ROBOT_LINE
+from tests.e2e.test_compose_loopback import ROBOT_LINE, ROBOTS, SITES
 
 pytestmark = [pytest.mark.timeout(900)]
 
@@ -59,6 +62,8 @@ BASE_IMAGE = f"bearloc-base:{RELEASE}"
 IMAGE = "bearloc:latest"
 STANDIN = REPO / "tests" / "e2e" / "compose.router-standin.yaml"
 ENGINE_START_S = 60.0
+#: the lab's data, beside the main store (/data/bearloc.db) on the same volume (service/sites.py)
+LAB_DB = "/data/bearloc.sites/lab.db"
 UP_S = 240.0  # first health: the service's start (numba kernels load from the image's cache) on a busy VM
 
 
@@ -286,9 +291,17 @@ class Deployment:
     def service_healthy(self) -> bool:
         return self.health().get("service") == "healthy"
 
-    def robots(self) -> dict[str, dict[str, Any]]:
-        doc = self.get("/robots")
+    def robots(self, site: str) -> dict[str, dict[str, Any]]:
+        doc = self.get(f"/sites/{site}/robots")
         return {r["robot_id"]: r for r in doc["robots"]} if doc else {}
+
+    def robot(self, site: str, robot_id: str) -> dict[str, Any] | None:
+        return self.robots(site).get(robot_id)
+
+    def models(self, site: str) -> dict[str, Any] | None:
+        """``GET /sites/{site}/models`` once it has an active version, else None."""
+        doc = self.get(f"/sites/{site}/models")
+        return doc if doc and doc["active"] is not None else None
 
     def logs(self, service: str) -> str:
         cmd = ["docker", "logs", self.container(service)]
@@ -334,39 +347,52 @@ def deployment() -> Iterator[Deployment]:
 def test_the_service_is_healthy_and_no_container_is_unhealthy(deployment: Deployment) -> None:
     wait_for(deployment.service_healthy, "service healthy", deadline_s=UP_S, every_s=1.0)
     health = deployment.health()
-    assert set(health) == {"router", "service", "trainer", "robot-survey", "robot-localize"}, health
+    assert set(health) == {"router", "service", "trainer", *ROBOTS}, health
     assert health["service"] == "healthy"
     # the health check is the service's alone: the other containers have none, so none reads unhealthy
     assert {k: v for k, v in health.items() if k != "service"} == dict.fromkeys(health.keys() - {"service"})
     assert "zenoh router stand-in up" in deployment.logs("router")
 
 
-def test_both_robots_are_alive_through_the_router(deployment: Deployment) -> None:
-    def both_alive() -> dict[str, dict[str, Any]] | None:
-        robots = deployment.robots()
-        return robots if all(robots.get(r, {}).get("alive") for r in ("r1", "r2")) else None
-
-    robots = wait_for(both_alive, "GET /robots shows r1 and r2 alive", deadline_s=120, every_s=1.0)
-    assert robots["r1"]["n_observations"] > 0  # the survey robot's observations are stored
+def _survey_ids(site: str) -> list[str]:
+    return [robot_id for s, robot_id, role in ROBOTS.values() if s == site and role == "survey"]
 
 
-def test_the_trainer_trains_a_model(deployment: Deployment) -> None:
-    models = wait_for(
-        lambda: (m := deployment.get("/models")) and m["active"] is not None and m,
-        "GET /models has an active version", deadline_s=180, every_s=1.0,
-    )  # fmt: skip
-    assert models["active"] in {m["version"] for m in models["models"]}
+def test_every_sites_robots_are_alive_through_the_router(deployment: Deployment) -> None:
+    for site in SITES:
+        ids = [robot_id for s, robot_id, _ in ROBOTS.values() if s == site]
+
+        def all_alive(site: str = site, ids: list[str] = ids) -> dict[str, dict[str, Any]] | None:
+            robots = deployment.robots(site)
+            return robots if all(robots.get(r, {}).get("alive") for r in ids) else None
+
+        robots = wait_for(all_alive, f"GET /sites/{site}/robots shows {ids} alive", deadline_s=120, every_s=1.0)
+        for robot_id in _survey_ids(site):
+            assert robots[robot_id]["n_observations"] > 0, (site, robot_id)  # the survey robot's data is stored
 
 
-def test_estimates_reach_the_localizing_robot(deployment: Deployment) -> None:
-    def status() -> dict[str, str] | None:
-        for line in reversed(deployment.logs("robot-localize").splitlines()):
-            if (m := ROBOT_LINE.match(line.strip())) and int(m["est"]) > 0 and m["model"] != "-":
-                return m.groupdict()
-        return None
+def test_the_trainer_trains_a_model_in_every_site(deployment: Deployment) -> None:
+    for site in SITES:
+        models = wait_for(
+            partial(deployment.models, site), f"GET /sites/{site}/models has an active version",
+            deadline_s=180, every_s=1.0,
+        )  # fmt: skip
+        assert models["active"] in {m["version"] for m in models["models"]}, site
 
-    line = wait_for(status, "the localizing robot's status line counts estimates", deadline_s=180, every_s=2.0)
-    assert line["id"] == "r2" and line["role"] == "localize"
+
+def test_estimates_reach_every_localizing_robot(deployment: Deployment) -> None:
+    for service, (site, robot_id, role) in ROBOTS.items():
+        if role != "localize":
+            continue
+
+        def status(service: str = service) -> dict[str, str] | None:
+            for line in reversed(deployment.logs(service).splitlines()):
+                if (m := ROBOT_LINE.match(line.strip())) and int(m["est"]) > 0 and m["model"] != "-":
+                    return m.groupdict()
+            return None
+
+        line = wait_for(status, f"{robot_id}'s ({site}) status line counts estimates", deadline_s=180, every_s=2.0)
+        assert line["id"] == robot_id and line["role"] == "localize"
 
 
 def test_the_dashboard_and_the_api_docs_answer_on_the_published_port(deployment: Deployment) -> None:
@@ -376,21 +402,37 @@ def test_the_dashboard_and_the_api_docs_answer_on_the_published_port(deployment:
     assert "bearloc" in httpx.get(deployment.url + "/", timeout=10.0).text.lower()
 
 
-def test_down_then_up_keeps_the_data_volume(deployment: Deployment) -> None:
-    models = wait_for(lambda: (m := deployment.get("/models")) and m["active"] is not None and m, "a model")
-    before = wait_for(lambda: (r := deployment.robots()) and r.get("r1", {}).get("n_observations") and r, "r1 data")
+def _survey_counts(deployment: Deployment) -> dict[tuple[str, str], int] | None:
+    """Each survey robot's stored observation count, once every one has some."""
+    counts = {}
+    for site in SITES:
+        robots = deployment.robots(site)
+        for robot_id in _survey_ids(site):
+            if not robots.get(robot_id, {}).get("n_observations"):
+                return None
+            counts[site, robot_id] = robots[robot_id]["n_observations"]
+    return counts
+
+
+def test_down_then_up_keeps_both_sites_data_and_models(deployment: Deployment) -> None:
+    models = {site: wait_for(partial(deployment.models, site), f"a model in {site}") for site in SITES}
+    before = wait_for(lambda: _survey_counts(deployment), "every survey robot's data")
     t0 = time.monotonic()
     deployment.compose("down", "--timeout", "5")  # no -v: the named volume stays
     assert deployment.compose("ps", "-q", timeout=60).split() == []
     deployment.compose("up", "-d")
     wait_for(deployment.service_healthy, "service healthy again after down/up", deadline_s=UP_S, every_s=1.0)
     deployment.timings["down_up_s"] = time.monotonic() - t0
-    after_models = wait_for(lambda: deployment.get("/models"), "GET /models after up")
-    # the model that was active is still stored (the trainer may have activated newer ones since)
-    assert models["active"] in {m["version"] for m in after_models["models"]}
-    assert after_models["active"] is not None and after_models["active"] >= models["active"]
-    after = deployment.robots()
-    assert after["r1"]["n_observations"] >= before["r1"]["n_observations"]
+    # the lab's data is its own file beside the main store, on the same volume
+    deployment.engine.docker("exec", deployment.container("service"), "test", "-s", LAB_DB)
+    for site in SITES:
+        after_models = wait_for(partial(deployment.models, site), f"GET /sites/{site}/models after up")
+        # the model that was active is still stored (the trainer may have activated newer ones since)
+        assert models[site]["active"] in {m["version"] for m in after_models["models"]}, site
+        assert after_models["active"] >= models[site]["active"], site
+    after = wait_for(lambda: _survey_counts(deployment), "every survey robot's data after up")
+    for key, n in before.items():
+        assert after[key] >= n, key
 
 
 def test_a_crashed_service_comes_back_by_its_restart_policy_with_nothing_acknowledged_lost(
@@ -403,15 +445,18 @@ def test_a_crashed_service_comes_back_by_its_restart_policy_with_nothing_acknowl
     by its pid, as the kernel's OOM killer would.
     """
     wait_for(deployment.service_healthy, "service healthy", deadline_s=UP_S, every_s=1.0)
-    world = paper_world()
-    cells = world.cell_centres()
-    acknowledged = 0
-    with HttpClient(deployment.url) as http:  # raises unless 2xx
-        for k in range(20):
-            vectors = [world.bearings(cells[(k + i) % len(cells)]) for i in range(10)]
-            batch = [wire.Observation(robot_id="rest-e2e", bearings=[float(v) for v in b]) for b in vectors]
-            acknowledged += http.observe(batch).accepted
-    assert acknowledged == 200
+    worlds: dict[str, World] = {"paper": paper_world(), "lab": load_site_file(REPO / "docker/sites/lab.json").world}
+    acknowledged = dict.fromkeys(SITES, 0)
+    for site in SITES:
+        world = worlds[site]
+        cells = world.cell_centres()
+        with HttpClient(deployment.url, site=site) as http:  # raises unless 2xx
+            for k in range(10):
+                vectors = [world.bearings(cells[(k + i) % len(cells)]) for i in range(10)]
+                batch = [wire.Observation(robot_id="rest-e2e", bearings=[float(v) for v in b]) for b in vectors]
+                acknowledged[site] += http.observe(batch).accepted
+    assert acknowledged == dict.fromkeys(SITES, 100)
+    models = {site: wait_for(partial(deployment.models, site), f"a model in {site}") for site in SITES}
     state = deployment.inspect("service")["State"]
     restarts = deployment.inspect("service")["RestartCount"]
     t0 = time.monotonic()
@@ -422,5 +467,8 @@ def test_a_crashed_service_comes_back_by_its_restart_policy_with_nothing_acknowl
     )  # fmt: skip
     wait_for(deployment.service_healthy, "service healthy after the crash", deadline_s=UP_S, every_s=1.0)
     deployment.timings["crash_to_healthy_s"] = time.monotonic() - t0
-    stored = wait_for(lambda: deployment.robots().get("rest-e2e"), "rest-e2e listed after the restart")
-    assert stored["n_observations"] >= acknowledged
+    for site in SITES:
+        stored = wait_for(partial(deployment.robot, site, "rest-e2e"), f"rest-e2e listed in {site} after the restart")
+        assert stored["n_observations"] >= acknowledged[site], site
+        after = wait_for(partial(deployment.models, site), f"an active model in {site} after the restart")
+        assert models[site]["active"] in {m["version"] for m in after["models"]}, site
