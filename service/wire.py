@@ -28,7 +28,24 @@ from typing import Annotated, Any, ClassVar, Literal
 import numpy as np
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, ValidationError
-from pydantic_core import ErrorDetails, InitErrorDetails, PydanticCustomError
+from pydantic_core import InitErrorDetails, PydanticCustomError
+
+# validation errors as clients read them, and the zenoh key functions: part of the one wire schema
+from service.wire_errors import errors_without_union_tags as errors_without_union_tags
+from service.wire_errors import first_complaint as first_complaint
+from service.wire_keys import DEFAULT_PREFIX as DEFAULT_PREFIX
+from service.wire_keys import distance_key as distance_key
+from service.wire_keys import estimate_key as estimate_key
+from service.wire_keys import localize_key as localize_key
+from service.wire_keys import models_key as models_key
+from service.wire_keys import observation_key as observation_key
+from service.wire_keys import observation_wildcard as observation_wildcard
+from service.wire_keys import robot_id_from_key as robot_id_from_key
+from service.wire_keys import robot_liveliness_key as robot_liveliness_key
+from service.wire_keys import robot_liveliness_wildcard as robot_liveliness_wildcard
+from service.wire_keys import service_liveliness_key as service_liveliness_key
+from service.wire_keys import site_from_key as site_from_key
+from service.wire_keys import site_prefix as site_prefix
 
 MAX_LANDMARKS = 64
 MAX_BATCH = 10_000
@@ -46,7 +63,7 @@ Bearing = Annotated[float | None, Field(allow_inf_nan=False, strict=True)]
 LandmarkId = Annotated[str, Field(pattern=ROBOT_ID_PATTERN)]
 #: bearings as an array in the site's landmark order (null = not seen), or an object by landmark id (an id
 #: left out or null = not seen); a plain pydantic-core union, so the common array costs no Python call
-#: (:func:`errors_without_union_tags` takes the union's member tags out of the error locations)
+#: (``wire_errors.errors_without_union_tags`` takes the union's member tags out of the error locations)
 BearingList = Annotated[
     Annotated[list[Bearing], Field(min_length=1, max_length=MAX_LANDMARKS)]
     | Annotated[dict[LandmarkId, Bearing], Field(min_length=1, max_length=MAX_LANDMARKS)],
@@ -57,30 +74,6 @@ BearingList = Annotated[
         )
     ),
 ]
-_UNION_TAGS = ("list[", "dict[")
-
-
-def errors_without_union_tags(err: ValidationError) -> list[ErrorDetails]:
-    """``err.errors()`` as a client should see them: a bearings union's complaints located at ``bearings.i``
-    (or ``bearings.<id>``), only those of the form that was sent (an array's, or an object's), one "a list or an
-    object" complaint for a value that is neither."""
-    out: list[ErrorDetails] = []
-    shapes: dict[tuple[Any, ...], ErrorDetails] = {}
-    for e in err.errors(include_url=False):
-        loc = e["loc"]
-        at = next((k for k, p in enumerate(loc) if isinstance(p, str) and p.startswith(_UNION_TAGS)), None)
-        if at is None:
-            out.append(e)
-            continue
-        if e["type"] in ("list_type", "dict_type") and at == len(loc) - 1:
-            # the other form's "not a list" / "not an object": kept, once, only for a value that is neither
-            if not isinstance(e["input"], list | dict):
-                shapes.setdefault(loc[:at], {**e, "loc": loc[:at], "msg": "Input should be a list or an object"})
-            continue
-        out.append({**e, "loc": (*loc[:at], *loc[at + 1 :])})
-    return out + list(shapes.values())
-
-
 #: the bearings of one vector, either form
 Bearings = list[float | None] | dict[str, float | None]
 
@@ -221,17 +214,6 @@ class LocalizeQuery(_Bearings):
 
     #: a query carries no robot time (its estimate's ``t`` is null)
     t: ClassVar[None] = None
-
-
-def first_complaint(err: ValidationError) -> tuple[str | None, str]:
-    """``(dotted field or None, message)`` of the first complaint in ``err``, the message saying how many more
-    there are: what a one-line refusal shows."""
-    errors = errors_without_union_tags(err)
-    if not errors:
-        return None, str(err)
-    first = errors[0]
-    more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
-    return ".".join(str(p) for p in first["loc"]) or None, f"{first['msg']}{more}"
 
 
 def may_be_batch(body: bytes) -> bool:
@@ -451,75 +433,3 @@ class ErrorReply(_Model):
     error: str
     field: str | None = None
     status: int = 422
-
-
-# -- zenoh key expressions -------------------------------------------------------------
-
-DEFAULT_PREFIX = "bearloc"
-
-
-def observation_key(robot_id: str, prefix: str = DEFAULT_PREFIX) -> str:
-    """Where robot ``robot_id`` publishes its observations."""
-    return f"{prefix}/robot/{robot_id}/observation"
-
-
-def estimate_key(robot_id: str, prefix: str = DEFAULT_PREFIX) -> str:
-    """Where the service publishes estimates for robot ``robot_id``."""
-    return f"{prefix}/robot/{robot_id}/estimate"
-
-
-def robot_liveliness_key(robot_id: str, prefix: str = DEFAULT_PREFIX) -> str:
-    """The liveliness token a robot declares while it runs."""
-    return f"{prefix}/robot/{robot_id}/alive"
-
-
-def observation_wildcard(prefix: str = DEFAULT_PREFIX) -> str:
-    """Key expression matching every robot's observations."""
-    return f"{prefix}/robot/*/observation"
-
-
-def robot_liveliness_wildcard(prefix: str = DEFAULT_PREFIX) -> str:
-    """Key expression matching every robot's liveliness token."""
-    return f"{prefix}/robot/*/alive"
-
-
-def localize_key(prefix: str = DEFAULT_PREFIX) -> str:
-    """Queryable answering :class:`LocalizeQuery` / :class:`LocalizeBatch`."""
-    return f"{prefix}/localize"
-
-
-def distance_key(prefix: str = DEFAULT_PREFIX) -> str:
-    """Queryable answering :class:`DistanceQuery`."""
-    return f"{prefix}/distance"
-
-
-def models_key(prefix: str = DEFAULT_PREFIX) -> str:
-    """Queryable answering with a :class:`ModelList`."""
-    return f"{prefix}/models"
-
-
-def service_liveliness_key(prefix: str = DEFAULT_PREFIX) -> str:
-    """The liveliness token the service declares while it runs."""
-    return f"{prefix}/service/alive"
-
-
-def robot_id_from_key(key: str) -> str | None:
-    """The robot id in ``{prefix}/robot/{id}/...``, or ``None`` when the key has another shape."""
-    parts = key.split("/")
-    if len(parts) >= 4 and parts[-3] == "robot":
-        return parts[-2]
-    return None
-
-
-def site_prefix(site: str, prefix: str = DEFAULT_PREFIX) -> str:
-    """The prefix of one site's keys: ``{prefix}/sites/{site}`` (the key functions above take it as ``prefix``)."""
-    return f"{prefix}/sites/{site}"
-
-
-def site_from_key(key: str, prefix: str = DEFAULT_PREFIX) -> str | None:
-    """The site of a key under ``{prefix}/sites/{site}/...``; ``None`` for a key of the default site (no
-    ``sites/`` part)."""
-    rest = key[len(prefix) + 1 :] if key.startswith(prefix + "/") else ""
-    if rest.startswith("sites/"):
-        return rest.split("/", 2)[1]
-    return None
