@@ -36,9 +36,7 @@ import logging
 import re
 import threading
 import time
-from collections.abc import Callable, Sequence
-from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from collections.abc import Callable
 from functools import partial
 from typing import TYPE_CHECKING, Any
 
@@ -48,10 +46,11 @@ from pydantic import BaseModel
 from service import wire
 from service.channel_poll import PollingReceiver
 from service.core.errors import BearlocError, NotFoundError
-from service.localize import EstimateFields, batch_json, estimate_json
+from service.localize import batch_json
 from service.settings import ZenohSettings
 from service.zenoh_config import build_config, config_dict, redacted
-from service.zenoh_decode import RejectedInputError, decode_observations, load_json, read_localize, validate
+from service.zenoh_decode import RejectedInputError, load_json, read_localize, validate
+from service.zenoh_ingest import SOURCE, Ingest
 from service.zenoh_replies import INTERNAL_ERROR, JSON, DropLog, compute, from_bearloc, payload, send
 
 if TYPE_CHECKING:
@@ -62,23 +61,11 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("bearloc.zenoh")
 
-#: telemetry ``source`` label of everything that arrives through this node
-SOURCE = "zenoh"
 #: most waiting localize queries the worker answers as one group (scored together: ``engine.localize_json``)
 LOCALIZE_COALESCE = 64
 #: how long :meth:`ZenohNode.close` waits for each worker thread, seconds
 JOIN_TIMEOUT_S = 10.0
 _ROBOT_ID = re.compile(wire.ROBOT_ID_PATTERN)
-#: most sites whose ingest transactions one batch runs at once (:attr:`ZenohNode._store_pool`)
-STORE_THREADS = 8
-
-
-@dataclass
-class _Group:
-    """The observations of one batch for one site's engine, in order, and the prefix each estimate goes under."""
-
-    observations: list[wire.Observation]
-    prefixes: list[str]
 
 
 # -- the node ------------------------------------------------------------------------------
@@ -105,8 +92,8 @@ class ZenohNode:
         self._threads: list[threading.Thread] = []
         self._closed = False
         self._log_drop = DropLog()
-        # stores the sites of one ingest batch at once (started with the workers, stopped after them)
-        self._store_pool: ThreadPoolExecutor | None = None
+        #: decodes, stores and answers the observation samples (its store pool lives while the workers do)
+        self.ingest = Ingest(sites, self._prefix, self._engine_of, self._drop, self._put_estimate)
 
     # lifecycle ------------------------------------------------------------------------
 
@@ -137,7 +124,7 @@ class ZenohNode:
             wire.robot_liveliness_wildcard(every), zenoh.handlers.FifoChannel(size), history=True
         )
         self._entities += [observations, robots]
-        self._store_pool = ThreadPoolExecutor(STORE_THREADS, thread_name_prefix="zenoh-store")
+        self.ingest.start()
         for i in range(self._settings.workers):
             self._spawn(f"zenoh-ingest-{i}", self._ingest_loop, observations.handler)
         self._spawn("zenoh-liveliness", self._liveliness_loop, robots.handler)
@@ -178,9 +165,7 @@ class ZenohNode:
             if thread.is_alive():
                 log.error("zenoh: worker %s did not stop within %.0f s", thread.name, JOIN_TIMEOUT_S)
         self._threads.clear()
-        if self._store_pool is not None:
-            self._store_pool.shutdown(wait=True)
-            self._store_pool = None
+        self.ingest.close()
         if self._session is not None:
             _quietly(self._session.close)
             self._session = None
@@ -205,77 +190,9 @@ class ZenohNode:
             except zenoh.ZError:
                 return  # the subscriber was undeclared and its channel is drained
             try:
-                self._ingest(samples)
+                self.ingest.store_batch(samples)
             except Exception:
                 log.exception("zenoh: ingest of %d samples failed", len(samples))
-
-    def _ingest(self, samples: Sequence[zenoh.Sample]) -> None:
-        """Decode, store (one transaction per site), publish the estimates.
-
-        Each sample is decoded on its own: a refused one (or a refused observation
-        of a batch) is counted and logged with its reason, and one that fails on a
-        bug is logged with its traceback and counted as ``internal_error``; the
-        others of the batch are stored either way.  The observations of each
-        site's engine are stored together, in the order they came; when a batch
-        holds several sites, their transactions run at once on the store pool
-        (each site has its own SQLite file, so one commit's fsync need not wait
-        for another's), and one site's failure loses no other site's observations.
-        """
-        groups: dict[Engine, _Group] = {}  # per site's engine: its observations, and each one's estimate prefix
-        for sample in samples:
-            key = str(sample.key_expr)
-            site = wire.site_from_key(key, self._prefix)
-            try:
-                _check_key_shape(key, self._prefix, site)
-                engine = self._engine_of(site)
-                good, rejected = decode_observations(key, sample.payload.to_bytes(), engine.site)
-            except RejectedInputError as r:
-                self._drop(key, r)
-                continue
-            except Exception:
-                log.exception("zenoh: decoding a sample on %s failed", key)
-                self._telemetry.count_bad_sample(SOURCE, "internal_error")
-                continue
-            if good:
-                group = groups.get(engine)
-                if group is None:
-                    group = groups[engine] = _Group([], [])
-                group.observations.extend(good)
-                prefix = self._prefix if site is None else wire.site_prefix(site, self._prefix)
-                group.prefixes.extend([prefix] * len(good))
-            for refused in rejected:
-                self._drop(key, refused)
-        if len(groups) == 1:
-            ((engine, group),) = groups.items()
-            self._store(engine, group)
-        elif groups:
-            pool = self._store_pool
-            if pool is None:  # closing: store them one after the other
-                for engine, group in groups.items():
-                    self._store(engine, group)
-            else:
-                for done in [pool.submit(self._store, engine, group) for engine, group in groups.items()]:
-                    done.result()
-
-    def _store(self, engine: Engine, group: _Group) -> None:
-        """``engine.observe_many`` of one site's observations in one transaction (anything it still refuses it
-        skips and counts), then each estimate put under its observation's prefix (the legacy keys' or the site's).
-        Never raises: a store failure is logged and each observation counted ``store_failed``.
-
-        A read-only store still answers (estimates from the active model are
-        published) but keeps nothing: counted as ``store_read_only`` drops.
-        """
-        observations = group.observations
-        try:
-            estimates = engine.observe_many(observations, source=SOURCE, on_invalid="skip", on_read_only="answer")
-        except Exception:
-            log.exception("zenoh: storing %d observations of site %s failed", len(observations), engine.site.id)
-            for _ in observations:
-                self._telemetry.count_bad_sample(SOURCE, "store_failed")
-            return
-        for obs, est, prefix in zip(observations, estimates, group.prefixes, strict=True):
-            if est is not None:
-                self._publish_estimate(prefix, obs.robot_id, est)
 
     def _engine_of(self, site: str | None) -> Engine:
         """The engine of a key's site; a sample or query on an unknown site is refused (reason ``unknown_site``)."""
@@ -284,19 +201,15 @@ class ZenohNode:
         except NotFoundError as e:
             raise RejectedInputError("unknown_site", e.message, field="site", status=404) from None
 
-    def _publish_estimate(self, prefix: str, robot_id: str, estimate: EstimateFields) -> None:
+    def _put_estimate(self, key: str, body: bytes) -> None:
+        """Put an estimate (dropped, not queued, when the network is congested: it is only useful while fresh)."""
         session = self._session
         if session is None:
             return
         try:
-            session.put(
-                wire.estimate_key(robot_id, prefix),
-                estimate_json(estimate),
-                encoding=JSON,
-                congestion_control=zenoh.CongestionControl.DROP,
-            )
+            session.put(key, body, encoding=JSON, congestion_control=zenoh.CongestionControl.DROP)
         except zenoh.ZError as e:
-            log.debug("zenoh: estimate for %s not published: %s", robot_id, e)
+            log.debug("zenoh: estimate on %s not put: %s", key, e)
 
     def _drop(self, key: str, rejected: RejectedInputError) -> None:
         self._telemetry.count_bad_sample(SOURCE, rejected.reason)
@@ -462,14 +375,6 @@ class ZenohNode:
     @staticmethod
     def _answer_models(engine: Engine, payload: bytes | None) -> BaseModel:
         return engine.list_models()
-
-
-def _check_key_shape(key: str, prefix: str, site: str | None) -> None:
-    """Refuse (reason ``bad_key``) an observation key that is neither ``{prefix}/robot/{id}/observation`` nor
-    ``{prefix}/sites/{site}/robot/{id}/observation`` (the subscriber's ``**`` matches deeper keys too)."""
-    depth = 3 if site is None else 5
-    if key.count("/") != prefix.count("/") + depth:
-        raise RejectedInputError("bad_key", f"{key!r} is not a robot's observation key", field="key")
 
 
 def _batch(engine: Engine, request: wire.LocalizeBatch) -> bytes:

@@ -7,7 +7,7 @@ import json
 import pytest
 import zenoh
 
-from service import wire, zenoh_node
+from service import wire, zenoh_ingest
 
 from .conftest import Service, connect, metric_value, recv, survey, wait_for
 
@@ -141,14 +141,14 @@ def test_a_bad_observation_in_a_batch_is_dropped_alone_and_the_rest_stored(
 def test_a_sample_that_fails_to_decode_on_a_bug_costs_only_itself(
     trained: Service, client: zenoh.Session, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    real = zenoh_node.decode_observations
+    real = zenoh_ingest.decode_observations
 
     def broken_on_marker(key: str, payload: bytes | None, world: object) -> object:
         if payload and b"MARKER" in payload:
             raise RuntimeError("a bug")
         return real(key, payload, world)  # type: ignore[arg-type]
 
-    monkeypatch.setattr(zenoh_node, "decode_observations", broken_on_marker)
+    monkeypatch.setattr(zenoh_ingest, "decode_observations", broken_on_marker)
     sub = _estimates(client, "r7")
     pub = _publisher(client, "r7")
     first, second = survey(1, seed=6, robot_id="r7")[:2]

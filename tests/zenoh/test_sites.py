@@ -303,7 +303,7 @@ def test_a_sites_store_failure_in_a_batch_loses_no_other_sites_observations(
         _sample(wire.observation_key("r1"), {"bearings": [0.5, 1.0, -1.0, -0.5]}),
         _sample(wire.observation_key("r2", wire.site_prefix("paper")), {"bearings": [0.5, 1.0, -1.0, -0.4]}),
     ]
-    both.node._ingest(samples)  # type: ignore[arg-type]
+    both.node.ingest.store_batch(samples)  # type: ignore[arg-type]
     assert both.store.count_observations() == paper_before + 2
     assert _drops(both, "store_failed") == failed_before + 1
 
