@@ -654,3 +654,71 @@ def test_describe_unwritable_when_statvfs_fails(tmp_path: Path, monkeypatch: pyt
 
     monkeypatch.setattr(store_access.os, "statvfs", fail)
     assert store_access.describe_unwritable(tmp_path / "f.db") == _not_writable(tmp_path / "f.db")
+
+
+def test_a_failing_read_is_a_store_unavailable_error_with_sqlite_reason(tmp_path: Path) -> None:
+    db = tmp_path / "d.db"
+    store = Store(db)
+    try:
+        other = sqlite3.connect(db)
+        other.execute("DROP TABLE sites")
+        other.execute("DROP TABLE observations")
+        other.commit()
+        other.close()
+        with pytest.raises(StoreUnavailableError) as many:
+            store.list_sites()  # fetchall
+        assert many.value.reason == "no such table: sites"
+        with pytest.raises(StoreUnavailableError) as one:
+            store.count_observations()  # fetchone
+        assert one.value.reason == "no such table: observations"
+    finally:
+        store.close()
+
+
+def test_a_failed_probe_stays_read_only_and_says_why(
+    tmp_path: Path, denied: _Denied, clock: _Clock, caplog: pytest.LogCaptureFixture, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    db = tmp_path / "probe.db"
+    store = Store(db, busy_timeout_ms=50, probe_every_s=1.0)
+    other = sqlite3.connect(db, isolation_level=None)
+    try:
+        denied.paths.add(db)
+        clock.now += 1.0
+        with pytest.raises(StoreReadOnlyError):
+            store.check_writable()
+        denied.paths.clear()
+        other.execute("BEGIN IMMEDIATE")  # the probe write cannot get the lock
+        clock.now += 1.0
+        caplog.clear()
+        with caplog.at_level(logging.INFO, logger="service.store"), pytest.raises(StoreReadOnlyError):
+            store.require_writable()
+        assert [r.getMessage() for r in caplog.records] == [f"store {db} still read-only: database is locked"]
+        other.execute("ROLLBACK")
+        clock.now += 1.0
+        assert store.add_observations([_new()]) == [1]  # the same writer probes again and goes on
+    finally:
+        other.close()
+        store.close()
+
+
+def test_a_writer_that_cannot_be_opened_at_the_probe_stays_read_only(
+    tmp_path: Path, denied: _Denied, clock: _Clock, caplog: pytest.LogCaptureFixture, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    db = _written(tmp_path)
+    denied.paths.add(db)
+    store = Store(db, probe_every_s=1.0)
+    try:
+        denied.paths.clear()
+
+        def refuse() -> sqlite3.Connection:
+            raise sqlite3.OperationalError("nope")
+
+        monkeypatch.setattr(store._db, "_open_writer", refuse)
+        clock.now += 1.0
+        caplog.clear()
+        with caplog.at_level(logging.INFO, logger="service.store"), pytest.raises(StoreReadOnlyError):
+            store.require_writable()
+        assert [r.getMessage() for r in caplog.records] == [f"store {db} still read-only: nope"]
+        assert store.read_only == _not_writable(db)
+    finally:
+        store.close()
