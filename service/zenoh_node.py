@@ -92,6 +92,11 @@ class ZenohNode:
         self._threads: list[threading.Thread] = []
         self._closed = False
         self._log_drop = DropLog()
+        #: each queryable's default-site key, as text and as a key expression (made once: a query compares with it)
+        self._default_keys = {
+            name: (f"{self._prefix}/{name}", zenoh.KeyExpr(f"{self._prefix}/{name}"))
+            for name in ("localize", "distance", "models")
+        }
         #: decodes, stores and answers the observation samples (its store pool lives while the workers do)
         self.ingest = Ingest(sites, self._prefix, self._engine_of, self._drop, self._put_estimate)
 
@@ -268,11 +273,13 @@ class ZenohNode:
         site.  A key naming no single known site is refused.
         """
         key = query.key_expr
-        default = zenoh.KeyExpr(f"{self._prefix}/{name}")
         text = str(key)
+        default_text, default = self._default_keys[name]
+        if text == default_text:  # the common query: the default site's key
+            return self._sites.default, default
         if "*" not in text and "$" not in text:
             site = wire.site_from_key(text, self._prefix)
-            if text == str(default) or (site is not None and text == f"{wire.site_prefix(site, self._prefix)}/{name}"):
+            if site is not None and text == f"{wire.site_prefix(site, self._prefix)}/{name}":
                 try:
                     return self._engine_of(site), key
                 except RejectedInputError as r:
