@@ -44,7 +44,12 @@ def create_app(runtime: Runtime, *, manage_runtime: bool = True) -> FastAPI:
     app.state.runtime = runtime
     for site_scoped in (localize.router, observations.router, models.router, info.site_router):
         app.include_router(site_scoped)  # the default site
-        app.include_router(site_scoped, prefix="/sites/{site}", dependencies=[Depends(site_path)])
+        app.include_router(
+            site_scoped,
+            prefix="/sites/{site}",
+            dependencies=[Depends(site_path)],
+            responses={404: {"description": "no such site (named in the answer)"}},
+        )
     app.include_router(sites.router)
     app.include_router(info.router)
     app.include_router(routes_dashboard.router)  # GET / (dashboard page) and GET /events (live stream)

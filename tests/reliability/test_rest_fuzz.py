@@ -132,7 +132,9 @@ def _with_life_cycle_links(doc: dict[str, Any]) -> dict[str, Any]:
 @pytest.fixture
 def life_cycle_machine(trained: ThreadServer, openapi_doc: dict[str, Any]) -> Iterator[tuple[type, list[str]]]:
     """A schemathesis state machine over the model routes of the trained server, and the calls it made."""
-    linked = schemathesis.openapi.from_dict(_with_life_cycle_links(dict(openapi_doc)))
+    # the default site's model routes only: the sequences are about its versions (site documents have rules
+    # across fields, rows x cols and unique landmark ids, that a schema cannot state)
+    linked = schemathesis.openapi.from_dict(_with_life_cycle_links(dict(openapi_doc))).include(path_regex="^/models")
     calls: list[str] = []
     base = linked.as_state_machine()
 
