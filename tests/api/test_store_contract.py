@@ -475,6 +475,16 @@ def test_opened_read_only_serves_reads_refuses_writes_and_recovers(
         assert store.pragmas() == WriterPragmas(journal_mode="wal", synchronous="FULL")
         assert store.add_observations([_new()]) == [3]
         store.check_writable()
+        assert len(store._db._readers) == 1  # the old read connection was dropped from the list
+
+        def read() -> None:
+            seen.append((store.count_observations(), store.pragma("query_only")))
+
+        seen: list[tuple[int, int]] = []
+        worker = threading.Thread(target=read)  # a thread's first read after the switch
+        worker.start()
+        worker.join()
+        assert seen == [(3, 0)]
     finally:
         store.close()
 
@@ -567,7 +577,7 @@ def test_an_unwritable_file_with_committed_rows_in_its_wal_is_not_opened_immutab
 ) -> None:
     db = tmp_path / "w.db"
     db.write_bytes(b"not sqlite " * 200)
-    (tmp_path / "w.db-wal").write_bytes(b"x" * 64)
+    (tmp_path / "w.db-wal").write_bytes(b"x")  # one byte is already content
     denied.paths.add(db)
     with pytest.raises(StoreOpenError) as exc:
         Store(db)
@@ -596,6 +606,7 @@ def test_read_connections_of_ended_threads_are_closed(store: Store) -> None:
         worker.join()
     assert counts == [1, 1, 1]
     assert store.count_observations() == 1
+    assert store.count_observations() == 1  # the same connection again
     assert len(store._db._readers) == 1  # only this thread's: each ended thread's was closed
 
 
@@ -720,5 +731,82 @@ def test_a_writer_that_cannot_be_opened_at_the_probe_stays_read_only(
             store.require_writable()
         assert [r.getMessage() for r in caplog.records] == [f"store {db} still read-only: nope"]
         assert store.read_only == _not_writable(db)
+    finally:
+        store.close()
+
+
+def test_an_empty_wal_does_not_stop_the_immutable_try(tmp_path: Path, denied: _Denied) -> None:
+    db = tmp_path / "e.db"
+    db.write_bytes(b"not sqlite " * 200)
+    (tmp_path / "e.db-wal").write_bytes(b"")
+    denied.paths.add(db)
+    with pytest.raises(StoreOpenError) as exc:
+        Store(db)
+    assert "mode=ro: file is not a database; immutable=1: file is not a database" in str(exc.value)
+
+
+def test_folders_defaults_and_a_folder_that_cannot_be_made(tmp_path: Path, clock: _Clock, denied: _Denied) -> None:
+    store = Store(tmp_path / "a" / "b" / "c" / "s.db")
+    try:
+        assert store.pragma("busy_timeout") == 5000
+        store.check_writable()
+        with sqlite3.connect(store.path) as conn:  # a healthy store's readiness check writes nothing
+            assert conn.execute("SELECT COUNT(*) FROM state WHERE key = 'write_probe'").fetchone() == (0,)
+        denied.paths.add(store.path)
+        clock.now += 1.0  # the default probe_every_s
+        with pytest.raises(StoreReadOnlyError):
+            store.check_writable()
+    finally:
+        store.close()
+    (tmp_path / "file").write_text("x")
+    bad = tmp_path / "file" / "sub" / "s.db"
+    with pytest.raises(StoreOpenError) as exc:
+        Store(bad)
+    assert exc.value.path == bad
+    assert exc.value.reason == "cannot create its folder: Not a directory"
+    assert str(exc.value).startswith(f"cannot open the store {bad}: cannot create its folder: Not a directory")
+
+
+def test_a_writer_that_fails_to_open_on_an_unwritable_file_opens_read_only(
+    tmp_path: Path, denied: _Denied, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    db = _written(tmp_path)
+
+    def turns_unwritable(self: Any) -> sqlite3.Connection:
+        denied.paths.add(db)  # the file became unwritable between the look and the open
+        raise sqlite3.OperationalError("attempt to write a readonly database")
+
+    monkeypatch.setattr(store_connections.Connections, "_open_writer", turns_unwritable)
+    store = Store(db)
+    try:
+        assert store.read_only == _not_writable(db)
+        assert store.count_observations() == 2
+    finally:
+        store.close()
+
+
+def test_a_probe_that_fails_inside_its_transaction_rolls_back(
+    tmp_path: Path, denied: _Denied, clock: _Clock, caplog: pytest.LogCaptureFixture
+) -> None:
+    db = tmp_path / "rb.db"
+    store = Store(db, probe_every_s=1.0)
+    try:
+        denied.paths.add(db)
+        clock.now += 1.0
+        with pytest.raises(StoreReadOnlyError):
+            store.check_writable()
+        denied.paths.clear()
+        with sqlite3.connect(db) as other:
+            other.execute("ALTER TABLE state RENAME TO state_away")
+        clock.now += 1.0
+        caplog.clear()
+        with caplog.at_level(logging.INFO, logger="service.store"), pytest.raises(StoreReadOnlyError):
+            store.require_writable()
+        assert [r.getMessage() for r in caplog.records] == [f"store {db} still read-only: no such table: state"]
+        with sqlite3.connect(db) as other:
+            other.execute("ALTER TABLE state_away RENAME TO state")
+        clock.now += 1.0
+        store.require_writable()  # the failed probe left no transaction open
+        assert store.add_observations([_new()]) == [1]
     finally:
         store.close()
