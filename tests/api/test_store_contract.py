@@ -439,6 +439,12 @@ def test_opened_read_only_serves_reads_refuses_writes_and_recovers(
         assert store.count_observations() == 2 and store.count_observations(labelled=True) == 1
         assert store.model_blob(1) == b"blob" and store.active_version() == 1
         assert store.pragma("query_only") == 1
+        seen: list[int] = []
+        for _ in range(2):  # read-only connections of ended threads are closed from this one
+            worker = threading.Thread(target=lambda: seen.append(store.count_observations()))
+            worker.start()
+            worker.join()
+        assert store.count_observations() == 2 and seen == [2, 2]
         writes = [
             lambda: store.add_observations([_new()]),
             lambda: store.add_model(b"x", {}, activate=True),
@@ -478,13 +484,13 @@ def test_opened_read_only_serves_reads_refuses_writes_and_recovers(
         assert len(store._db._readers) == 1  # the old read connection was dropped from the list
 
         def read() -> None:
-            seen.append((store.count_observations(), store.pragma("query_only")))
+            after.append((store.count_observations(), store.pragma("query_only")))
 
-        seen: list[tuple[int, int]] = []
+        after: list[tuple[int, int]] = []
         worker = threading.Thread(target=read)  # a thread's first read after the switch
         worker.start()
         worker.join()
-        assert seen == [(3, 0)]
+        assert after == [(3, 0)]
     finally:
         store.close()
 
@@ -581,8 +587,10 @@ def test_an_unwritable_file_with_committed_rows_in_its_wal_is_not_opened_immutab
     denied.paths.add(db)
     with pytest.raises(StoreOpenError) as exc:
         Store(db)
-    assert "mode=ro: file is not a database; " in str(exc.value)
-    assert "immutable=1: not used, the -wal file holds committed rows the main file lacks" in str(exc.value)
+    assert str(exc.value).endswith(
+        "mode=ro: file is not a database; immutable=1: not used, the -wal file holds committed rows the main file"
+        f" lacks ({db} is not writable: read-only file or file system?)"
+    )
 
 
 def test_an_unwritable_sqlite_file_that_is_not_a_bearloc_store_is_refused(tmp_path: Path, denied: _Denied) -> None:
