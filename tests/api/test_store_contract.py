@@ -818,3 +818,22 @@ def test_a_probe_that_fails_inside_its_transaction_rolls_back(
         assert store.add_observations([_new()]) == [1]
     finally:
         store.close()
+
+
+def test_a_thread_keeps_its_read_connection_also_after_the_switch(
+    tmp_path: Path, denied: _Denied, clock: _Clock
+) -> None:
+    db = _written(tmp_path)
+    denied.paths.add(db)
+    store = Store(db, probe_every_s=1.0)
+    try:
+        first = store._db._reader()
+        assert store._db._reader() is first  # kept between reads
+        denied.paths.clear()
+        clock.now += 1.0
+        store.require_writable()
+        second = store._db._reader()
+        assert second is not first  # reopened once, as a normal connection
+        assert store._db._reader() is second and store._db._reader() is second
+    finally:
+        store.close()
