@@ -33,10 +33,12 @@ LAB_DOC: dict[str, Any] = {
     ],
 }
 LAB_IDS = [lm["id"] for lm in LAB_DOC["landmarks"]]
-#: the lab as it really is: tag-5 placed (only the simulation knows where)
-LAB_TRUTH: World = Site.from_document(
-    {**LAB_DOC, "landmarks": [*LAB_DOC["landmarks"][:4], {"id": "tag-5", "x": 3.0, "y": 4.8}]}
-).world
+#: the lab's document with tag-5 placed: the lab as it really is (only the simulation knows where)
+LAB_PLACED_DOC: dict[str, Any] = {
+    **LAB_DOC,
+    "landmarks": [*LAB_DOC["landmarks"][:4], {"id": "tag-5", "x": 3.0, "y": 4.8}],
+}
+LAB_TRUTH: World = Site.from_document(LAB_PLACED_DOC).world
 #: model settings small enough for the lab's 96 cells to train from a few observations each, quickly
 LAB_MODEL: dict[str, Any] = {"min_samples": 4}
 

@@ -20,22 +20,10 @@ import pytest
 
 from service.core.world import World, noisy_bearings
 from tests.api.servers import ThreadServer, settings_for, survey
+from tests.site_data import LAB_PLACED_DOC
 
 #: the lab: 6 x 4 m, 8 rows x 12 columns of 0.5 m cells, five placed landmarks
-LAB_DOC: dict[str, Any] = {
-    "id": "lab",
-    "width": 6.0,
-    "height": 4.0,
-    "rows": 8,
-    "cols": 12,
-    "landmarks": [
-        {"id": "tag-1", "x": -0.5, "y": 1.0},
-        {"id": "tag-2", "x": -0.5, "y": 3.0},
-        {"id": "tag-3", "x": 6.5, "y": 1.0},
-        {"id": "tag-4", "x": 6.5, "y": 3.0},
-        {"id": "tag-5", "x": 3.0, "y": 4.8},
-    ],
-}
+LAB_DOC = LAB_PLACED_DOC
 LAB = World(6.0, 4.0, 8, 12, np.array([(lm["x"], lm["y"]) for lm in LAB_DOC["landmarks"]]), "lab")
 SURVEYED = list(range(1, 13))  # the first row of cells
 UNCOVERED = list(range(13, 97))

@@ -83,8 +83,7 @@ def _documented_default(cell: str, default: object) -> object:
 def test_the_settings_doc_documents_every_setting_with_its_environment_variable_and_default() -> None:
     doc = (Path(__file__).resolve().parents[2] / "docs" / "settings.md").read_text()
     rows = {
-        m[1]: (m[2], m[3])
-        for m in re.finditer(r"^\| `([a-z_.]+)` \| `(BEARLOC_[A-Z_]+)` \| `([^`]*)` \|", doc, re.M)
+        m[1]: (m[2], m[3]) for m in re.finditer(r"^\| `([a-z_.]+)` \| `(BEARLOC_[A-Z_]+)` \| `([^`]*)` \|", doc, re.M)
     }
     for name, field in _leaf_fields(Settings):
         assert name in rows, f"docs/settings.md lacks {name}"
