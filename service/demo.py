@@ -37,12 +37,13 @@ from pathlib import Path
 from types import FrameType
 from typing import IO
 
+from client.coverage import coverage_warning
 from client.errors import BearlocClientError
 from client.http import HttpClient
 from service import wire
 from service.demo_children import Child, pick_port, robot_table, stop_line, stopped_cleanly
 from service.demo_options import add_arguments
-from service.demo_sites import PAPER_SITE, SiteRun, coverage_warning, demo_sites
+from service.demo_sites import PAPER_SITE, SiteRun, demo_sites
 
 #: the second room the demo serves unless ``--site`` names others: shipped with the package
 LAB_SITE_FILE = Path(__file__).parent / "core" / "sites" / "lab.json"
@@ -288,7 +289,7 @@ class Demo:
         run.last_model = model
         warning = None if model is None else coverage_warning(model)
         if warning:
-            _log(self.started, f"{run.id}: {warning}")
+            _log(self.started, f"{run.id}: WARNING {warning}")
 
     def wait_for_training(self, timeout: float = TRAIN_TIMEOUT_S) -> None:
         """Let trainings in flight finish before the service is stopped (it finishes its requests before it exits,
@@ -388,7 +389,7 @@ class Demo:
             )
             warning = coverage_warning(m)
             if warning:
-                lines.append(warning)
+                lines.append(f"WARNING {warning}")
         per_site = ", ".join(f"{run.id} {run.n_observations}" for run in self.sites.values())
         lines.append(f"observations ingested: {self.n_observations}" + (f" ({per_site})" if per_site else ""))
         lines.append(stop_line(codes))

@@ -49,19 +49,6 @@ class SiteRun:
         return f"l{self.number}"
 
 
-def coverage_warning(model: wire.ModelInfo) -> str | None:
-    """``WARNING model vN leaves K of its cells uncovered ...`` when ``model`` cannot predict some cells, else
-    ``None``: a robot in such a cell is always localized somewhere else, whatever the held-out accuracy says."""
-    if not model.uncovered:
-        return None
-    cells = ", ".join(map(str, model.uncovered[:10])) + (", ..." if len(model.uncovered) > 10 else "")
-    share = "" if model.coverage is None else f", coverage {100 * model.coverage:.1f}%"
-    return (
-        f"WARNING model v{model.version} leaves {len(model.uncovered)} cells uncovered ({cells}{share}): "
-        "estimates never land there"
-    )
-
-
 def demo_sites(files: Sequence[Path]) -> list[str]:
     """The ids of the sites in ``files``, checked before anything starts (RuntimeError saying which file and
     why): each must parse, be no second ``paper`` or a repeated id, and place every landmark (robots simulate

@@ -25,6 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from client.coverage import coverage_warning
 from service import wire
 from service.core.world import World
 
@@ -32,18 +33,6 @@ from .noise import BearingSensor
 from .publisher import RobotLink
 from .tracker import AccuracyReport, AccuracyTracker, Truth
 from .walker import Walker
-
-
-def coverage_warning(info: wire.ModelInfo) -> str | None:
-    """The warning for people about model ``info``: which cells it leaves uncovered (``None`` when none)."""
-    if not info.uncovered:
-        return None
-    cells = ", ".join(map(str, info.uncovered[:10])) + (", ..." if len(info.uncovered) > 10 else "")
-    share = "" if info.coverage is None else f" (coverage {100 * info.coverage:.1f}%)"
-    return (
-        f"model v{info.version} leaves {len(info.uncovered)} cells uncovered{share}: {cells}; "
-        "estimates never land there (survey them and retrain)"
-    )
 
 
 @dataclass(frozen=True)

@@ -18,11 +18,12 @@ from collections.abc import Iterator
 
 import pytest
 
+from client.coverage import coverage_warning
 from client.http import HttpClient
 from service import wire
 from service.demo import Demo
 from sim_robot.cli import format_report, json_report
-from sim_robot.robot import RobotConfig, SimRobot, coverage_warning
+from sim_robot.robot import RobotConfig, SimRobot
 from sim_robot.tracker import AccuracyReport
 from tests.e2e.harness import REPO, ServiceThread, child_env, survey_observations
 
@@ -96,7 +97,7 @@ def test_the_demo_warns_in_its_status_line_and_summary() -> None:
     demo.last_model = PARTIAL
     summary = demo.summary([("service", 0)]).splitlines()
     at = next(i for i, s in enumerate(summary) if s.startswith("last trained model v3"))
-    assert summary[at + 1].startswith("WARNING model v3 leaves 3 cells uncovered (1, 2, 3, coverage 80.0%)")
+    assert summary[at + 1].startswith("WARNING model v3 leaves 3 cells uncovered (coverage 80.0%): 1, 2, 3")
     assert summary[-1] == "stopped cleanly: service"
     demo.last_model = FULL
     assert "WARNING" not in demo.summary([("service", 0)])
