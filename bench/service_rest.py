@@ -110,6 +110,8 @@ def prepare_store(db: Path) -> None:
 def extra_site_documents(sites: int) -> list[dict[str, Any]]:
     """The documents of the N-1 sites served besides ``paper`` with ``--sites N``: the paper room under the ids
     ``site-2`` ... ``site-N`` (the same landmarks, so one query body fits every site)."""
+    if sites <= 1:
+        return []
     from service.core.site import paper_site
 
     doc = paper_site().to_document()
