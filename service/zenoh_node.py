@@ -92,10 +92,9 @@ class ZenohNode:
         self._threads: list[threading.Thread] = []
         self._closed = False
         self._log_drop = DropLog()
-        #: each queryable's default-site key, as text and as a key expression (made once: a query compares with it)
+        #: each default-site queryable's key expression, made once (its answers go on it)
         self._default_keys = {
-            name: (f"{self._prefix}/{name}", zenoh.KeyExpr(f"{self._prefix}/{name}"))
-            for name in ("localize", "distance", "models")
+            name: zenoh.KeyExpr(f"{self._prefix}/{name}") for name in ("localize", "distance", "models")
         }
         #: decodes, stores and answers the observation samples (its store pool lives while the workers do)
         self.ingest = Ingest(sites, self._prefix, self._engine_of, self._drop, self._put_estimate)
@@ -137,14 +136,19 @@ class ZenohNode:
             "distance": self._answer_distance,
             "models": self._answer_models,
         }
-        # one queryable (and worker) per kind for every site: P/localize is the default site's, P/sites/S/localize S's
-        localize = session.declare_queryable(wire.localize_key(every), zenoh.handlers.FifoChannel(size))
-        self._entities.append(localize)
-        self._spawn("zenoh-query-localize", self._localize_loop, localize.handler, wire.localize_key(p))
-        for name, answer in answers.items():
-            queryable = session.declare_queryable(f"{every}/{name}", zenoh.handlers.FifoChannel(size))
-            self._entities.append(queryable)
-            self._spawn(f"zenoh-query-{name}", self._query_loop, queryable.handler, f"{p}/{name}", answer)
+        # per kind, a queryable on the default site's own key (P/localize: an exact key routes a query about 15 %
+        # faster than a wildcard, bench.service_zenoh) whose worker polls, and one on every site's (P/sites/*/...)
+        # whose worker blocks at once (two polling workers would spin against each other on two cores)
+        for prefix, sites in ((p, False), (wire.site_prefix("*", p), True)):
+            suffix, poll = ("-sites", False) if sites else ("", True)
+            localize = session.declare_queryable(wire.localize_key(prefix), zenoh.handlers.FifoChannel(size))
+            self._entities.append(localize)
+            self._spawn(f"zenoh-query-localize{suffix}", self._localize_loop, localize.handler, "localize", sites, poll)
+            for name, answer in answers.items():
+                queryable = session.declare_queryable(f"{prefix}/{name}", zenoh.handlers.FifoChannel(size))
+                self._entities.append(queryable)
+                args = (queryable.handler, name, sites, poll, answer)
+                self._spawn(f"zenoh-query-{name}{suffix}", self._query_loop, *args)
         self._token = session.liveliness().declare_token(wire.service_liveliness_key(p))
 
     def _spawn(self, name: str, target: Callable[..., None], *args: Any) -> None:
@@ -243,40 +247,41 @@ class ZenohNode:
     def _query_loop(
         self,
         channel: zenoh.handlers.Handler[zenoh.Query],
-        key: str,
+        name: str,
+        sites: bool,
+        poll: bool,
         answer: Callable[[Engine, bytes | None], BaseModel],
     ) -> None:
-        """Answer each query on ``key`` with ``answer(its site's engine, payload)`` as JSON, or ``reply_err`` with
-        an ``ErrorReply``."""
-        receiver = self._query_receiver(channel)
-        name = key.rsplit("/", 1)[1]
+        """Answer each query of the ``name`` queryable (the default site's, or with ``sites`` every site's) with
+        ``answer(its site's engine, payload)`` as JSON, or ``reply_err`` with an ``ErrorReply``."""
+        receiver = self._query_receiver(channel, poll)
+        key = self._metric_key(name, sites)
         while True:
             try:
                 (query,) = receiver.take(1)
             except zenoh.ZError:
                 return
             started = time.perf_counter()
-            target = self._target(query, name)
+            target = self._target(query, name, sites)
             if isinstance(target, wire.ErrorReply):
-                ok = send(query, target, zenoh.KeyExpr(key))
+                ok = send(query, target, query.key_expr)
             else:
                 engine, reply_key = target
                 ok = send(query, compute(partial(answer, engine, payload(query))), reply_key)
             self._count(key, int(ok), int(not ok), started)
 
-    def _target(self, query: zenoh.Query, name: str) -> tuple[Engine, zenoh.KeyExpr] | wire.ErrorReply:
-        """The engine a query of this queryable (``name``: ``localize``...) is for, and the key to answer on.
+    def _target(self, query: zenoh.Query, name: str, sites: bool) -> tuple[Engine, zenoh.KeyExpr] | wire.ErrorReply:
+        """The engine a query of a queryable (``name``: ``localize``...; ``sites``: the one on every site's keys,
+        else the default site's) is for, and the key to answer on.
 
         ``P/name`` is the default site's and ``P/sites/S/name`` site S's, answered on that key; a wildcard get
-        is answered on the key of the one site it names: the default site's when it reaches ``P/name``
-        (``P/*``), else the site in it (``P/sites/lab/*``), each answer on the queryable's own key for that
-        site.  A key naming no single known site is refused.
+        is answered on the key of the one site it names: the default site's queryable answers it on ``P/name``,
+        the sites' on the site in it (``P/sites/lab/*``).  A key naming no single known site is refused.
         """
+        if not sites:  # this queryable's key is the default site's: any query reaching it is for that site
+            return self._sites.default, self._default_keys[name]
         key = query.key_expr
         text = str(key)
-        default_text, default = self._default_keys[name]
-        if text == default_text:  # the common query: the default site's key
-            return self._sites.default, default
         if "*" not in text and "$" not in text:
             site = wire.site_from_key(text, self._prefix)
             if site is not None and text == f"{wire.site_prefix(site, self._prefix)}/{name}":
@@ -284,8 +289,6 @@ class ZenohNode:
                     return self._engine_of(site), key
                 except RejectedInputError as r:
                     return r.reply()
-        elif key.intersects(default):
-            return self._sites.default, default
         else:
             site = wire.site_from_key(text, self._prefix)
             if site is not None and "*" not in site and "$" not in site:
@@ -295,7 +298,7 @@ class ZenohNode:
                     return r.reply()
         return RejectedInputError("no_site", f"{text!r} names no single site", field="site").reply()
 
-    def _localize_loop(self, channel: zenoh.handlers.Handler[zenoh.Query], key: str) -> None:
+    def _localize_loop(self, channel: zenoh.handlers.Handler[zenoh.Query], name: str, sites: bool, poll: bool) -> None:
         """Answer localize queries; the ones already waiting in the channel are answered as a group.
 
         The worker takes up to :data:`LOCALIZE_COALESCE` waiting queries at once
@@ -306,8 +309,8 @@ class ZenohNode:
         (``reply_err``); a ``LocalizeBatch`` body is answered whole.  The group is
         counted in the metrics once, after its last reply.
         """
-        receiver = self._query_receiver(channel)
-        name = key.rsplit("/", 1)[1]
+        receiver = self._query_receiver(channel, poll)
+        key = self._metric_key(name, sites)
         while True:
             try:
                 queries = receiver.take(LOCALIZE_COALESCE)
@@ -315,24 +318,29 @@ class ZenohNode:
                 return
             started = time.perf_counter()
             try:
-                ok = self._answer_localize(queries, name)
+                ok = self._answer_localize(queries, name, sites)
             except Exception:  # a bug must not stop the worker; unanswered queries end empty when dropped
                 log.exception("zenoh: localize group of %d queries failed", len(queries))
                 continue
             self._count(key, ok, len(queries) - ok, started)
 
-    def _query_receiver(self, channel: zenoh.handlers.Handler[zenoh.Query]) -> PollingReceiver[zenoh.Query]:
-        """A query worker's receiver: it polls ``settings.query_poll_us`` before blocking (see channel_poll)."""
-        return PollingReceiver(channel, self._settings.query_poll_us / 1e6)
+    def _query_receiver(self, channel: zenoh.handlers.Handler[zenoh.Query], poll: bool) -> PollingReceiver[zenoh.Query]:
+        """A query worker's receiver: with ``poll`` it polls ``settings.query_poll_us`` before blocking (see
+        channel_poll), else it blocks at once."""
+        return PollingReceiver(channel, self._settings.query_poll_us / 1e6 if poll else 0.0)
 
-    def _answer_localize(self, queries: list[zenoh.Query], name: str) -> int:
+    def _metric_key(self, name: str, sites: bool) -> str:
+        """The ``key`` label a queryable's queries are counted under: ``P/name``, or ``P/sites/*/name``."""
+        return f"{wire.site_prefix('*', self._prefix) if sites else self._prefix}/{name}"
+
+    def _answer_localize(self, queries: list[zenoh.Query], name: str, sites: bool) -> int:
         """Parse every query, answer the single ones of each site together, reply to each; the count of ok answers.
         Plain loops (no comprehension or generator): this runs once per group on the hot path."""
         answers: list[bytes | wire.ErrorReply] = []
         reply_keys: list[zenoh.KeyExpr] = []
         singles: dict[Engine, tuple[list[int], list[wire.LocalizeQuery]]] = {}  # per site: where, what
         for query in queries:
-            target = self._target(query, name)
+            target = self._target(query, name, sites)
             if isinstance(target, wire.ErrorReply):
                 answers.append(target)
                 reply_keys.append(query.key_expr)
