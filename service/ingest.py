@@ -12,7 +12,6 @@ import logging
 import threading
 import time
 from collections.abc import Sequence
-from typing import TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -26,9 +25,6 @@ from service.store import NewObservation
 from service.telemetry import Telemetry
 
 log = logging.getLogger(__name__)
-
-#: a message with bearings in either form: an observation or a localize query
-_WithBearings = TypeVar("_WithBearings", wire.Observation, wire.LocalizeQuery)
 
 
 def _radians_of_fitting(observations: Sequence[wire.Observation], n: int) -> dict[int, NDArray[np.float64]]:
@@ -57,6 +53,17 @@ def _label(world: World, obs: wire.Observation, field: str) -> int | None:
         raise type(e)(e.message, field=field + (e.field or "")) from None
 
 
+def _in_site_order(site: Site, obs: wire.Observation, field: str) -> wire.Observation | BearlocError:
+    """``obs`` with its bearings in the site's landmark order (the object form turned into the array form; an
+    array as it is), or the refusal of a landmark id the site does not have (field ``{field}bearings.{id}``)."""
+    if not isinstance(obs.bearings, dict):
+        return obs
+    try:
+        return obs.model_copy(update={"bearings": site.bearing_list(obs.bearings, field + "bearings")})
+    except InvalidInputError as e:
+        return e
+
+
 def prepare(
     site: Site, observations: Sequence[wire.Observation], *, source: str, single: bool
 ) -> list[tuple[wire.Observation, NewObservation] | BearlocError]:
@@ -65,7 +72,7 @@ def prepare(
     world = site.world
     n = world.n_landmarks
     fields = ["" if single else f"observations.{i}." for i in range(len(observations))]
-    ordered = [to_array_form(site, [obs], field)[0] for obs, field in zip(observations, fields, strict=True)]
+    ordered = [_in_site_order(site, obs, field) for obs, field in zip(observations, fields, strict=True)]
     fitting = [o for o in ordered if not isinstance(o, BearlocError)]
     radians = _radians_of_fitting(fitting, n)
     out: list[tuple[wire.Observation, NewObservation] | BearlocError] = []
@@ -109,20 +116,3 @@ class UnstoredTally:
                 return
             count, self._count, self._logged_at = self._count, 0, now
         log.warning("%d %s observations answered but not stored (lost): %s", count, source, reason)
-
-
-def to_array_form(site: Site, items: Sequence[_WithBearings], prefix: str = "") -> list[_WithBearings | BearlocError]:
-    """Each item with its bearings in the site's landmark order (the object form ``{landmark id: bearing}`` turned
-    into the array form; an array as it is), or the refusal of an id the site does not have, its field
-    ``{prefix}bearings.{id}``."""
-    out: list[_WithBearings | BearlocError] = []
-    for item in items:
-        bearings = item.bearings
-        if isinstance(bearings, dict):
-            try:
-                item = item.model_copy(update={"bearings": site.bearing_list(bearings, prefix + "bearings")})
-            except InvalidInputError as e:
-                out.append(e)
-                continue
-        out.append(item)
-    return out

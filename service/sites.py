@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import logging
 import threading
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -227,7 +227,3 @@ def _check_same(registered: Site, site: Site) -> None:
         raise SiteConflictError(
             f"site {site.id!r} is registered with another document: " + "; ".join(differs), field="id"
         )
-
-
-#: what the REST and zenoh doors call to find a request's engine: ``sites.get``
-SiteLookup = Callable[[str | None], Engine]
