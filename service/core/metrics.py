@@ -46,9 +46,10 @@ from .chart_kernel import EXP_FLOOR
 LOG_2PI = math.log(2.0 * math.pi)
 
 #: rows scored per block: large enough that numpy's per-call cost is spread, small enough that a block's
-#: features and scores stay in cache.  Of 768-8192, 2048 measured fastest here (bench.core); 8192 was up to
-#: 3x slower on a loaded machine, its (U, F) @ (F, B) product being split over OpenBLAS threads
-BLOCK_ROWS = 2048
+#: features and scores stay in cache.  Of 1024-8192, 3072 measured fastest here (bench.core: 14.9 M vectors/s
+#: against 12.8 M at 2048 and 14.3 M at 4096); 8192 was up to 3x slower on a loaded machine, its
+#: (U, F) @ (F, B) product being split over OpenBLAS threads
+BLOCK_ROWS = 3072
 
 Output = Literal["joint", "log_proba", "proba"]
 
@@ -105,6 +106,11 @@ class Pattern:
         precision: ``(K, s, s)`` inverse marginal covariances, rad⁻².
         joint_weights_t: ``(U, F)``: ``joint_weights_t @ features`` is ``log p(x | cell) + log prior``.
         joint_const: ``(U,)`` log-normaliser plus log prior of the usable cells (the joint at zero distance).
+        ceiling: ``max(joint_const)``, an upper bound of every row's joint under every usable cell.
+        block_weights: ``(U4, F)`` the block loop's copy of ``joint_weights_t``, padded with zero rows to
+            ``U4``, a multiple of 4 (OpenBLAS's kernel then skips its slower edge case: 47 instead of
+            56 µs for 15 cells and 3,072 rows here).
+        block_shifted: ``(U4, F)`` the same less ``ceiling`` (the product's first ``U`` rows are then <= 0).
         pairs: the ``(s (s + 1) / 2,)`` landmark pairs ``j <= l`` of the quadratic features, twice: the
             ``s`` squares first, then the products ``j < l`` (features ``[y_j y_l, y_j, 1]`` in that order).
         centre: ``(s,)`` chart centre of the seen landmarks, rad.
@@ -117,6 +123,9 @@ class Pattern:
     precision: NDArray[np.float64]
     joint_weights_t: NDArray[np.float64]
     joint_const: NDArray[np.float64]
+    ceiling: float
+    block_weights: NDArray[np.float64]
+    block_shifted: NDArray[np.float64]
     pairs: tuple[NDArray[np.intp], NDArray[np.intp]]
     centre: NDArray[np.float64]
     bound: NDArray[np.float64]
@@ -148,6 +157,29 @@ def _normalise(z: NDArray[np.float64], output: Output, out: NDArray[np.float64])
         np.multiply(z, np.reciprocal(z.sum(axis=0)), out=dest)
     else:
         np.subtract(z, np.log(np.exp(z).sum(axis=0)), out=dest)
+
+
+def _normalise_shifted(z: NDArray[np.float64], out: NDArray[np.float64]) -> NDArray[np.bool_]:
+    """Posterior probabilities from joints already shifted below zero (``z`` ``(U, B)``, overwritten) into ``out``
+    ``(B, U)``; returns ``(B,)`` the columns left to :func:`_normalise` (their posterior is not written right).
+
+    ``z`` is ``joint - ceiling`` (:attr:`Pattern.ceiling`), so ``exp`` cannot
+    overflow, and no column maximum is needed: two passes over the block fewer
+    than :func:`_normalise`.  A column is kept when its sum of ``exp`` is at least
+    :data:`SHIFTED_MIN_SUM` (its best cell within 100 of the ceiling in log
+    units); there the clip at ``EXP_FLOOR`` changes a probability below 1e-260 by
+    less than 1e-260.  The other columns (rows far from every cell) must be
+    normalised from their maximum.
+    """
+    np.maximum(z, _FLOOR_ROW[: z.shape[1]], out=z)
+    np.exp(z, out=z)
+    total = z.sum(axis=0)
+    np.multiply(z, np.reciprocal(total), out=out.T)
+    return np.asarray(total < SHIFTED_MIN_SUM)
+
+
+#: the least ``sum(exp(joint - ceiling))`` of a column that :func:`_normalise_shifted` normalises itself
+SHIFTED_MIN_SUM = math.exp(-100.0)
 
 
 @dataclass(frozen=True)
@@ -224,6 +256,11 @@ class GaussianCells:
         joint_weights = -0.5 * d2_weights[:, self.cols]
         joint_weights[-1] += joint_const
         active = np.abs(delta[self.cols]) if self.cols.size else np.zeros((1, s))
+        ceiling = float(joint_const.max()) if joint_const.size else 0.0
+        block_weights = np.zeros((-(-self.cols.size // 4) * 4, joint_weights.shape[0]))
+        block_weights[: self.cols.size] = joint_weights.T
+        block_shifted = block_weights.copy()
+        block_shifted[: self.cols.size, -1] -= ceiling
         found = Pattern(
             idx=idx,
             all_seen=bool(seen.all()),
@@ -231,6 +268,9 @@ class GaussianCells:
             precision=precision,
             joint_weights_t=np.ascontiguousarray(joint_weights.T),
             joint_const=joint_const,
+            ceiling=ceiling,
+            block_weights=block_weights,
+            block_shifted=block_shifted,
             pairs=(iu[0], iu[1]),
             centre=centre,
             bound=np.pi - active.max(axis=0) - 1e-9,
@@ -254,33 +294,36 @@ class GaussianCells:
         return [(self.marginal(patterns[g]), order[bounds[g] : bounds[g + 1]]) for g in range(patterns.shape[0])]
 
     def _joint_blocks(
-        self, X: NDArray[np.float64], has_nan: bool
+        self, X: NDArray[np.float64], has_nan: bool, shifted: bool = False
     ) -> Iterator[tuple[slice | NDArray[np.intp], Pattern, NDArray[np.float64]]]:
         """The one block loop: ``(rows, pattern, joint)`` per block of at most :data:`BLOCK_ROWS` rows of ``X``.
 
         ``rows`` are the block's rows of ``X`` (a slice or indices), ``joint`` ``(U, B)``
         their ``log p(x | cell) + log prior`` under the usable cells (cells along axis
-        0 keeps the reductions over cells fast), a fresh array the consumer may
-        overwrite.
+        0 keeps the reductions over cells fast), less the pattern's ``ceiling`` when
+        ``shifted``; a fresh array the consumer may overwrite.
         """
         for pattern, rows in self._groups(X, has_nan):
             n = X.shape[0] if rows is None else rows.size
             for start in range(0, n, BLOCK_ROWS):
                 stop = min(start + BLOCK_ROWS, n)
-                target: slice | NDArray[np.intp]
-                if rows is None:
-                    target = slice(start, stop)
-                    sub = X[target] if pattern.all_seen else X[target, pattern.idx]
-                else:
-                    target = rows[start:stop]
-                    sub = X[np.ix_(target, pattern.idx)]
-                yield target, pattern, self._joint(sub, pattern)
+                target = slice(start, stop) if rows is None else rows[start:stop]
+                yield target, pattern, self._joint(self._seen_part(X, target, pattern), pattern, shifted)
 
-    def _joint(self, sub: NDArray[np.float64], pattern: Pattern) -> NDArray[np.float64]:
-        """``log p(x | cell) + log prior`` ``(U, B)`` of a block of fully seen sub-vectors ``sub`` ``(B, s)``."""
+    @staticmethod
+    def _seen_part(X: NDArray[np.float64], rows: slice | NDArray[np.intp], pattern: Pattern) -> NDArray[np.float64]:
+        """The ``(B, s)`` seen bearings of ``X``'s ``rows`` (all of which have ``pattern``)."""
+        if isinstance(rows, slice):
+            return X[rows] if pattern.all_seen else X[rows, pattern.idx]
+        return X[np.ix_(rows, pattern.idx)]
+
+    def _joint(self, sub: NDArray[np.float64], pattern: Pattern, shifted: bool = False) -> NDArray[np.float64]:
+        """``log p(x | cell) + log prior`` ``(U, B)`` of a block of fully seen sub-vectors ``sub`` ``(B, s)``,
+        less ``pattern.ceiling`` when ``shifted``."""
         pj, pk = pattern.pairs
+        weights = pattern.block_shifted if shifted else pattern.block_weights
         n_pairs, s, B = pj.size, sub.shape[1], sub.shape[0]
-        feats = np.empty((pattern.joint_weights_t.shape[1], B))  # [y_j y_l (squares first), y_j, 1], (F, B)
+        feats = np.empty((weights.shape[1], B))  # [y_j y_l (squares first), y_j, 1], (F, B)
         feats[-1] = 1.0
         y = feats[n_pairs : n_pairs + s]  # (s, B) chart coordinates, written in place
         np.subtract(sub.T, pattern.centre_col, out=y)
@@ -292,13 +335,14 @@ class GaussianCells:
         else:  # row by row beats fancy indexing on long rows
             for f, (j, k) in enumerate(zip(pj.tolist(), pk.tolist(), strict=True)):
                 np.multiply(y[j], y[k], out=feats[f])
-        z = pattern.joint_weights_t @ feats
+        z = (weights @ feats)[: self.cols.size]  # the padding rows' products are dropped (a contiguous view)
         outside = feats[:s] >= pattern.bound_sq_col  # |y_j| >= bound_j: a residual may wrap
         if outside.any():  # wrap each residual of those rows, then the quadratic form
             unsafe = np.flatnonzero(outside.any(axis=0))
             r = wrap(sub[unsafe][:, None, :] - pattern.mean[None, self.cols, :])  # (u, U, s)
             d2 = np.einsum("uki,kij,ukj->ku", r, pattern.precision[self.cols], r)
-            z[:, unsafe] = pattern.joint_const[:, None] - 0.5 * d2
+            const = pattern.joint_const - pattern.ceiling if shifted else pattern.joint_const
+            z[:, unsafe] = const[:, None] - 0.5 * d2
         return z
 
     def score(self, X: NDArray[np.float64], output: Output, has_nan: bool) -> NDArray[np.float64]:
@@ -311,17 +355,33 @@ class GaussianCells:
                 ``"log_proba"`` / ``"proba"`` for the posterior (log-sum-exp
                 normalised).  Unusable cells get ``-inf`` (probability 0).
             has_nan: whether any bearing is NaN (``False`` skips the pattern scan).
+
+        Returns a column-major (Fortran-ordered) array: the same numbers, laid out so that
+        the blocks are written without a transposing copy.  ``"proba"`` is normalised from
+        the joints shifted by the pattern's ceiling (:func:`_normalise_shifted`), and from
+        each row's maximum for the rows far from every cell.
         """
         m, K = X.shape[0], self.n_cells
         cols = self.cols
         full = cols.size == K
-        out = np.empty((m, K)) if full else np.full((m, K), 0.0 if output == "proba" else -np.inf)
-        for rows, _, z in self._joint_blocks(X, has_nan):
-            if full and isinstance(rows, slice):
-                _normalise(z, output, out[rows])
+        # column-major: each block's (U, B) result is then written row by row into contiguous memory
+        # (a row-major result takes a transposing copy, about 8 % of a batch's time)
+        out = np.empty((m, K), order="F") if full else np.full((m, K), 0.0 if output == "proba" else -np.inf, order="F")
+        shifted = output == "proba"
+        for rows, pattern, z in self._joint_blocks(X, has_nan, shifted):
+            in_place = full and isinstance(rows, slice)
+            block = out[rows] if in_place else np.empty((z.shape[1], z.shape[0]), order="F")
+            if shifted:
+                far = _normalise_shifted(z, block)
+                if far.any():
+                    far_rows = (np.arange(rows.start, rows.stop) if isinstance(rows, slice) else rows)[far]
+                    exact = np.empty((far_rows.size, z.shape[0]), order="F")
+                    _normalise(self._joint(self._seen_part(X, far_rows, pattern), pattern), output, exact)
+                    block[far] = exact
+            else:
+                _normalise(z, output, block)
+            if in_place:
                 continue
-            block = np.empty((z.shape[1], z.shape[0]))
-            _normalise(z, output, block)
             if full:
                 out[rows] = block
             elif isinstance(rows, slice):

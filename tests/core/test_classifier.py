@@ -187,6 +187,30 @@ def test_probabilities_are_normalised_and_consistent(paper_train: Data, paper_te
         assert single.shape == (1, 15)
 
 
+def test_far_rows_get_their_true_posterior_in_a_batch_of_several_blocks(paper_train: Data, paper_test: Data) -> None:
+    """Rows far from every cell (every joint far below the best cell's ceiling) are normalised from their own
+    maximum: their posterior is the true one, not a uniform spread of clipped values, in any block, missing
+    pattern or with an unusable cell."""
+    X, cells = paper_train
+    XT = paper_test[0]
+    keep = (cells != 8) | (np.arange(cells.size) % 64 < 5)
+    for clf in (CellClassifier(15).fit(X, cells), CellClassifier(15, min_samples=10).fit(X[keep], cells[keep])):
+        rng = np.random.default_rng(5)
+        near = XT[rng.integers(0, XT.shape[0], 7000)]
+        far = wrap(near + np.pi / 2)  # bearings a quarter turn off: hundreds of distance units from every cell
+        batch = np.vstack([near, far])[rng.permutation(14000)]  # more rows than one block, far rows in each
+        batch[::3, 1] = np.nan
+        for metric in MEASURES:
+            proba = clf.predict_proba(batch, metric)
+            log_p = clf.predict_log_proba(batch, metric)
+            np.testing.assert_allclose(proba.sum(axis=1), 1.0)
+            shown = log_p > -600.0
+            np.testing.assert_allclose(proba[shown], np.exp(log_p[shown]), rtol=1e-9, atol=1e-300)
+            is_far = np.isin(batch[:, 0], far[:, 0])
+            assert proba[is_far].max(axis=1).mean() > 0.5, "far rows must not come out as a uniform spread"
+            assert np.all(proba[:, 7] == 0.0) or clf.usable_[7]
+
+
 def test_partial_fit_equals_fit_for_predictions(paper_train: Data, paper_test: Data) -> None:
     X, cells = paper_train
     XT, _ = paper_test
