@@ -7,6 +7,19 @@ test points per cell and 10 seeds, noise-free bearings.  Prints, per measure, th
 mean +- std over seeds and the most confused cell pairs; ``--json`` prints
 ``{"euclidean": {"mean": ..., "std": ..., "per_seed": [...], "most_confused": [...]}, ...}``;
 ``--sweep`` prints the markdown table of the README (noise levels x training layouts).
+
+``--geometric`` adds the geometric measure (landmarks learned from the training
+survey), each measure's position RMSE (the cell measures' position: the
+probability-weighted cell centre) and the limits of the true geometry on the same
+test points: the Bayes limit and the Cramér-Rao bound
+(:mod:`service.core.evaluate_geometric`).  ``--frame robot`` (implies
+``--geometric``) asks with robot-frame bearings: random headings, the cell
+measures on heading-invariant features, the geometric measure estimating the
+heading too.  ``--json`` then adds ``"geometric": {"mean", "std", "per_seed",
+"position_rmse_m", ...}``, ``"position_rmse_m"`` to every measure,
+``"bayes_limit": {"mean", "std", "per_seed"}`` and ``"crb_rmse_m"``;
+``--sweep --geometric`` prints the table of noise 0 / 0.1 / 0.5 / 1 / 2 deg x
+world / robot frame of every measure with the limits.
 """
 
 from __future__ import annotations
@@ -20,11 +33,13 @@ from service.commands.arg_types import float_in, int_in
 from service.commands.world_options import add_world_arguments, is_paper_setting, world_from_args
 from service.core.errors import BearlocError, InvalidInputError
 from service.core.evaluate import ExperimentConfig, MeasureResult, most_confused, run_experiment
+from service.core.evaluate_geometric import ALL_MEASURES, GeometricExperiment, run_geometric_experiment
 from service.core.world import World
 
 PAPER_ACCURACY = {"euclidean": 92.17, "naive_bayes": 97.14, "mahalanobis": 99.32}
 SWEEP_NOISE_DEG = (0.0, 0.1, 0.5, 2.0)
 MEASURE_TITLES = {"euclidean": "Euclidean", "naive_bayes": "Naive Bayes", "mahalanobis": "Mahalanobis"}
+GEOMETRIC_SWEEP_NOISE_DEG = (0.0, 0.1, 0.5, 1.0, 2.0)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -51,6 +66,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--top", type=int_in(0, 1000), default=3, help="confused cell pairs to list per measure (default 3)"
     )
+    parser.add_argument(
+        "--geometric",
+        action="store_true",
+        help="add the geometric measure, position RMSE per measure, the Bayes limit and the Cramér-Rao bound",
+    )
+    parser.add_argument(
+        "--frame",
+        choices=("world", "robot"),
+        default="world",
+        help="bearings from the room's x axis (world, default) or from the robot's heading "
+        "(robot; implies --geometric)",
+    )
     parser.add_argument("--json", action="store_true", help="print machine-readable JSON instead of a table")
     parser.add_argument(
         "--sweep",
@@ -71,6 +98,80 @@ def as_json(results: dict[str, MeasureResult], top: int) -> dict[str, dict[str, 
         }
         for metric, r in results.items()
     }
+
+
+def geometric_json(result: GeometricExperiment, top: int) -> dict[str, object]:
+    """The JSON document of ``--geometric`` / ``--frame``: :func:`as_json` of every measure with its
+    ``position_rmse_m``, and the limits."""
+    doc: dict[str, object] = {}
+    for metric, entry in as_json(result.measures, top).items():
+        entry["position_rmse_m"] = round(result.position_rmse[metric], 6)
+        doc[metric] = entry
+    geometric = doc["geometric"]
+    assert isinstance(geometric, dict)
+    geometric["unknown_rate"] = round(result.unknown_rate, 6)
+    geometric["landmark_rms_error_m"] = round(result.landmark_rms_error, 6)
+    geometric["sigma_deg"] = round(result.sigma_deg, 6)
+    if result.heading_rmse is not None:
+        geometric["heading_rmse_rad"] = round(result.heading_rmse, 6)
+    doc["bayes_limit"] = {
+        "mean": round(result.bayes.mean, 4),
+        "std": round(result.bayes.std, 4),
+        "per_seed": [round(a, 4) for a in result.bayes.per_seed],
+    }
+    doc["crb_rmse_m"] = round(result.crb_rmse, 6)
+    if result.crb_heading is not None:
+        doc["crb_heading_rad"] = round(result.crb_heading, 6)
+    doc["frame"] = result.frame
+    return doc
+
+
+def format_geometric(result: GeometricExperiment, world: World, config: ExperimentConfig, top: int) -> str:
+    """The human-readable report of ``--geometric`` / ``--frame``."""
+    lines = [
+        f"world {world.name!r}: {world.cols} x {world.rows} cells, {world.n_landmarks} landmarks; "
+        f"train {config.train} {config.per_side**2}/cell, test {config.per_cell}/cell, "
+        f"noise {config.noise_deg:g} deg, {len(config.seeds)} seeds, {result.frame} frame",
+        "",
+        f"{'measure':<12} {'accuracy %':>16} {'position RMSE m':>16}   most confused (true->predicted: count)",
+    ]
+    for metric in ALL_MEASURES:
+        r = result.measures[metric]
+        pairs = ", ".join(f"{t}->{p}: {n}" for t, p, n in most_confused(r.confusion, top)) or "none"
+        lines.append(f"{metric:<12} {r.mean:8.2f} +- {r.std:4.2f} {result.position_rmse[metric]:16.4f}   {pairs}")
+    b = result.bayes
+    bayes_what = "exact posterior" if result.frame == "world" else "cell of the ML pose"
+    lines.append(
+        f"{'bayes limit':<12} {b.mean:8.2f} +- {b.std:4.2f} {'-':>16}   true landmarks and noise, {bayes_what}"
+    )
+    lines.append(f"{'crb':<12} {'-':>16} {result.crb_rmse:16.4f}   Cramér-Rao bound of the position RMSE")
+    extra = (
+        f"learned landmarks: RMS error {result.landmark_rms_error:.4f} m; noise estimate {result.sigma_deg:.4f} deg; "
+        f"geometric unknown {100 * result.unknown_rate:.2f} %"
+    )
+    if result.heading_rmse is not None and result.crb_heading is not None:
+        extra += f"; heading RMSE {result.heading_rmse:.5f} rad (CRB {result.crb_heading:.5f})"
+    lines += ["", extra]
+    return "\n".join(lines)
+
+
+def format_geometric_sweep(world: World, base: ExperimentConfig) -> str:
+    """Markdown table: accuracy (percent) and position RMSE (m) of every measure with the limits, over noise levels
+    x frames (lattice training)."""
+    titles = [*(MEASURE_TITLES[m] for m in PAPER_ACCURACY), "geometric"]
+    header = "| noise (deg) | frame | " + " | ".join(titles) + " | Bayes limit | geometric RMSE m | CRB m | ratio |"
+    lines = [header, "|" + "---|" * (len(titles) + 6)]
+    for frame in ("world", "robot"):
+        for noise in GEOMETRIC_SWEEP_NOISE_DEG:
+            r = run_geometric_experiment(world, replace(base, noise_deg=noise, train="lattice"), frame)
+            cells = " | ".join(f"{r.measures[m].mean:.2f} +- {r.measures[m].std:.2f}" for m in ALL_MEASURES)
+            rmse = r.position_rmse["geometric"]
+            ratio = f"{rmse / r.crb_rmse:.3f}" if r.crb_rmse > 0 else "-"
+            lines.append(
+                f"| {noise:g} | {frame} | {cells} | {r.bayes.mean:.2f} +- {r.bayes.std:.2f} | {rmse:.4f} | "
+                f"{r.crb_rmse:.4f} | {ratio} |"
+            )
+    return "\n".join(lines)
 
 
 def format_sweep(world: World, base: ExperimentConfig) -> str:
@@ -120,8 +221,16 @@ def run(args: argparse.Namespace) -> int:
             train=args.train,
             reg=args.reg,
         )
+        geometric = args.geometric or args.frame == "robot"
         if args.sweep:
-            print(format_sweep(world, config))
+            print(format_geometric_sweep(world, config) if geometric else format_sweep(world, config))
+            return 0
+        if geometric:
+            result = run_geometric_experiment(world, config, args.frame)
+            if args.json:
+                print(json.dumps(geometric_json(result, args.top), indent=2))
+            else:
+                print(format_geometric(result, world, config, args.top))
             return 0
         results = run_experiment(world, config)
     except BearlocError as err:
