@@ -92,10 +92,9 @@ class ZenohNode:
         self._threads: list[threading.Thread] = []
         self._closed = False
         self._log_drop = DropLog()
-        #: each default-site queryable's key expression, made once (its answers go on it)
-        self._default_keys = {
-            name: zenoh.KeyExpr(f"{self._prefix}/{name}") for name in ("localize", "distance", "models")
-        }
+        #: each default-site key expression (P/localize...) and its text, made once (its answers go on it)
+        self._default_texts = {name: f"{self._prefix}/{name}" for name in ("localize", "distance", "models")}
+        self._default_keys = {name: zenoh.KeyExpr(text) for name, text in self._default_texts.items()}
         #: decodes, stores and answers the observation samples (its store pool lives while the workers do)
         self.ingest = Ingest(sites, self._prefix, self._engine_of, self._drop, self._put_estimate)
 
@@ -136,20 +135,22 @@ class ZenohNode:
             "distance": self._answer_distance,
             "models": self._answer_models,
         }
-        # per kind, a queryable on the default site's own key (P/localize: an exact key routes a query about 15 %
-        # faster than a wildcard, bench.service_zenoh) whose worker polls, and one on every site's (P/sites/*/...)
-        # whose worker blocks at once (two polling workers would spin against each other on two cores)
-        for prefix, sites in ((p, False), (wire.site_prefix("*", p), True)):
-            suffix, poll = ("-sites", False) if sites else ("", True)
-            localize = session.declare_queryable(wire.localize_key(prefix), zenoh.handlers.FifoChannel(size))
-            self._entities.append(localize)
-            self._spawn(f"zenoh-query-localize{suffix}", self._localize_loop, localize.handler, "localize", sites, poll)
-            for name, answer in answers.items():
-                queryable = session.declare_queryable(f"{prefix}/{name}", zenoh.handlers.FifoChannel(size))
-                self._entities.append(queryable)
-                args = (queryable.handler, name, sites, poll, answer)
-                self._spawn(f"zenoh-query-{name}{suffix}", self._query_loop, *args)
+        # per kind, one queryable on every site's key (P/**/localize: P/localize is the default site's,
+        # P/sites/S/localize site S's) drained by one polling worker: the queries of all sites share its channel,
+        # so the worker keeps polling while any site is busy (one worker per site would each see a sparse stream,
+        # stop polling and pay a wake-up per query), and a site added later is served at once with no declaration
+        localize = session.declare_queryable(self._every_site_key("localize"), zenoh.handlers.FifoChannel(size))
+        self._entities.append(localize)
+        self._spawn("zenoh-query-localize", self._localize_loop, localize.handler, "localize")
+        for name, answer in answers.items():
+            queryable = session.declare_queryable(self._every_site_key(name), zenoh.handlers.FifoChannel(size))
+            self._entities.append(queryable)
+            self._spawn(f"zenoh-query-{name}", self._query_loop, queryable.handler, name, answer)
         self._token = session.liveliness().declare_token(wire.service_liveliness_key(p))
+
+    def _every_site_key(self, name: str) -> str:
+        """The key expression of every site's ``name`` queryable: ``P/**/name`` (``**`` matches no chunk too)."""
+        return f"{self._prefix}/**/{name}"
 
     def _spawn(self, name: str, target: Callable[..., None], *args: Any) -> None:
         thread = threading.Thread(target=target, args=args, name=name, daemon=True)
@@ -248,57 +249,64 @@ class ZenohNode:
         self,
         channel: zenoh.handlers.Handler[zenoh.Query],
         name: str,
-        sites: bool,
-        poll: bool,
         answer: Callable[[Engine, bytes | None], BaseModel],
     ) -> None:
-        """Answer each query of the ``name`` queryable (the default site's, or with ``sites`` every site's) with
-        ``answer(its site's engine, payload)`` as JSON, or ``reply_err`` with an ``ErrorReply``."""
-        receiver = self._query_receiver(channel, poll)
-        key = self._metric_key(name, sites)
+        """Answer each query of the ``name`` queryable with ``answer(its site's engine, payload)`` as JSON, or
+        ``reply_err`` with an ``ErrorReply``."""
+        receiver = self._query_receiver(channel)
+        key = self._every_site_key(name)
         while True:
             try:
                 (query,) = receiver.take(1)
             except zenoh.ZError:
                 return
             started = time.perf_counter()
-            target = self._target(query, name, sites)
+            target = self._target(query, name)
             if isinstance(target, wire.ErrorReply):
-                ok = send(query, target, query.key_expr)
+                ok, label = send(query, target, query.key_expr), key
             else:
-                engine, reply_key = target
+                engine, reply_key, label = target
                 ok = send(query, compute(partial(answer, engine, payload(query))), reply_key)
-            self._count(key, int(ok), int(not ok), started)
+            self._count(label, int(ok), int(not ok), started)
 
-    def _target(self, query: zenoh.Query, name: str, sites: bool) -> tuple[Engine, zenoh.KeyExpr] | wire.ErrorReply:
-        """The engine a query of a queryable (``name``: ``localize``...; ``sites``: the one on every site's keys,
-        else the default site's) is for, and the key to answer on.
+    def _target(self, query: zenoh.Query, name: str) -> tuple[Engine, zenoh.KeyExpr, str] | wire.ErrorReply:
+        """The engine a query of the ``name`` queryable (``localize``...) is for, the key to answer on, and that
+        key as text (the query's count goes under it: ``P/localize``, ``P/sites/lab/localize``).
 
-        ``P/name`` is the default site's and ``P/sites/S/name`` site S's, answered on that key; a wildcard get
-        is answered on the key of the one site it names: the default site's queryable answers it on ``P/name``,
-        the sites' on the site in it (``P/sites/lab/*``).  A key naming no single known site is refused.
+        ``P/name`` is the default site's and ``P/sites/S/name`` site S's, each answered on its own key; any
+        other key without a wildcard is refused.  A wildcard get is answered for the one site whose key it
+        covers (``P/*``: the default site; ``P/sites/lab/*``: the lab), on that site's key; one covering no
+        site or several (``P/sites/*/name``, ``P/**``) is refused (``no_site``), as is an unknown site.
         """
-        if not sites:  # this queryable's key is the default site's: any query reaching it is for that site
-            return self._sites.default, self._default_keys[name]
         key = query.key_expr
         text = str(key)
+        default = self._default_keys[name]
+        if text == self._default_texts[name]:
+            return self._sites.default, key, text
         if "*" not in text and "$" not in text:
             site = wire.site_from_key(text, self._prefix)
             if site is not None and text == f"{wire.site_prefix(site, self._prefix)}/{name}":
                 try:
-                    return self._engine_of(site), key
+                    return self._engine_of(site), key, text
                 except RejectedInputError as r:
                     return r.reply()
-        else:
-            site = wire.site_from_key(text, self._prefix)
-            if site is not None and "*" not in site and "$" not in site:
-                try:
-                    return self._engine_of(site), zenoh.KeyExpr(f"{wire.site_prefix(site, self._prefix)}/{name}")
-                except RejectedInputError as r:
-                    return r.reply()
-        return RejectedInputError("no_site", f"{text!r} names no single site", field="site").reply()
+            return RejectedInputError("no_site", f"{text!r} is not a {name} key of any site", field="site").reply()
+        covered: dict[str, zenoh.KeyExpr] = {}  # site -> the key its answer goes on
+        if key.intersects(default):
+            covered[self._sites.default.site.id] = default
+        for site in self._sites.ids():
+            site_key = zenoh.KeyExpr(f"{wire.site_prefix(site, self._prefix)}/{name}")
+            if site not in covered and key.intersects(site_key):
+                covered[site] = site_key
+        if len(covered) != 1:
+            return RejectedInputError("no_site", f"{text!r} names no single site", field="site").reply()
+        ((site_id, reply_key),) = covered.items()
+        try:
+            return self._engine_of(site_id), reply_key, str(reply_key)
+        except RejectedInputError as r:
+            return r.reply()
 
-    def _localize_loop(self, channel: zenoh.handlers.Handler[zenoh.Query], name: str, sites: bool, poll: bool) -> None:
+    def _localize_loop(self, channel: zenoh.handlers.Handler[zenoh.Query], name: str) -> None:
         """Answer localize queries; the ones already waiting in the channel are answered as a group.
 
         The worker takes up to :data:`LOCALIZE_COALESCE` waiting queries at once
@@ -309,8 +317,8 @@ class ZenohNode:
         (``reply_err``); a ``LocalizeBatch`` body is answered whole.  The group is
         counted in the metrics once, after its last reply.
         """
-        receiver = self._query_receiver(channel, poll)
-        key = self._metric_key(name, sites)
+        receiver = self._query_receiver(channel)
+        key = self._every_site_key(name)
         while True:
             try:
                 queries = receiver.take(LOCALIZE_COALESCE)
@@ -318,35 +326,35 @@ class ZenohNode:
                 return
             started = time.perf_counter()
             try:
-                ok = self._answer_localize(queries, name, sites)
+                tally = self._answer_localize(queries, name, key)
             except Exception:  # a bug must not stop the worker; unanswered queries end empty when dropped
                 log.exception("zenoh: localize group of %d queries failed", len(queries))
                 continue
-            self._count(key, ok, len(queries) - ok, started)
+            for label, (ok, failed) in tally.items():
+                self._count(label, ok, failed, started)
 
-    def _query_receiver(self, channel: zenoh.handlers.Handler[zenoh.Query], poll: bool) -> PollingReceiver[zenoh.Query]:
-        """A query worker's receiver: with ``poll`` it polls ``settings.query_poll_us`` before blocking (see
-        channel_poll), else it blocks at once."""
-        return PollingReceiver(channel, self._settings.query_poll_us / 1e6 if poll else 0.0)
+    def _query_receiver(self, channel: zenoh.handlers.Handler[zenoh.Query]) -> PollingReceiver[zenoh.Query]:
+        """A query worker's receiver: it polls ``settings.query_poll_us`` before blocking (see channel_poll)."""
+        return PollingReceiver(channel, self._settings.query_poll_us / 1e6)
 
-    def _metric_key(self, name: str, sites: bool) -> str:
-        """The ``key`` label a queryable's queries are counted under: ``P/name``, or ``P/sites/*/name``."""
-        return f"{wire.site_prefix('*', self._prefix) if sites else self._prefix}/{name}"
-
-    def _answer_localize(self, queries: list[zenoh.Query], name: str, sites: bool) -> int:
-        """Parse every query, answer the single ones of each site together, reply to each; the count of ok answers.
+    def _answer_localize(self, queries: list[zenoh.Query], name: str, refused: str) -> dict[str, list[int]]:
+        """Parse every query, answer the single ones of each site together, reply to each; per count label
+        (the answer's key, ``refused`` for a query no site takes), ``[ok, failed]``.
         Plain loops (no comprehension or generator): this runs once per group on the hot path."""
         answers: list[bytes | wire.ErrorReply] = []
         reply_keys: list[zenoh.KeyExpr] = []
+        labels: list[str] = []
         singles: dict[Engine, tuple[list[int], list[wire.LocalizeQuery]]] = {}  # per site: where, what
         for query in queries:
-            target = self._target(query, name, sites)
+            target = self._target(query, name)
             if isinstance(target, wire.ErrorReply):
                 answers.append(target)
                 reply_keys.append(query.key_expr)
+                labels.append(refused)
                 continue
-            engine, reply_key = target
+            engine, reply_key, label = target
             reply_keys.append(reply_key)
+            labels.append(label)
             request = _read_localize(query)
             if isinstance(request, wire.LocalizeQuery):
                 where, requests = singles.setdefault(engine, ([], []))
@@ -360,10 +368,13 @@ class ZenohNode:
         for engine, (where, requests) in singles.items():
             for i, body in zip(where, _localize(engine, requests), strict=True):
                 answers[i] = body
-        ok = 0
-        for query, answer, reply_key in zip(queries, answers, reply_keys, strict=True):
-            ok += send(query, answer, reply_key)
-        return ok
+        tally: dict[str, list[int]] = {}
+        for query, answer, reply_key, label in zip(queries, answers, reply_keys, labels, strict=True):
+            counts = tally.get(label)
+            if counts is None:
+                counts = tally[label] = [0, 0]
+            counts[0 if send(query, answer, reply_key) else 1] += 1
+        return tally
 
     def _count(self, key: str, ok: int, failed: int, started: float) -> None:
         """Count ``ok`` answers and ``failed`` ones (``reply_err``) on ``key``, each taking the time since ``started``.

@@ -228,9 +228,12 @@ def test_a_wildcard_get_on_one_site_gets_each_answer_on_that_sites_own_key(
     assert answers[wire.localize_key(LAB)] == _one(lab, q)
     assert wire.ModelList.model_validate_json(answers[f"{LAB}/models"]) == lab.list_models()
     assert sum(r.err is not None for r in replies) == 1
-    for every in (wire.site_prefix("*") + "/models", wire.site_prefix("la$*") + "/models"):
-        (refused,) = list(session.get(every, timeout=DEADLINE_S))
-        assert err_json(refused).field == "site", every
+    # a wildcard covering one site's key only is that site's; one covering several sites' keys is refused
+    (partial,) = list(session.get(wire.site_prefix("la$*") + "/models", timeout=DEADLINE_S))
+    assert partial.ok is not None and str(partial.ok.key_expr) == f"{LAB}/models"
+    for every in (wire.site_prefix("*") + "/models", "bearloc/**/models", "bearloc/**", "bearloc/robot/r1/models"):
+        replies = list(session.get(every, timeout=DEADLINE_S))
+        assert replies and all(err_json(r).field == "site" for r in replies), every
 
 
 def test_a_robots_liveliness_token_on_a_sites_key_marks_it_alive_there(both: Service) -> None:
