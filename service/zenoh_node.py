@@ -290,7 +290,9 @@ class ZenohNode:
                     return self._engine_of(site), key, text
                 except RejectedInputError as r:
                     return r.reply()
-            return RejectedInputError("no_site", f"{text!r} is not a {name} key of any site", field="site").reply()
+            return RejectedInputError(
+                "no_site", f"{text!r} is not a {name} key of any site", field="site", status=404
+            ).reply()
         covered: dict[str, zenoh.KeyExpr] = {}  # site -> the key its answer goes on
         if key.intersects(default):
             covered[self._sites.default.site.id] = default
@@ -299,7 +301,7 @@ class ZenohNode:
             if site not in covered and key.intersects(site_key):
                 covered[site] = site_key
         if len(covered) != 1:
-            return RejectedInputError("no_site", f"{text!r} names no single site", field="site").reply()
+            return RejectedInputError("no_site", f"{text!r} names no single site", field="site", status=404).reply()
         ((site_id, reply_key),) = covered.items()
         try:
             return self._engine_of(site_id), reply_key, str(reply_key)

@@ -233,7 +233,7 @@ def test_a_wildcard_get_on_one_site_gets_each_answer_on_that_sites_own_key(
     assert partial.ok is not None and str(partial.ok.key_expr) == f"{LAB}/models"
     for every in (wire.site_prefix("*") + "/models", "bearloc/**/models", "bearloc/**", "bearloc/robot/r1/models"):
         replies = list(session.get(every, timeout=DEADLINE_S))
-        assert replies and all(err_json(r).field == "site" for r in replies), every
+        assert replies and all((err_json(r).field, err_json(r).status) == ("site", 404) for r in replies), every
 
 
 def test_a_robots_liveliness_token_on_a_sites_key_marks_it_alive_there(both: Service) -> None:
