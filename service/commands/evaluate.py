@@ -159,17 +159,23 @@ def format_geometric_sweep(world: World, base: ExperimentConfig) -> str:
     """Markdown table: accuracy (percent) and position RMSE (m) of every measure with the limits, over noise levels
     x frames (lattice training)."""
     titles = [*(MEASURE_TITLES[m] for m in PAPER_ACCURACY), "geometric"]
-    header = "| noise (deg) | frame | " + " | ".join(titles) + " | Bayes limit | geometric RMSE m | CRB m | ratio |"
-    lines = [header, "|" + "---|" * (len(titles) + 6)]
+    header = (
+        "| noise (deg) | frame | " + " | ".join(titles) + " | Bayes limit | geometric RMSE m | CRB m | ratio "
+        "| heading RMSE / CRB mrad | landmarks RMS m |"
+    )
+    lines = [header, "|" + "---|" * (len(titles) + 8)]
     for frame in ("world", "robot"):
         for noise in GEOMETRIC_SWEEP_NOISE_DEG:
             r = run_geometric_experiment(world, replace(base, noise_deg=noise, train="lattice"), frame)
             cells = " | ".join(f"{r.measures[m].mean:.2f} +- {r.measures[m].std:.2f}" for m in ALL_MEASURES)
             rmse = r.position_rmse["geometric"]
             ratio = f"{rmse / r.crb_rmse:.3f}" if r.crb_rmse > 0 else "-"
+            heading = "-"
+            if r.heading_rmse is not None and r.crb_heading is not None:
+                heading = f"{1e3 * r.heading_rmse:.2f} / {1e3 * r.crb_heading:.2f}"
             lines.append(
                 f"| {noise:g} | {frame} | {cells} | {r.bayes.mean:.2f} +- {r.bayes.std:.2f} | {rmse:.4f} | "
-                f"{r.crb_rmse:.4f} | {ratio} |"
+                f"{r.crb_rmse:.4f} | {ratio} | {heading} | {r.landmark_rms_error:.4f} |"
             )
     return "\n".join(lines)
 

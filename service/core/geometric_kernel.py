@@ -15,8 +15,8 @@ Per row:
 2. **Maximum likelihood.**  Gauss-Newton on the wrapped angular residuals
    ``r_j = wrap(b_j - theta_j(p) [+ h])`` with step halving while the cost rises.
 3. **Covariance.**  ``sigma^2 (J^T J)^-1`` at the estimate (inverse Fisher
-   information); a pose the seen landmarks do not fix (information of relative
-   determinant below :data:`DEGENERATE`) is *degenerate*.
+   information); a pose the seen landmarks do not fix (information whose
+   determinant over its mean eigenvalue's power is below :data:`DEGENERATE`) is *degenerate*.
 4. **Cell masses.**  The mass of the Laplace Gaussian ``N(p, C)`` (with its
    correlation) in every rectangular cell of the room, from the bivariate normal
    CDF at the grid's corners (Genz's algorithm after Drezner & Wesolowsky, exact
@@ -41,12 +41,12 @@ _TWO_PI = 2.0 * math.pi
 _DEG_TO_RAD = math.pi / 180.0
 _SQRT2 = math.sqrt(2.0)
 
-#: relative determinant of the information matrix (its correlation form) below which a pose is not fixed
+#: relative determinant of the information matrix (:func:`_relative_det`) below which a pose is not fixed
 DEGENERATE = 1e-9
 #: standardised distance beyond which a grid corner's normal CDF is taken as 0 or 1 in that coordinate
 CDF_CUT = 9.0
 #: Gauss-Newton: most iterations, and the step (metres and radians) below which it has converged
-MAX_ITER = 30
+MAX_ITER = 50
 STEP_TOL = 1e-10
 #: restarts per axis of :func:`robust_pose`
 RESTARTS = 3
@@ -405,17 +405,23 @@ def _information(
 
 
 @njit(cache=True, nogil=True)
-def _relative_det(H: NDArray[np.float64], n: int) -> float:  # pragma: no cover - compiled
-    """The determinant of ``H``'s correlation form (``D^-1/2 H D^-1/2``), in ``[0, 1]`` for a PSD ``H``."""
-    for u in range(n):
-        if not H[u, u] > 0.0:
-            return 0.0
-    r01 = H[0, 1] / math.sqrt(H[0, 0] * H[1, 1])
+def _relative_det(
+    H: NDArray[np.float64], n: int, lm: NDArray[np.float64], idx: NDArray[np.intp], s: int, px: float, py: float
+) -> float:  # pragma: no cover - compiled
+    """How far ``H`` is from singular, unit-free: ``det / (trace / n)^n`` (the product of its eigenvalues over their
+    mean, in ``[0, 1]``), the heading first turned into metres at the mean distance of the seen landmarks."""
     if n == 2:
-        return 1.0 - r01 * r01
-    r02 = H[0, 2] / math.sqrt(H[0, 0] * H[2, 2])
-    r12 = H[1, 2] / math.sqrt(H[1, 1] * H[2, 2])
-    return 1.0 - r01 * r01 - r02 * r02 - r12 * r12 + 2.0 * r01 * r02 * r12
+        tr = H[0, 0] + H[1, 1]
+        return 4.0 * (H[0, 0] * H[1, 1] - H[0, 1] * H[0, 1]) / (tr * tr) if tr > 0.0 else 0.0
+    dbar = 0.0
+    for t in range(s):
+        j = idx[t]
+        dbar += math.hypot(lm[j, 0] - px, lm[j, 1] - py) / s
+    a00, a01, a11 = H[0, 0], H[0, 1], H[1, 1]
+    a02, a12, a22 = H[0, 2] / dbar, H[1, 2] / dbar, H[2, 2] / (dbar * dbar)
+    det = a00 * (a11 * a22 - a12 * a12) - a01 * (a01 * a22 - a12 * a02) + a02 * (a01 * a12 - a11 * a02)
+    tr = (a00 + a11 + a22) / 3.0
+    return det / (tr * tr * tr) if tr > 0.0 else 0.0
 
 
 @njit(cache=True, nogil=True)
@@ -496,7 +502,7 @@ def refine_pose(
             g[0] += dy / d2 * r
             g[1] += -dx / d2 * r
             g[2] -= r
-        if _relative_det(H, n) < DEGENERATE:
+        if _relative_det(H, n, lm, idx, s, px, py) < DEGENERATE:
             return px, py, h, cost, False
         _inverse(H, n, C)
         step = np.zeros(3)
@@ -522,7 +528,7 @@ def refine_pose(
         if not moved or size < STEP_TOL:
             break
     _information(lm, idx, s, px, py, robot, H)
-    if _relative_det(H, n) < DEGENERATE:
+    if _relative_det(H, n, lm, idx, s, px, py) < DEGENERATE:
         return px, py, h, cost, False
     _inverse(H, n, C)
     return px, py, (h + math.pi) % _TWO_PI - math.pi, cost, True
