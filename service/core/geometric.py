@@ -48,6 +48,7 @@ from .bearing_frames import Frame, check_frame, check_headings, to_world
 from .classifier import check_level, unknown_thresholds
 from .errors import InvalidInputError, NotReadyError
 from .triangulation import Triangulation, triangulate_all
+from .triangulation_heading import triangulate_unknown_headings
 from .world import World
 
 #: why an answer is unknown, by reason code (``None``: it is not)
@@ -297,8 +298,9 @@ def train_geometric(
         world: the room and its cell grid; its landmark positions (NaN where the site
             document has none) appear in the report only, never in the model.
         frame: ``"world"``, or ``"robot"`` (bearings from the robot's heading).
-        headings: ``(m,)`` the survey's headings, radians, world frame: required for a
-            robot-frame survey (a survey knows its pose), refused for a world-frame one.
+        headings: ``(m,)`` the survey's headings, radians, world frame, when a robot-frame
+            survey knows them (refused for a world-frame one); without them the headings are
+            estimated with the landmarks (:mod:`service.core.triangulation_heading`).
 
     Raises :class:`InvalidInputError` naming ``frame``, ``heading``, ``positions`` or ``bearings``.
     """
@@ -306,13 +308,15 @@ def train_geometric(
     Xa = np.atleast_2d(np.asarray(X, dtype=np.float64))
     if Xa.ndim != 2 or Xa.shape[1] != world.n_landmarks:
         raise InvalidInputError(f"expected {world.n_landmarks} bearings per vector", field="bearings")
-    if fr == "robot":
-        if headings is None:
-            raise InvalidInputError("a robot-frame survey needs the survey's headings", field="heading")
-        Xa = to_world(Xa, check_headings(headings, Xa.shape[0]))
-    elif headings is not None:
-        raise InvalidInputError("headings belong to a robot-frame survey only", field="heading")
-    tri = triangulate_all(Xa, np.asarray(positions, dtype=np.float64))
+    P = np.asarray(positions, dtype=np.float64)
+    if fr == "robot" and headings is None:
+        tri, _ = triangulate_unknown_headings(Xa, P)
+    else:
+        if headings is not None and fr == "world":
+            raise InvalidInputError("headings belong to a robot-frame survey only", field="heading")
+        if headings is not None:
+            Xa = to_world(Xa, check_headings(headings, Xa.shape[0]))
+        tri = triangulate_all(Xa, P)
     model = GeometricModel(
         tri.landmarks,
         np.where(np.isfinite(tri.covariances), tri.covariances, 0.0),

@@ -9,6 +9,7 @@ from service.core.angles import wrap
 from service.core.errors import InvalidInputError
 from service.core.geometric import train_geometric
 from service.core.triangulation import SIGMA_FLOOR, robust_sigma, triangulate, triangulate_all
+from service.core.triangulation_heading import triangulate_unknown_headings
 from service.core.world import World, noisy_bearings
 
 
@@ -87,7 +88,6 @@ def test_robot_frame_survey_with_headings(paper: World) -> None:
     robot = train_geometric(wrap(X - h[:, None]), xy, paper, frame="robot", headings=h).model
     np.testing.assert_allclose(robot.landmarks, world_frame.landmarks, atol=1e-9)
     for kwargs, field in (
-        ({"frame": "robot"}, "heading"),
         ({"frame": "robot", "headings": h[:-1]}, "heading"),
         ({"frame": "robot", "headings": np.where(np.arange(len(h)) == 4, 9.0, h)}, "heading.4"),
         ({"headings": h}, "heading"),
@@ -99,3 +99,17 @@ def test_robot_frame_survey_with_headings(paper: World) -> None:
     with pytest.raises(InvalidInputError) as err:
         train_geometric(X, xy[:-1], paper)
     assert err.value.field == "positions"
+
+
+def test_robot_frame_survey_without_headings_learns_landmarks_and_headings(paper: World) -> None:
+    rng = np.random.default_rng(9)
+    xy, _ = paper.lattice_positions(6)
+    X = noisy_bearings(paper, xy, np.deg2rad(0.5), rng)
+    h = rng.uniform(-np.pi, np.pi, len(X))
+    R = wrap(X - h[:, None])
+    tri, found = triangulate_unknown_headings(R, xy)
+    assert tri.usable.all() and np.sqrt(np.mean(np.sum((tri.landmarks - paper.landmarks) ** 2, axis=1))) < 0.03
+    assert np.sqrt(np.mean(wrap(found - h) ** 2)) < np.deg2rad(0.5)
+    assert tri.sigma == pytest.approx(np.deg2rad(0.5), rel=0.1)  # corrected for the heading fitted to each row
+    model = train_geometric(R, xy, paper, frame="robot").model
+    np.testing.assert_allclose(model.landmarks, tri.landmarks)
