@@ -278,9 +278,8 @@ class Engine:
 
     def _swap(self, snap: Snapshot) -> None:
         """Make ``snap`` the snapshot every query reads, with a localizer of its own (write lock held)."""
-        best = snap.meta.get("best_metric")
-        auto = str(best) if best in wire.MEASURES else self.settings.model.default_metric
-        self._active = Localizer(snap, auto, self.settings.model.unknown_level, self.site)
+        m = self.settings.model
+        self._active = Localizer.of(snap, m.default_metric, m.unknown_level, self.site)
         self.telemetry.count_snapshot()
 
     # -- world ------------------------------------------------------------------------------

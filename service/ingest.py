@@ -92,7 +92,7 @@ def prepare(
             out.append(e)
             continue
         position = None if obs.position is None else (obs.position.x, obs.position.y)
-        out.append((obs, NewObservation(obs.robot_id, obs.t, x, position, cell, source)))
+        out.append((obs, NewObservation(obs.robot_id, obs.t, x, position, cell, source, obs.frame, obs.heading)))
     return out
 
 

@@ -13,77 +13,55 @@ An answer is an :class:`EstimateFields` dict (the fields of
 writes its bytes (the bytes of ``wire.Estimate.model_dump_json()``) and
 :func:`estimate_model` makes the model where one is wanted.
 
-How queries are answered: the queries of one measure go, as they arrived
-(bearings in their own units, ``None`` for an unseen landmark), to the
-classifier's locator, one compiled call for all of them (one per missing
-pattern); the SOM part, when the snapshot has one, adds each row's neuron
-columns (a snapshot whose cell statistics define no usable cell answers from
-the SOM alone).  A query's answer never depends on the other queries of the
-call.  Every query gets its answer or its own error: a wrong number of
-bearings, an unknown measure, or a refusal of the classifier (which is then
-located by answering each query of that measure alone).
+How queries are answered: the queries of one measure and one frame go, as
+they arrived (bearings in their own units, ``None`` for an unseen landmark),
+to one compiled call for all of them:
+
+* a cell measure, world frame: the classifier's locator (one more call per
+  missing pattern); the SOM part, when the snapshot has one, adds each row's
+  neuron columns (a snapshot whose cell statistics define no usable cell
+  answers from the SOM alone);
+* a cell measure, robot frame: the robot-frame cell part's locator on the
+  heading-invariant features (a query that does not see the part's reference
+  landmark is refused);
+* ``geometric``, either frame: the geometric model's compiled locator (the
+  ML position and its covariance, the cells' posterior masses, the heading in
+  the robot frame, the unknown test and its reason).
+
+``auto`` stands for the best held-out measure among those the query's frame
+allows (:meth:`Localizer.of`).  Every answer carries ``position_covariance``:
+the cell measures' is the covariance of the cell posterior's centres, one
+vectorised computation per group; geometric's the kernel's ML covariance.  A
+query's answer never depends on the other queries of the call.  Every query
+gets its answer or its own error: a wrong number of bearings, an unknown
+measure, a part the model lacks, or a refusal of the locator (which is then
+located by answering each query of that group alone).
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Protocol, TypedDict
 
 import numpy as np
 from numpy.typing import NDArray
 from pydantic_core import to_json
 
 from service import wire
+from service.core.bearing_frames import invariant_rows
 from service.core.classifier import Locator
-from service.core.errors import BearlocError, InvalidInputError
+from service.core.errors import BearlocError, InvalidInputError, NotReadyError
 from service.core.site import Site
+
+# the Estimate's fields as plain values and the answers beside the world-frame cells: part of this one path
+from service.localize_parts import UNKNOWN_CELLS, Centres, covariance_fields, geometric_fields, som_only_fields
+from service.localize_parts import BearingQuery as BearingQuery
+from service.localize_parts import EstimateFields as EstimateFields
+from service.localize_parts import PositionFields as PositionFields
+from service.localize_parts import raw_to_radians as raw_to_radians
 from service.snapshot import Snapshot
-
-
-class PositionFields(TypedDict):
-    """A :class:`wire.Position` as plain values: metres in the room frame."""
-
-    x: float
-    y: float
-
-
-class EstimateFields(TypedDict):
-    """The fields of a :class:`wire.Estimate` as plain values, in the model's field order (see its docs)."""
-
-    cell: int | None
-    probabilities: list[float] | None
-    position: PositionFields | None
-    unknown: bool
-    metric: str
-    model_version: int
-    robot_id: str | None
-    t: float | None
-    neuron: int | None
-    neuron_probabilities: list[float] | None
-
 
 #: one answer of :meth:`Localizer.answer`: the estimate, or the error that query alone raised
 Answer = EstimateFields | BearlocError
-
-
-class BearingQuery(Protocol):
-    """What the localizer reads of a query: a :class:`wire.LocalizeQuery` or a :class:`wire.Observation`
-    (whose ``metric`` is always ``"auto"`` and whose robot time ``t`` goes into its estimate)."""
-
-    @property
-    def bearings(self) -> wire.Bearings: ...
-
-    @property
-    def unit(self) -> str: ...
-
-    @property
-    def metric(self) -> str: ...
-
-    @property
-    def robot_id(self) -> str | None: ...
-
-    @property
-    def t(self) -> float | None: ...
 
 
 def estimate_json(fields: EstimateFields) -> bytes:
@@ -112,22 +90,15 @@ def wrong_length(n_landmarks: int, got: int, field: str = "bearings") -> Invalid
 
 
 def unknown_metric(metric: str) -> InvalidInputError:
-    """The refusal of a measure name that is neither ``auto`` nor one of :data:`wire.MEASURES`."""
-    return InvalidInputError(f"unknown metric {metric!r}; choose auto or one of {list(wire.MEASURES)}", field="metric")
-
-
-def raw_to_radians(raw: NDArray[np.float64], deg: NDArray[np.bool_]) -> NDArray[np.float64]:
-    """Bearings as sent ``(m, L)`` (NaN = unseen; row ``i`` in degrees where ``deg[i]``) in radians wrapped to
-    ``[-pi, pi)``, bit for bit :func:`wire.to_radians` of each row."""
-    a = raw.copy()
-    if deg.any():
-        a[deg] = np.deg2rad(a[deg])
-    return np.mod(a + np.pi, 2 * np.pi) - np.pi
+    """The refusal of a measure name that is neither ``auto`` nor one of :data:`wire.ALL_MEASURES`."""
+    return InvalidInputError(
+        f"unknown metric {metric!r}; choose auto or one of {list(wire.ALL_MEASURES)}", field="metric"
+    )
 
 
 class _Group:
-    """The queries of one measure in one :meth:`Localizer.answer` call: where they are, their bearings (the
-    array form, as sent) and whether each is in degrees."""
+    """The queries of one measure and frame in one :meth:`Localizer.answer` call: where they are, their bearings
+    (the array form, as sent) and whether each is in degrees."""
 
     __slots__ = ("deg", "idx", "rows")
 
@@ -142,23 +113,63 @@ class Localizer:
 
     Args:
         snapshot: the model every answer comes from (never changed: snapshots are immutable).
-        auto_metric: the measure ``"auto"`` stands for on this snapshot (its best held-out measure).
+        auto_metric: the measure ``"auto"`` stands for on world-frame queries.
         level: the unknown-place test's false-alarm level (``settings.model.unknown_level``), in ``(0, 1)``.
         site: the site's landmark order, for bearings given by landmark id (``None``: the array form only).
+        auto_robot: the measure ``"auto"`` stands for on robot-frame queries (``None``: ``auto_metric``).
     """
 
-    __slots__ = ("_K", "_cells", "_centres", "_level", "_locators", "_n", "_site", "auto_metric", "snapshot")
+    __slots__ = (
+        "_K",
+        "_cells",
+        "_centres",
+        "_level",
+        "_locators",
+        "_n",
+        "_site",
+        "auto_metric",
+        "auto_robot",
+        "snapshot",
+    )
 
-    def __init__(self, snapshot: Snapshot, auto_metric: str, level: float, site: Site | None = None) -> None:
+    def __init__(
+        self,
+        snapshot: Snapshot,
+        auto_metric: str,
+        level: float,
+        site: Site | None = None,
+        auto_robot: str | None = None,
+    ) -> None:
         self.snapshot = snapshot
         self.auto_metric = auto_metric
+        self.auto_robot = auto_metric if auto_robot is None else auto_robot
         self._level = level
         self._site = site
         self._n = snapshot.world.n_landmarks
-        self._centres = np.ascontiguousarray(snapshot.centres)
-        self._K = self._centres.shape[0]
+        self._centres = Centres(snapshot)
+        self._K = self._centres.centres.shape[0]
         self._cells = snapshot.has_cells  # else the SOM part answers alone
-        self._locators: dict[str, Locator] = {}
+        self._locators: dict[tuple[str, bool], Locator] = {}
+
+    @classmethod
+    def of(cls, snapshot: Snapshot, default_metric: str, level: float, site: Site | None = None) -> Localizer:
+        """The localizer of ``snapshot``: ``auto`` is its training's best held-out measure in each frame
+        (``best_metric``, ``best_metric_robot``) where the snapshot can answer it, else ``default_metric`` or
+        the measure it can answer."""
+        meta = snapshot.meta
+        world = [*(wire.MEASURES if snapshot.has_cells or snapshot.som is not None else ())]
+        robot = [*(wire.MEASURES if snapshot.robot_cells is not None else ())]
+        if snapshot.geometric is not None:
+            world.append(wire.GEOMETRIC)
+            robot.append(wire.GEOMETRIC)
+
+        def pick(best: object, allowed: list[str]) -> str:
+            if best in allowed:
+                return str(best)
+            return default_metric if default_metric in allowed or not allowed else allowed[0]
+
+        auto = pick(meta.get("best_metric"), world)
+        return cls(snapshot, auto, level, site, pick(meta.get("best_metric_robot"), robot))
 
     def answer(self, queries: Sequence[BearingQuery]) -> list[Answer]:
         """Each query's estimate, or the error it alone raises (in the order of ``queries``).
@@ -167,9 +178,10 @@ class Localizer:
         (no usable cell yet) is each query's answer.  Plain loops: this runs once
         per query on the hot path.
         """
-        n, auto = self._n, self.auto_metric
+        n, auto, auto_robot = self._n, self.auto_metric, self.auto_robot
+        measures = wire.ALL_MEASURES
         answers: list[Answer | None] = [None] * len(queries)
-        groups: dict[str, _Group] = {}
+        groups: dict[tuple[str, bool], _Group] = {}
         for i, q in enumerate(queries):
             bearings = q.bearings
             if type(bearings) is not list:
@@ -181,21 +193,23 @@ class Localizer:
             if len(bearings) != n:
                 answers[i] = wrong_length(n, len(bearings))
                 continue
+            robot = q.frame == "robot"
             metric = q.metric
             if metric == "auto":
-                metric = auto
-            elif metric not in wire.MEASURES:
+                metric = auto_robot if robot else auto
+            elif metric not in measures:
                 answers[i] = unknown_metric(metric)
                 continue
-            group = groups.get(metric)
+            key = (metric, robot)
+            group = groups.get(key)
             if group is None:
-                group = groups[metric] = _Group()
+                group = groups[key] = _Group()
             group.idx.append(i)
             group.rows.append(bearings)
             group.deg.append(q.unit == "deg")
-        for metric, group in groups.items():
+        for (metric, robot), group in groups.items():
             try:
-                fields = self._fields(queries, group, metric)
+                fields = self._fields(queries, group, metric, robot)
             except BearlocError as e:  # a query at fault: each answered alone, for its own answer or reason
                 if len(group.idx) == 1:
                     answers[group.idx[0]] = e
@@ -213,31 +227,47 @@ class Localizer:
             raise InvalidInputError("bearings by landmark id need the site's landmark ids", field="bearings")
         return self._site.bearing_list(bearings)
 
-    def _fields(self, queries: Sequence[BearingQuery], group: _Group, metric: str) -> list[EstimateFields]:
-        """The estimates of the queries of ``group`` under ``metric``."""
+    def _fields(self, queries: Sequence[BearingQuery], group: _Group, metric: str, robot: bool) -> list[EstimateFields]:
+        """The estimates of the queries of ``group`` under ``metric`` in the world or the ``robot`` frame."""
         raw = np.array(group.rows, dtype=np.float64)  # None (unseen) -> NaN
         deg = np.array(group.deg, dtype=np.bool_)
-        som = self.snapshot.som
-        if not self._cells:
-            assert som is not None, "a snapshot without usable cells has a SOM part"
-            return self._som_only([queries[i] for i in group.idx], raw_to_radians(raw, deg), metric)
+        centres = self._centres
+        if metric == wire.GEOMETRIC:
+            return geometric_fields(self.snapshot, queries, group.idx, raw, deg, robot, self._level)
+        som = None if robot else self.snapshot.som
+        if robot:
+            raw, deg = self._robot_features(raw, deg)
+        elif not self._cells:
+            if som is None:
+                raise NotReadyError(
+                    "this model has no world-frame cell part (no world-frame survey): ask metric geometric or auto",
+                    field="metric",
+                )
+            group_queries = [queries[i] for i in group.idx]
+            return som_only_fields(self.snapshot, group_queries, raw_to_radians(raw, deg), metric, self._level, centres)
         K, version = self._K, self.snapshot.version
-        located = self._locator(metric)(raw, deg, self._centres).tolist()
+        located = self._locator(metric, robot)(raw, deg, centres.centres)
+        cov = centres.covariance(located[:, :K], located[:, K : K + 2]).tolist()
         out: list[EstimateFields] = []
-        for i, row in zip(group.idx, located, strict=True):
+        for i, row, c in zip(group.idx, located.tolist(), cov, strict=True):
             q = queries[i]
+            unknown = row[K + 3] > 0.0
             out.append(
                 {
                     "cell": int(row[K + 2]) + 1,
                     "probabilities": row[:K],
                     "position": {"x": row[K], "y": row[K + 1]},
-                    "unknown": row[K + 3] > 0.0,
+                    "unknown": unknown,
                     "metric": metric,
                     "model_version": version,
                     "robot_id": q.robot_id,
                     "t": q.t,
                     "neuron": None,
                     "neuron_probabilities": None,
+                    "position_covariance": covariance_fields(c),
+                    "heading": None,
+                    "heading_std": None,
+                    "unknown_reason": UNKNOWN_CELLS if unknown else None,
                 }
             )
         if som is not None:
@@ -247,45 +277,30 @@ class Localizer:
                 f["neuron"], f["neuron_probabilities"] = neuron, p
         return out
 
-    def _som_only(self, group: list[BearingQuery], X: NDArray[np.float64], metric: str) -> list[EstimateFields]:
-        """Estimates from the SOM part alone, for radians ``X`` ``(m, L)`` (the snapshot has no usable cells).
-
-        ``unknown`` is the chi-square test on the best neuron.  With a calibration
-        (training rows that carried a position or cell) ``cell``, ``probabilities``
-        and ``position`` come from it: the calibrated neurons' centroids weighted
-        by probability, or the cell centres weighted by cell probability when the
-        calibration had cells but no positions; without one they are ``None``.
-        """
-        som = self.snapshot.som
-        assert som is not None
-        P, unknown = som.neuron_proba(X, metric, self._level)
-        best = (np.argmax(P, axis=1) + 1).tolist()
-        cells: list[list[float]] | None = None
-        pos: list[list[float]] | None = None
-        if som.has_calibration:
-            C, xy = som.cell_estimate(P)
-            cells, pos = C.tolist(), (C @ self._centres if xy is None else xy).tolist()
-        out: list[EstimateFields] = []
-        for i, q in enumerate(group):
-            out.append(
-                {
-                    "cell": None if cells is None else int(np.argmax(cells[i])) + 1,
-                    "probabilities": None if cells is None else cells[i],
-                    "position": None if pos is None else {"x": pos[i][0], "y": pos[i][1]},
-                    "unknown": bool(unknown[i]),
-                    "metric": metric,
-                    "model_version": self.snapshot.version,
-                    "robot_id": q.robot_id,
-                    "t": q.t,
-                    "neuron": best[i],
-                    "neuron_probabilities": P[i].tolist(),
-                }
+    def _robot_features(
+        self, raw: NDArray[np.float64], deg: NDArray[np.bool_]
+    ) -> tuple[NDArray[np.float64], NDArray[np.bool_]]:
+        """The heading-invariant features (radians) of robot-frame rows as sent, for the robot-frame cell part;
+        refused (field ``bearings``) when the model has no such part or a row does not see its reference."""
+        part = self.snapshot.robot_cells
+        if part is None:
+            raise NotReadyError("this model has no robot-frame cell part: ask metric geometric or auto", field="metric")
+        F = np.ascontiguousarray(part.features(raw_to_radians(raw, deg)))
+        if not invariant_rows(F).all():
+            ids = self._site.landmarks[part.reference].id if self._site is not None else str(part.reference + 1)
+            raise InvalidInputError(
+                f"the robot-frame cell measures compare every bearing with landmark {ids} (the reference): it must "
+                "be seen, with at least one other (or ask metric geometric)",
+                field="bearings",
             )
-        return out
+        return F, np.zeros(F.shape[0], dtype=np.bool_)
 
-    def _locator(self, metric: str) -> Locator:
-        """The classifier's compiled locate call for ``metric`` at this localizer's level, made once."""
-        locate = self._locators.get(metric)
+    def _locator(self, metric: str, robot: bool) -> Locator:
+        """The compiled locate call of the world-frame classifier (or the robot-frame part's) for ``metric``."""
+        key = (metric, robot)
+        locate = self._locators.get(key)
         if locate is None:
-            locate = self._locators[metric] = self.snapshot.classifier.locator(metric, self._level)
+            part = self.snapshot.robot_cells
+            classifier = part.classifier if robot and part is not None else self.snapshot.classifier
+            locate = self._locators[key] = classifier.locator(metric, self._level)
         return locate

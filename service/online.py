@@ -14,6 +14,11 @@ Writers serialise on :attr:`OnlineUpdates.lock` (the engine's write lock: an
 observation is stored and folded in under it, and a version is installed under
 it), so an observation is folded in exactly once even while a new version is
 being activated; readers never take it.
+
+Frames: the world-frame cell statistics take the world-frame rows; the
+robot-frame cell part (when the version has one) takes the heading-invariant
+features of every labelled row, whatever its frame.  The geometric measure is
+not updated online: a new version learns it again.
 """
 
 from __future__ import annotations
@@ -25,9 +30,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from service.core.bearing_frames import invariant_rows
 from service.core.stats import CellStats
 from service.settings import ModelSettings
-from service.snapshot import Snapshot
+from service.snapshot import RobotCells, Snapshot
 from service.store import NewObservation, ObservationArrays
 
 
@@ -37,6 +43,7 @@ class _Accumulator:
 
     base: Snapshot  # the published snapshot the statistics extend
     stats: CellStats
+    robot_stats: CellStats | None  # the robot-frame cell part's (None: the version has none)
     pending: int = 0
     through: int = 0  # id of the newest observation folded in
     first_pending_at: float = 0.0
@@ -67,14 +74,18 @@ class OnlineUpdates:
         """The snapshot to make active for the trained ``snap``: with ``newer`` (the labelled rows stored after its
         watermark, oldest first, in chunks) folded in; the accumulator starts from it.  Caller holds :attr:`lock`."""
         stats = snap.stats
+        part = snap.robot_cells
+        robot_stats = None if part is None else part.stats
         if self.enabled:
             n_new, last = 0, 0
             for chunk in newer:  # bounded memory, same sums
-                stats = stats.update(chunk.X, chunk.cells)
+                world = ~chunk.robot
+                stats = stats.update(chunk.X[world], chunk.cells[world]) if world.any() else stats
+                robot_stats = _fold(part, robot_stats, chunk.X, chunk.cells)
                 n_new, last = n_new + len(chunk), int(chunk.ids[-1])
             if n_new:
-                snap = snap.with_online(stats, n_new, last)
-        self._acc = _Accumulator(base=snap, stats=stats, through=max(snap.applied_through, snap.watermark))
+                snap = snap.with_online(stats, n_new, last, robot_stats)
+        self._acc = _Accumulator(snap, stats, robot_stats, through=max(snap.applied_through, snap.watermark))
         return snap
 
     def fold_in(self, rows: Sequence[NewObservation], ids: Sequence[int]) -> None:
@@ -88,9 +99,12 @@ class OnlineUpdates:
             return
         X = np.vstack([r.bearings for r, _ in labelled])
         cells = np.array([r.cell for r, _ in labelled], dtype=np.int64)
+        world = np.array([r.frame == "world" for r, _ in labelled], dtype=np.bool_)
         if acc.pending == 0:
             acc.first_pending_at = time.monotonic()
-        acc.stats = acc.stats.update(X, cells)
+        if world.any():
+            acc.stats = acc.stats.update(X[world], cells[world])
+        acc.robot_stats = _fold(acc.base.robot_cells, acc.robot_stats, X, cells)
         acc.pending += len(labelled)
         acc.through = labelled[-1][1]
         if acc.pending >= self._settings.snapshot_every_n:
@@ -101,7 +115,7 @@ class OnlineUpdates:
         acc = self._acc
         if acc is None or acc.pending == 0:
             return
-        acc.base = acc.base.with_online(acc.stats, acc.pending, acc.through)
+        acc.base = acc.base.with_online(acc.stats, acc.pending, acc.through, acc.robot_stats)
         acc.pending = 0
         self._swap(acc.base)
 
@@ -130,3 +144,12 @@ class OnlineUpdates:
                 continue
             with self.lock:
                 self.publish_pending()
+
+
+def _fold(part: RobotCells | None, stats: CellStats | None, X: np.ndarray, cells: np.ndarray) -> CellStats | None:
+    """``stats`` of the robot-frame part with the features of rows ``X`` (either frame) added (``None`` stays)."""
+    if part is None or stats is None:
+        return stats
+    F = part.features(X)
+    ok = invariant_rows(F)
+    return stats.update(F[ok], cells[ok]) if ok.any() else stats

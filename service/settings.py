@@ -116,6 +116,14 @@ class ModelSettings(_Group):
     default_metric: Literal["euclidean", "naive_bayes", "mahalanobis"] = Field(
         default="naive_bayes", description="the measure `auto` uses when no held-out accuracy exists"
     )
+    geometric_max_observations: int = Field(
+        default=20_000,
+        ge=1,
+        description=(
+            "newest labelled observations with a position (robot-frame ones also with a heading) the geometric "
+            "measure learns the landmarks from"
+        ),
+    )
 
 
 class GraphSettings(_Group):

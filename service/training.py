@@ -38,6 +38,7 @@ from service.core.graph import GeodesicGraph, build_graph
 from service.core.graph_walk_check import MAX_STEP_SCALE_SPREAD, check_streams, relative_step_scales
 from service.core.som_model import SomModel
 from service.core.world import World
+from service.frame_training import FrameParts, build_frame_parts
 from service.settings import Settings
 from service.snapshot import ClassifierOptions, Snapshot
 from service.som_summary import som_summary
@@ -45,7 +46,7 @@ from service.store import ObservationArrays, Store
 from service.streamed_training import LabelledPass, accumulate, held_out_confusion
 
 #: when accuracies tie, the simpler measure wins
-_MEASURE_ORDER: tuple[str, ...] = wire.MEASURES
+_MEASURE_ORDER: tuple[str, ...] = wire.ALL_MEASURES
 
 log = logging.getLogger(__name__)
 
@@ -90,6 +91,24 @@ def _cell_list(cells: list[int], limit: int = 12) -> str:
     return f"{shown}, ... ({len(cells)} cells)" if len(cells) > limit else shown
 
 
+def best_measure(accuracy: dict[str, float], available: list[str], default: str) -> str:
+    """The measure of ``available`` with the best held-out ``accuracy`` (on a tie the simpler one); ``default``
+    when none of them has one (or the first available one, when ``default`` is not)."""
+    scored = [m for m in available if m in accuracy]
+    if scored:
+        return max(scored, key=lambda m: (accuracy[m], -_MEASURE_ORDER.index(m)))
+    return default if default in available or not available else available[0]
+
+
+def _world_rows(chunks: Iterator[ObservationArrays]) -> Iterator[ObservationArrays]:
+    """The world-frame rows of ``chunks`` (the world-frame cell part learns from those alone)."""
+    for chunk in chunks:
+        if chunk.robot.any():
+            chunk = chunk.subset(~chunk.robot)
+        if len(chunk):
+            yield chunk
+
+
 def warm_graph(graph: GeodesicGraph) -> None:
     """Compute a graph's lazily cached all-pairs distances now, before readers share it."""
     _ = graph.distances_
@@ -127,20 +146,30 @@ class Trainer:
         part = self._graph(upto)
         graph, graph_note, rows = part.graph, part.note, part.rows
         som, som_note = self._som(graph, rows)
-        if not cells_ok and som is None:
+        frames = build_frame_parts(
+            self.store,
+            self.world,
+            self.options,
+            self.settings.model,
+            lambda: self.labelled_chunks(upto_id=upto),
+            upto,
+        )
+        if not cells_ok and som is None and frames.robot_cells is None and frames.geometric is None:
             raise self._not_enough(labelled, graph_note or som_note)
         if cells_ok:
             report = self._held_out_report(labelled, upto)
         else:
-            report = {"n_train": 0, "n_held_out": 0, "note": "no cell model (too few labelled rows): SOM only"}
-        accuracy: dict[str, float] = report.get("accuracy", {})
-        # auto: the cell model's best measure; a SOM-only model uses Mahalanobis on its neurons
-        best: str = self.settings.model.default_metric if cells_ok else "mahalanobis"
-        if accuracy:
-            best = max(_MEASURE_ORDER, key=lambda m: (accuracy.get(m, -1.0), -_MEASURE_ORDER.index(m)))
+            what = "SOM" if som is not None else "the robot-frame and geometric parts"
+            report = {"n_train": 0, "n_held_out": 0, "note": f"no cell model (too few labelled rows): {what} only"}
+        accuracy: dict[str, float] = {**report.get("accuracy", {}), **frames.accuracy}
+        report["accuracy"] = accuracy
+        best, best_robot = self._auto(cells_ok, som is not None, frames, accuracy)
         report["counts"] = stats.counts.astype(int).tolist()
+        report["robot_frame"] = frames.robot_report
+        if frames.geometric_report is not None:
+            report["geometric"] = frames.geometric_report
         uncovered, coverage = coverage_of(usable)  # a SOM-only model: no usable cell, coverage 0
-        notes: dict[str, str] = {}
+        notes: dict[str, str] = dict(frames.notes)
         if graph_note:
             report["graph"] = notes["graph"] = graph_note
         elif part.left_out:
@@ -172,6 +201,8 @@ class Trainer:
             "n_observations": n_labelled,
             "accuracy": accuracy,
             "best_metric": best,
+            "accuracy_robot": frames.accuracy_robot,
+            "best_metric_robot": best_robot,
             "watermark": upto,
             "world": self.world.name,
             "report": report,
@@ -181,7 +212,26 @@ class Trainer:
         }
         if som is not None:
             meta["som"] = som_summary(som)
-        return Snapshot.build(self.world, stats, self.options, graph=graph, som=som, meta=meta)
+        return Snapshot.build(
+            self.world,
+            stats,
+            self.options,
+            graph=graph,
+            som=som,
+            robot_cells=frames.robot_cells,
+            geometric=frames.geometric,
+            meta=meta,
+        )
+
+    def _auto(self, cells: bool, som: bool, frames: FrameParts, accuracy: dict[str, float]) -> tuple[str, str]:
+        """What ``auto`` stands for in the world and the robot frame: the best held-out measure of those the
+        version can answer in that frame (a SOM-only model answers Mahalanobis on its neurons)."""
+        default = self.settings.model.default_metric
+        geometric = [wire.GEOMETRIC] if frames.geometric is not None else []
+        world = [*wire.MEASURES, *geometric] if cells else ["mahalanobis", *geometric] if som else geometric
+        best = best_measure(accuracy, world, default if cells else world[0] if world else default)
+        robot = [*wire.MEASURES, *geometric] if frames.robot_cells is not None else geometric
+        return best, best_measure(frames.accuracy_robot, robot, default)
 
     def _not_enough(self, labelled: LabelledPass, no_som: str | None) -> NotReadyError:
         """Why no version can be built: too few labelled rows (which landmarks are never seen), and no SOM."""
@@ -207,7 +257,7 @@ class Trainer:
         """
         m = self.settings.model
         return accumulate(
-            self.labelled_chunks(upto_id=upto),
+            _world_rows(self.labelled_chunks(upto_id=upto)),
             self.world.n_cells,
             self.world.n_landmarks,
             fraction=m.holdout_fraction,
@@ -230,7 +280,7 @@ class Trainer:
         try:
             matrices = held_out_confusion(
                 clf,
-                self.labelled_chunks(upto_id=upto),
+                _world_rows(self.labelled_chunks(upto_id=upto)),
                 wire.MEASURES,
                 fraction=m.holdout_fraction,
                 seed=m.holdout_seed,
@@ -260,7 +310,7 @@ class Trainer:
             return _GraphPart(None, "graph disabled in settings", None, {})
         # only the rows used: SQLite filters complete rows and stops after the newest max_observations
         data = self.store.observation_arrays(
-            self.world.n_landmarks, upto_id=upto, complete=True, newest=gs.max_observations
+            self.world.n_landmarks, upto_id=upto, complete=True, newest=gs.max_observations, frame="world"
         )
         per_robot = Counter(data.robot_ids)
         # a robot with fewer than MIN_STREAM_ROWS rows here has no walk to learn steps from: its rows are left out

@@ -28,6 +28,7 @@ def model_info(version: int, meta: dict[str, Any], *, active: bool) -> wire.Mode
         accuracy=dict(meta.get("accuracy", {})),
         uncovered=[int(c) for c in meta.get("uncovered", [])],
         coverage=_coverage(meta),
+        accuracy_robot=dict(meta.get("accuracy_robot", {})),
     )
 
 
@@ -48,6 +49,8 @@ def train_answer(version: int, meta: dict[str, Any], parts: list[str], *, active
         uncovered=[int(c) for c in meta.get("uncovered", [])],
         coverage=_coverage(meta),
         notes=dict(meta.get("notes", {})),
+        accuracy_robot=dict(meta.get("accuracy_robot", {})),
+        geometric=meta.get("report", {}).get("geometric"),
     )
 
 
@@ -97,6 +100,8 @@ class Versions:
             "parts": meta.get("parts", []),
             "n_observations": meta.get("n_observations", 0),
             "best_metric": meta.get("best_metric"),
+            "best_metric_robot": meta.get("best_metric_robot"),
+            "accuracy_robot": meta.get("accuracy_robot", {}),
             "watermark": meta.get("watermark", 0),
             "uncovered": meta.get("uncovered", []),
             "coverage": meta.get("coverage"),

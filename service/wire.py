@@ -22,7 +22,6 @@ Input rules, decided once here and documented in the README:
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from typing import Annotated, Any, ClassVar, Literal
 
 import numpy as np
@@ -30,7 +29,12 @@ from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, StrictBool, ValidationError
 from pydantic_core import InitErrorDetails, PydanticCustomError
 
-# validation errors as clients read them, and the zenoh key functions: part of the one wire schema
+# the bearing checks and conversions, the validation errors as clients read them, and the zenoh key functions:
+# part of the one wire schema
+from service.wire_bearings import LIMITS, array_form, raise_bearing_errors, seen_and_within
+from service.wire_bearings import Bearings as Bearings
+from service.wire_bearings import rows_to_radians as rows_to_radians
+from service.wire_bearings import to_radians as to_radians
 from service.wire_errors import errors_without_union_tags as errors_without_union_tags
 from service.wire_errors import first_complaint as first_complaint
 from service.wire_keys import DEFAULT_PREFIX as DEFAULT_PREFIX
@@ -53,8 +57,18 @@ MAX_PAYLOAD_BYTES = 1 << 20
 ROBOT_ID_PATTERN = r"^[A-Za-z0-9_.\-]{1,64}$"
 
 Unit = Literal["rad", "deg"]
-Metric = Literal["auto", "euclidean", "naive_bayes", "mahalanobis"]
+Metric = Literal["auto", "euclidean", "naive_bayes", "mahalanobis", "geometric"]
+#: the three cell measures (per-cell Gaussians on the bearings, or in the robot frame on heading-invariant features)
 MEASURES: tuple[str, ...] = ("euclidean", "naive_bayes", "mahalanobis")
+#: the fourth measure: landmark positions learned from the survey, then the maximum-likelihood position
+GEOMETRIC = "geometric"
+#: every measure a query may name besides ``auto``
+ALL_MEASURES: tuple[str, ...] = (*MEASURES, GEOMETRIC)
+#: the frame of a bearing vector: from the room's x axis (``world``) or from the robot's own heading (``robot``)
+Frame = Literal["world", "robot"]
+FRAMES: tuple[str, ...] = ("world", "robot")
+#: a heading (radians, world frame): within [-2pi, 2pi] as bearings in radians, wrapped by the service
+Heading = Annotated[float, Field(allow_inf_nan=False, strict=True, ge=-2.0 * math.pi, le=2.0 * math.pi)]
 
 RobotId = Annotated[str, Field(pattern=ROBOT_ID_PATTERN, description="robot name: 1-64 of [A-Za-z0-9_.-]")]
 # strict: a JSON true/false or "1.5" is not a bearing (lax mode would coerce it to a number)
@@ -74,90 +88,10 @@ BearingList = Annotated[
         )
     ),
 ]
-#: the bearings of one vector, either form
-Bearings = list[float | None] | dict[str, float | None]
 
 
 class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
-
-
-#: the largest bearing magnitude accepted in each unit (anything larger is almost always degrees sent as radians)
-_LIMITS = {"rad": 2.0 * math.pi, "deg": 360.0}
-
-
-def _bearing_error(bearings: Bearings, unit: str, need_seen: bool) -> tuple[str, str] | None:
-    """``(error type, why)`` when ``bearings`` are refused (out of range for ``unit``, or none seen when
-    ``need_seen``), else ``None``."""
-    limit = _LIMITS[unit]
-    items = bearings.items() if isinstance(bearings, dict) else enumerate(bearings)
-    values = [b for _, b in items]
-    if values.count(None) == len(values):
-        return ("bearings_unseen", " must see at least one landmark (all bearings are null)") if need_seen else None
-    for key, b in bearings.items() if isinstance(bearings, dict) else enumerate(bearings):
-        if b is not None and abs(b) > limit:
-            where = f".{key}" if isinstance(bearings, dict) else f"[{key}]"
-            return "bearing_range", f"{where} = {b} is outside [-{limit:g}, {limit:g}] {unit}"
-    return None
-
-
-def _seen_and_within(bearings: Any, limit: float) -> bool:
-    """Whether every bearing is seen and within ``[-limit, limit]`` (the common case: one C-level pass each
-    for ``None``, ``max`` and ``min``; ``max`` and ``min`` only run once ``None`` is ruled out)."""
-    if isinstance(bearings, dict):
-        bearings = list(bearings.values())
-    return None not in bearings and max(bearings) <= limit and min(bearings) >= -limit
-
-
-def _raise_bearing_errors(model: BaseModel, unit: str, names: tuple[str, ...], *, need_seen: bool = False) -> None:
-    """Raise a pydantic ValidationError located at each bearing field of ``model`` that is refused.
-
-    Called after validation: a field whose every value is seen and within range
-    (the common case) costs one C-level pass each for ``None``, ``max`` and ``min``.
-    """
-    limit = _LIMITS[unit]
-    errors: list[InitErrorDetails] = []
-    for name in names:
-        value = getattr(model, name)
-        if _seen_and_within(value, limit):
-            continue
-        refused = _bearing_error(value, unit, need_seen)
-        if refused is not None:
-            kind, why = refused
-            shown = dict(value) if isinstance(value, dict) else list(value)
-            errors.append(InitErrorDetails(type=PydanticCustomError(kind, name + why), loc=(name,), input=shown))
-    if errors:
-        raise ValidationError.from_exception_data(type(model).__name__, errors)
-
-
-def _array_form(bearings: Bearings, name: str) -> list[float | None]:
-    """``bearings`` as an array; the object form must first be put in a site's order (``Site.bearing_list``)."""
-    if isinstance(bearings, dict):
-        raise TypeError(f"{name}: bearings by landmark id have no order without their site")
-    return bearings
-
-
-def to_radians(bearings: Sequence[float | None], unit: str) -> NDArray[np.float64]:
-    """Bearings as a float array in radians, wrapped to ``[-pi, pi)``, ``None`` -> NaN. Shape ``(n,)``."""
-    a = np.array(bearings, dtype=np.float64)  # numpy turns None into NaN for a float dtype
-    if unit == "deg":
-        a = np.deg2rad(a)
-    return np.mod(a + np.pi, 2 * np.pi) - np.pi
-
-
-def rows_to_radians(rows: Sequence[Sequence[float | None]], units: Sequence[str]) -> NDArray[np.float64]:
-    """Several bearing vectors of one length in one numpy pass: :func:`to_radians` of each row, stacked.
-
-    ``rows`` holds ``m`` vectors of ``n`` bearings (``None`` = unseen) in the
-    matching ``units``; returns ``(m, n)`` radians wrapped to ``[-pi, pi)``, NaN
-    where unseen, equal bit for bit to stacking ``to_radians(row, unit)``.
-    The caller checks that every row has the same length.
-    """
-    a = np.array(rows, dtype=np.float64).reshape(len(rows), -1)
-    deg = [i for i, unit in enumerate(units) if unit == "deg"]
-    if deg:
-        a[deg] = np.deg2rad(a[deg])
-    return np.mod(a + np.pi, 2 * np.pi) - np.pi
 
 
 class Position(_Model):
@@ -170,16 +104,21 @@ class Position(_Model):
 class _Bearings(_Model):
     bearings: BearingList
     unit: Unit = "rad"
+    frame: Frame = Field(
+        default="world",
+        description="world: absolute bearings (from the room's x axis); robot: counter-clockwise from the robot's "
+        "own heading (no compass needed)",
+    )
 
     def model_post_init(self, __context: object) -> None:
         # one Python call per message for both checks (a field validator would be a second one); the common
         # case (every landmark seen, all within range) is decided here without a further call
-        if not _seen_and_within(self.bearings, _LIMITS[self.unit]):
-            _raise_bearing_errors(self, self.unit, ("bearings",), need_seen=True)
+        if not seen_and_within(self.bearings, LIMITS[self.unit]):
+            raise_bearing_errors(self, self.unit, ("bearings",), need_seen=True)
 
     def radians(self) -> NDArray[np.float64]:
         """Bearings (the array form) in radians wrapped to ``[-pi, pi)``, NaN where unseen; ``(n_landmarks,)``."""
-        return to_radians(_array_form(self.bearings, "bearings"), self.unit)
+        return to_radians(array_form(self.bearings, "bearings"), self.unit)
 
 
 class Observation(_Bearings):
@@ -189,9 +128,27 @@ class Observation(_Bearings):
     t: float | None = Field(default=None, allow_inf_nan=False, strict=True, description="robot time, seconds")
     position: Position | None = Field(default=None, description="true position when known (survey)")
     cell: int | None = Field(default=None, ge=1, strict=True, description="true 1-based cell when known")
+    heading: Heading | None = Field(
+        default=None,
+        description="true heading when known (survey in the robot frame), radians, world frame; only with "
+        "frame robot and a position",
+    )
 
     #: the measure an observation's estimate is made with (the model's best one)
     metric: ClassVar[str] = "auto"
+
+    def model_post_init(self, __context: object) -> None:
+        super().model_post_init(__context)
+        if self.heading is not None and (self.frame != "robot" or self.position is None):
+            why = "heading: only a robot-frame observation with a position carries one (frame robot)"
+            raise ValidationError.from_exception_data(
+                type(self).__name__,
+                [
+                    InitErrorDetails(
+                        type=PydanticCustomError("heading_without_pose", why), loc=("heading",), input=self.heading
+                    )
+                ],
+            )
 
 
 class ObservationBatch(_Model):
@@ -239,7 +196,7 @@ class Estimate(_Model):
     put on the map.
     """
 
-    cell: int | None = Field(description="most probable cell, 1-based (null: neuron-only model)")
+    cell: int | None = Field(description="most probable cell, 1-based (null: neuron-only model, or no estimate)")
     probabilities: list[float] | None = Field(
         description="P(cell | bearings); index 0 is cell 1; sums to 1 (null: neuron-only model)"
     )
@@ -260,6 +217,16 @@ class Estimate(_Model):
     neuron_probabilities: list[float] | None = Field(
         default=None, description="P(neuron | bearings) under `metric`; index 0 is neuron 1 (null: model has no SOM)"
     )
+    position_covariance: list[list[float]] | None = Field(
+        default=None,
+        description="[[sxx, sxy], [sxy, syy]] of `position`, m^2: the cell measures' the covariance of the cell "
+        "posterior's centres, geometric's the maximum-likelihood covariance (null: no position, or not determined)",
+    )
+    heading: float | None = Field(
+        default=None, description="the robot's heading, radians, world frame, in (-pi, pi] (geometric, robot frame)"
+    )
+    heading_std: float | None = Field(default=None, description="its standard deviation, radians")
+    unknown_reason: str | None = Field(default=None, description="why `unknown` is true (null when it is not)")
 
 
 class EstimateBatch(_Model):
@@ -276,11 +243,11 @@ class DistanceQuery(_Model):
     unit: Unit = "rad"
 
     def model_post_init(self, __context: object) -> None:
-        _raise_bearing_errors(self, self.unit, ("a", "b"))
+        raise_bearing_errors(self, self.unit, ("a", "b"))
 
     def radians(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """``(a, b)`` in radians, wrapped, NaN where unseen; each ``(n_landmarks,)``."""
-        return to_radians(_array_form(self.a, "a"), self.unit), to_radians(_array_form(self.b, "b"), self.unit)
+        return to_radians(array_form(self.a, "a"), self.unit), to_radians(array_form(self.b, "b"), self.unit)
 
 
 class PathVertex(_Model):
@@ -316,6 +283,9 @@ class ModelInfo(_Model):
     coverage: float | None = Field(
         default=None,
         description="share of the cells the cell part can predict, 0..1 (null: trained before it was kept)",
+    )
+    accuracy_robot: dict[str, float] = Field(
+        default_factory=dict, description="held-out accuracy per measure on robot-frame bearings"
     )
 
 
@@ -369,8 +339,16 @@ class TrainAnswer(_Model):
     coverage: float | None = Field(default=None, description="share of the cells the cell part can predict, 0..1")
     notes: dict[str, str] = Field(
         default_factory=dict,
-        description="per part (cells, graph): why it is missing or what it leaves out, e.g. robots whose "
-        "observations are not a walk",
+        description="per part (cells, graph, geometric, robot_cells): why it is missing or what it leaves out, "
+        "e.g. robots whose observations are not a walk",
+    )
+    accuracy_robot: dict[str, float] = Field(
+        default_factory=dict, description="held-out accuracy per measure on robot-frame bearings"
+    )
+    geometric: dict[str, Any] | None = Field(
+        default=None,
+        description="the geometric part's report: learned landmark positions, how well each is determined, the "
+        "noise estimate, the difference to the site document's x/y (null: no geometric part, see notes)",
     )
 
 

@@ -110,7 +110,7 @@ class DashboardHub:
         self._lock = threading.Lock()
         self._refresh_lock = threading.Lock()
         self._robots: dict[str, _RobotView] = {}
-        self._running: dict[str, deque[bool]] = {m: deque(maxlen=WINDOW) for m in wire.MEASURES}
+        self._running: dict[str, deque[bool]] = {m: deque(maxlen=WINDOW) for m in wire.ALL_MEASURES}
         self._model: wire.ModelInfo | None = None
         self._after_id = 0
         self._scored_version: int | None = None
@@ -197,19 +197,23 @@ class DashboardHub:
             bearings = [None if math.isnan(v) else float(v) for v in arrays.X[i]]
             if all(b is None for b in bearings):
                 continue
-            queries += [wire.LocalizeQuery(bearings=bearings, metric=m) for m in (*wire.MEASURES, "auto")]  # type: ignore[arg-type]
+            frame = "robot" if arrays.robot[i] else "world"
+            queries += [
+                wire.LocalizeQuery(bearings=bearings, metric=m, frame=frame)  # type: ignore[arg-type]
+                for m in (*wire.ALL_MEASURES, "auto")
+            ]
         if not queries:
             return
         try:
             estimates = self.engine.localize(queries)
         except BearlocError:
             return  # the model went away or cannot score yet: no running accuracy this time
-        k = len(wire.MEASURES) + 1
+        k = len(wire.ALL_MEASURES) + 1
         with self._lock:
             for j, i in enumerate(i for i in rows if any(not math.isnan(v) for v in arrays.X[i])):
                 truth = int(arrays.cells[i])
                 group = estimates[j * k : (j + 1) * k]
-                for measure, est in zip(wire.MEASURES, group, strict=False):
+                for measure, est in zip(wire.ALL_MEASURES, group, strict=False):
                     self._running[measure].append(_cell(est) == truth)
                 auto = group[-1]
                 self._robots.setdefault(arrays.robot_ids[i], _RobotView()).hits.append(_cell(auto) == truth)

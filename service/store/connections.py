@@ -51,7 +51,7 @@ from typing import Any
 
 from service.store.access import unwritable_reason
 from service.store.errors import StoreOpenError, StoreReadOnlyError, StoreUnavailableError
-from service.store.schema import SCHEMA, SCHEMA_VERSION, bearings_complete
+from service.store.schema import SCHEMA, SCHEMA_VERSION, bearings_complete, migrate
 
 log = logging.getLogger("service.store")
 
@@ -158,6 +158,7 @@ class Connections:
         conn = self._connect_writable()
         try:
             conn.executescript(SCHEMA)
+            migrate(conn)  # a file of an older schema: its missing columns added, its rows kept
             conn.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
         except BaseException:
             conn.close()

@@ -20,6 +20,8 @@ class NewObservation:
         position: true ``(x, y)`` metres, or ``None``.
         cell: 1-based true cell (given, or derived from ``position``), or ``None`` (unlabelled).
         source: the front door it came through ("rest" | "zenoh" | ...).
+        frame: ``"world"`` (absolute bearings) or ``"robot"`` (from the robot's heading).
+        heading: the true heading, radians, world frame (a robot-frame survey), or ``None``.
     """
 
     robot_id: str
@@ -28,6 +30,8 @@ class NewObservation:
     position: tuple[float, float] | None
     cell: int | None
     source: str
+    frame: str = "world"
+    heading: float | None = None
 
 
 @dataclass(frozen=True)
@@ -43,6 +47,8 @@ class StoredObservation:
         position: true ``(x, y)`` metres, or ``None``.
         cell: 1-based true cell, or ``None`` (unlabelled).
         source: the front door it came through.
+        frame: ``"world"`` or ``"robot"``.
+        heading: the true heading sent with it, radians, or ``None``.
     """
 
     id: int
@@ -53,6 +59,8 @@ class StoredObservation:
     position: tuple[float, float] | None
     cell: int | None
     source: str
+    frame: str = "world"
+    heading: float | None = None
 
 
 @dataclass(frozen=True)
@@ -66,6 +74,8 @@ class ObservationArrays:
         positions: ``(m, 2)`` metres, NaN where unknown.
         robot_ids: ``m`` robot names, one per row.
         t: ``(m,)`` robot time, seconds, NaN where the observation carried none.
+        robot: ``(m,)`` whether the bearings are robot-frame (else world-frame).
+        headings: ``(m,)`` the true heading sent with a robot-frame row, radians, NaN where none.
     """
 
     ids: NDArray[np.int64]
@@ -74,6 +84,21 @@ class ObservationArrays:
     positions: NDArray[np.float64]
     robot_ids: list[str]
     t: NDArray[np.float64]
+    robot: NDArray[np.bool_]
+    headings: NDArray[np.float64]
+
+    def subset(self, mask: NDArray[np.bool_]) -> ObservationArrays:
+        """The rows where ``mask`` ``(m,)`` is true."""
+        return ObservationArrays(
+            ids=self.ids[mask],
+            X=self.X[mask],
+            cells=self.cells[mask],
+            positions=self.positions[mask],
+            robot_ids=[r for r, keep in zip(self.robot_ids, mask.tolist(), strict=True) if keep],
+            t=self.t[mask],
+            robot=self.robot[mask],
+            headings=self.headings[mask],
+        )
 
     def __len__(self) -> int:
         return int(self.ids.shape[0])

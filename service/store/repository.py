@@ -28,7 +28,7 @@ from service.store.records import (
     SiteRecord,
     StoredObservation,
 )
-from service.store.schema import decode_bearings, encode_bearings
+from service.store.schema import ADDED_COLUMNS, decode_bearings, encode_bearings
 
 
 class Store:
@@ -74,6 +74,17 @@ class Store:
         self._db = Connections(
             self.path, synchronous=synchronous, busy_timeout_ms=busy_timeout_ms, probe_every_s=probe_every_s
         )
+        self._has_frames = False  # whether the file has the frame and heading columns (see _frames)
+
+    def _frames(self) -> str:
+        """The select list of an observation's frame and heading: the columns, or ``'world', NULL`` for a file of
+        the first schema opened read-only (a writable one is migrated when it opens)."""
+        if not self._has_frames:
+            names = {r[1] for r in self._db.fetchall("PRAGMA table_info(observations)")}
+            self._has_frames = all(name in names for name, _ in ADDED_COLUMNS)
+            if not self._has_frames:
+                return "'world', NULL"
+        return "frame, heading"
 
     # -- state, readiness, diagnostics ----------------------------------------------
 
@@ -125,6 +136,8 @@ class Store:
                 None if o.position is None else float(o.position[1]),
                 o.cell,
                 o.source,
+                o.frame,
+                o.heading,
             )
             for o in observations
         ]
@@ -135,8 +148,8 @@ class Store:
             seq = conn.execute("SELECT seq FROM sqlite_sequence WHERE name = 'observations'").fetchone()
             first = (0 if seq is None else int(seq[0])) + 1
             conn.executemany(
-                "INSERT INTO observations (robot_id, t, received, n_landmarks, bearings, x, y, cell, source)"
-                " VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                "INSERT INTO observations (robot_id, t, received, n_landmarks, bearings, x, y, cell, source, frame,"
+                " heading) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
                 rows,
             )
         return list(range(first, first + len(rows)))
@@ -152,7 +165,7 @@ class Store:
 
     def list_observations(self, robot_id: str | None = None, limit: int = 100) -> list[StoredObservation]:
         """The newest ``limit`` observations (of ``robot_id`` when given), newest first."""
-        sql = "SELECT id, robot_id, t, received, bearings, x, y, cell, source FROM observations"
+        sql = f"SELECT id, robot_id, t, received, bearings, x, y, cell, source, {self._frames()} FROM observations"
         params: tuple[Any, ...] = ()
         if robot_id is not None:
             sql += " WHERE robot_id = ?"
@@ -171,6 +184,8 @@ class Store:
                     position=None if row[5] is None else (row[5], row[6]),
                     cell=row[7],
                     source=row[8],
+                    frame=row[9],
+                    heading=row[10],
                 )
             )
         return out
@@ -185,6 +200,8 @@ class Store:
         complete: bool = False,
         newest: int | None = None,
         oldest: int | None = None,
+        frame: str | None = None,
+        positioned: bool = False,
     ) -> ObservationArrays:
         """Observations with ``after_id < id <= upto_id`` as arrays, oldest first.
 
@@ -196,6 +213,8 @@ class Store:
                 SQLite stops reading after them).
             oldest: keep only the oldest this many matching rows (``ORDER BY id LIMIT``: one chunk
                 of :meth:`iter_observation_arrays`).
+            frame: keep only rows of this frame (``"world"`` or ``"robot"``); ``None``: every frame.
+            positioned: keep only rows with a true position.
 
         Returns:
             ``m`` rows: ``X`` is ``(m, n_landmarks)`` radians (see :class:`ObservationArrays`).
@@ -211,7 +230,13 @@ class Store:
             clauses.append("cell IS NOT NULL" if labelled else "cell IS NULL")
         if complete:
             clauses.append("bearings_complete(bearings)")
-        sql = "SELECT id, bearings, cell, x, y, robot_id, t FROM observations WHERE " + " AND ".join(clauses)
+        frames = self._frames()
+        if frame is not None:
+            clauses.append("frame = ?" if frames == "frame, heading" else "'world' = ?")
+            params.append(frame)
+        if positioned:
+            clauses.append("x IS NOT NULL")
+        sql = f"SELECT id, bearings, cell, x, y, robot_id, t, {frames} FROM observations WHERE " + " AND ".join(clauses)
         if newest is not None:
             sql = f"SELECT * FROM ({sql} ORDER BY id DESC LIMIT {int(newest)}) ORDER BY id"
         elif oldest is not None:
@@ -228,7 +253,11 @@ class Store:
         ).reshape(m, 2)
         robot_ids = [r[5] for r in rows]
         t = np.fromiter((np.nan if r[6] is None else r[6] for r in rows), dtype=np.float64, count=m)
-        return ObservationArrays(ids=ids, X=X, cells=cells, positions=positions, robot_ids=robot_ids, t=t)
+        robot = np.fromiter((r[7] == "robot" for r in rows), dtype=np.bool_, count=m)
+        headings = np.fromiter((np.nan if r[8] is None else r[8] for r in rows), dtype=np.float64, count=m)
+        return ObservationArrays(
+            ids=ids, X=X, cells=cells, positions=positions, robot_ids=robot_ids, t=t, robot=robot, headings=headings
+        )
 
     def iter_observation_arrays(
         self,
@@ -238,6 +267,7 @@ class Store:
         after_id: int = 0,
         upto_id: int | None = None,
         labelled: bool | None = None,
+        frame: str | None = None,
     ) -> Iterator[ObservationArrays]:
         """The rows :meth:`observation_arrays` would return, oldest first, in chunks of at most ``chunk_rows``.
 
@@ -252,7 +282,7 @@ class Store:
         last = after_id
         while last < upto:
             chunk = self.observation_arrays(
-                n_landmarks, after_id=last, upto_id=upto, labelled=labelled, oldest=chunk_rows
+                n_landmarks, after_id=last, upto_id=upto, labelled=labelled, oldest=chunk_rows, frame=frame
             )
             if not len(chunk):
                 return

@@ -8,13 +8,14 @@ decodes with one ``np.frombuffer``.
 from __future__ import annotations
 
 import math
+import sqlite3
 import struct
 
 import numpy as np
 from numpy.typing import NDArray
 
-#: ``PRAGMA user_version`` of a store this code writes
-SCHEMA_VERSION = 1
+#: ``PRAGMA user_version`` of a store this code writes (2: observations keep their frame and heading)
+SCHEMA_VERSION = 2
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS observations (
@@ -27,7 +28,9 @@ CREATE TABLE IF NOT EXISTS observations (
     x           REAL,
     y           REAL,
     cell        INTEGER,
-    source      TEXT    NOT NULL
+    source      TEXT    NOT NULL,
+    frame       TEXT    NOT NULL DEFAULT 'world',
+    heading     REAL
 );
 CREATE INDEX IF NOT EXISTS observations_robot ON observations (robot_id, id);
 CREATE INDEX IF NOT EXISTS observations_labelled ON observations (id) WHERE cell IS NOT NULL;
@@ -53,6 +56,25 @@ CREATE TABLE IF NOT EXISTS sites (
     created  REAL NOT NULL
 );
 """
+
+
+#: columns added to ``observations`` after the first schema, with their definitions (added by :func:`migrate`)
+ADDED_COLUMNS: tuple[tuple[str, str], ...] = (("frame", "TEXT NOT NULL DEFAULT 'world'"), ("heading", "REAL"))
+
+
+def observation_columns(conn: sqlite3.Connection) -> set[str]:
+    """The column names of the ``observations`` table on ``conn``."""
+    return {row[1] for row in conn.execute("PRAGMA table_info(observations)").fetchall()}
+
+
+def migrate(conn: sqlite3.Connection) -> None:
+    """Bring a store written by an older schema up to :data:`SCHEMA_VERSION` (inside the caller's writer, after
+    :data:`SCHEMA`): the ``observations`` columns it lacks are added, every existing row world-frame without a
+    heading (what the older code meant).  Idempotent; the rows and models stay as they are."""
+    have = observation_columns(conn)
+    for name, definition in ADDED_COLUMNS:
+        if name not in have:
+            conn.execute(f"ALTER TABLE observations ADD COLUMN {name} {definition}")
 
 
 def encode_bearings(b: NDArray[np.float64]) -> bytes:

@@ -17,7 +17,8 @@ CENTRES = WORLD.cell_centres()
 
 
 def _consistent(est: dict[str, object]) -> bool:
-    """An estimate from a whole (not torn) model: probabilities sum to 1, cell = argmax, position = P @ centres."""
+    """An estimate from a whole (not torn) model: probabilities sum to 1, cell = argmax, position = P @ centres
+    (the geometric measure's position is its maximum-likelihood point instead)."""
     p = np.asarray(est["probabilities"])
     pos = est["position"]
     assert isinstance(pos, dict)
@@ -25,7 +26,7 @@ def _consistent(est: dict[str, object]) -> bool:
         p.shape == (WORLD.n_cells,)
         and abs(p.sum() - 1.0) < 1e-9
         and int(np.argmax(p)) + 1 == est["cell"]
-        and np.allclose(p @ CENTRES, [pos["x"], pos["y"]])
+        and (est["metric"] == "geometric" or np.allclose(p @ CENTRES, [pos["x"], pos["y"]]))
     )
 
 

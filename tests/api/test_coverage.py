@@ -56,7 +56,7 @@ def test_a_survey_of_12_of_96_cells_names_the_84_uncovered_ones_everywhere(
             r = c.post("/models/train", json={})
         assert r.status_code == 200, r.text
         trained = r.json()
-        assert trained["parts"] == ["cells"]
+        assert trained["parts"] == ["cells", "robot_cells", "geometric"]
         assert trained["uncovered"] == UNCOVERED and trained["coverage"] == 0.125
         assert "84 of 96 cells" in trained["notes"]["cells"]
         assert max(trained["accuracy"].values()) > 0.5  # the held-out rows come from the same 12 cells

@@ -13,6 +13,17 @@ from tests.api.servers import ThreadServer, settings_for, survey, walk
 WORLD = paper_world()
 
 
+def cells_only(rows: list[dict[str, object]]) -> list[dict[str, object]]:
+    """Survey rows labelled by their cell alone (no position: no geometric part can be learned from them)."""
+    out = []
+    for row in rows:
+        p = row["position"]
+        assert isinstance(p, dict)
+        cell = int(WORLD.cell_of([[p["x"], p["y"]]])[0])
+        out.append({k: v for k, v in row.items() if k != "position"} | {"cell": cell})
+    return out
+
+
 def test_train_needs_labelled_data(client: httpx.Client) -> None:
     r = client.post("/models/train")
     assert r.status_code == 409
@@ -23,8 +34,10 @@ def test_version_life_cycle(client: httpx.Client) -> None:
     assert client.post("/observations", json={"observations": survey(20, seed=3)}).status_code == 202
     first = client.post("/models/train", json={}).json()
     assert first["version"] == 1 and first["active"] is True
-    assert first["parts"] == ["cells", "graph", "som"]  # 300 complete rows >= graph.min_observations (100)
-    assert set(first["accuracy"]) == {"euclidean", "naive_bayes", "mahalanobis"}
+    # 300 complete rows >= graph.min_observations (100)
+    assert first["parts"] == ["cells", "robot_cells", "geometric", "graph", "som"]
+    assert set(first["accuracy"]) == {"euclidean", "naive_bayes", "mahalanobis", "geometric"}
+    assert set(first["accuracy_robot"]) == {"euclidean", "naive_bayes", "mahalanobis", "geometric"}
     second = client.post("/models/train", json={"activate": False}).json()
     assert second["version"] == 2 and second["active"] is False
     listing = client.get("/models").json()
@@ -82,7 +95,7 @@ def test_too_few_rows_for_a_graph_gives_a_cells_only_model_and_distance_stays_40
     with ThreadServer(settings) as srv, httpx.Client(base_url=srv.base_url) as c:
         c.post("/observations", json={"observations": survey(12, seed=5) + walk(50)})
         trained = c.post("/models/train").json()
-        assert trained["parts"] == ["cells"]
+        assert trained["parts"] == ["cells", "robot_cells", "geometric"]
         report = c.get(f"/models/{trained['version']}/report").json()
         assert "graph.min_observations=1000" in report["graph"]
         a = survey(1)[0]["bearings"]
@@ -91,7 +104,7 @@ def test_too_few_rows_for_a_graph_gives_a_cells_only_model_and_distance_stays_40
 
 
 def test_too_few_labelled_rows_per_cell_is_409(client: httpx.Client) -> None:
-    client.post("/observations", json={"observations": survey(3)})
+    client.post("/observations", json={"observations": cells_only(survey(3))})
     r = client.post("/models/train")
     assert r.status_code == 409
     assert "min_samples" in r.json()["detail"][0]["msg"]
@@ -112,7 +125,8 @@ def test_background_retrain_after_rebuild_every_new_observations(tmp_path: Path)
         listing = c.get("/models").json()
         assert listing["active"] == 2
         report = c.get("/models/2/report").json()
-        assert report["parts"] == ["cells", "graph", "som"] and report["watermark"] == 12 * 15 + 300
+        assert report["parts"] == ["cells", "robot_cells", "geometric", "graph", "som"]
+        assert report["watermark"] == 12 * 15 + 300
 
 
 def test_a_rollback_is_not_undone_by_the_next_observation_nor_after_a_restart(tmp_path: Path) -> None:
@@ -138,13 +152,31 @@ def test_a_rollback_is_not_undone_by_the_next_observation_nor_after_a_restart(tm
 
 
 def test_training_says_which_landmark_no_labelled_row_sees(client: httpx.Client) -> None:
-    rows = survey(20)
+    rows = cells_only(survey(20))
     for row in rows:
-        row["bearings"][3] = None
+        row["bearings"][3] = None  # type: ignore[index]
     assert client.post("/observations", json={"observations": rows}).status_code == 202
     r = client.post("/models/train")
     assert r.status_code == 409
     assert "landmark 4 is seen in none of them" in r.json()["detail"][0]["msg"]
+
+
+def test_a_few_rows_with_positions_give_a_geometric_version_and_say_why_the_cells_are_missing(
+    client: httpx.Client,
+) -> None:
+    # 3 rows per cell are too few for any cell model, but plenty to learn where 4 landmarks are
+    client.post("/observations", json={"observations": survey(3)})
+    r = client.post("/models/train")
+    assert r.status_code == 200, r.text
+    trained = r.json()
+    assert trained["parts"] == ["geometric"] and trained["coverage"] == 0.0
+    assert "min_samples" in trained["notes"]["cells"] and "min_samples" in trained["notes"]["robot_cells"]
+    assert trained["geometric"]["n_determined"] >= 3
+    centre = WORLD.bearings([[1.5, 2.5]])[0].tolist()  # the middle of cell 8
+    est = client.post("/localize", json={"bearings": centre}).json()
+    assert est["metric"] == "geometric" and est["cell"] == 8
+    r = client.post("/localize", json={"bearings": centre, "metric": "mahalanobis"})
+    assert r.status_code == 409 and r.json()["detail"][0]["loc"] == ["body", "metric"]
 
 
 def test_robots_with_too_short_streams_leave_the_graph_out_not_the_model(tmp_path: Path) -> None:
@@ -157,6 +189,6 @@ def test_robots_with_too_short_streams_leave_the_graph_out_not_the_model(tmp_pat
         assert c.post("/observations", json={"observations": lone}).status_code == 202
         trained = c.post("/models/train")
         assert trained.status_code == 200, trained.text
-        assert trained.json()["parts"] == ["cells"]
+        assert trained.json()["parts"] == ["cells", "robot_cells", "geometric"]
         report = c.get(f"/models/{trained.json()['version']}/report").json()
         assert "fewer than 3 rows" in report["graph"]

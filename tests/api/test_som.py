@@ -212,15 +212,17 @@ def test_cell_model_answers_carry_the_neuron_too(tmp_path: Path) -> None:
     with running_engine(settings) as engine:
         engine.observe_many([wire.Observation(**o) for o in survey(15)])  # type: ignore[arg-type]
         trained = engine.train(wire.TrainRequest())
-        assert trained.parts == ["cells", "graph", "som"]
+        assert trained.parts == ["cells", "robot_cells", "geometric", "graph", "som"]
         q = survey(1, seed=9)[0]["bearings"]
         for metric in ("auto", *wire.MEASURES):
             est = localize_one(engine, wire.LocalizeQuery(bearings=q, metric=metric))  # type: ignore[arg-type]
             assert est.cell is not None and est.neuron is not None and est.neuron_probabilities is not None
             snap = engine.snapshot
             assert snap is not None and snap.som is not None
-            P, _ = snap.som.neuron_proba(np.asarray([q]), est.metric, settings.model.unknown_level)
-            assert est.neuron_probabilities == P[0].tolist()  # the same measure as the cell estimate
+            # the same measure as the cell estimate (a geometric one: the neurons' Mahalanobis measure)
+            som_metric = est.metric if est.metric in wire.MEASURES else "mahalanobis"
+            P, _ = snap.som.neuron_proba(np.asarray([q]), som_metric, settings.model.unknown_level)
+            assert est.neuron_probabilities == P[0].tolist()
             three = [wire.LocalizeQuery(bearings=q, metric=metric)] * 3  # type: ignore[arg-type]
             assert engine.localize_json(three) == [e.model_dump_json().encode() for e in localize_all(engine, three)]
         assert engine.som_info(trained.version).calibrated  # survey rows are labelled
@@ -235,7 +237,7 @@ def test_no_som_when_disabled_and_409_without_labels(tmp_path: Path) -> None:
             engine.train(wire.TrainRequest())
         engine.observe_many([wire.Observation(**o) for o in survey(15)])  # type: ignore[arg-type]
         trained = engine.train(wire.TrainRequest())
-        assert trained.parts == ["cells", "graph"]
+        assert trained.parts == ["cells", "robot_cells", "geometric", "graph"]
         est = localize_one(engine, wire.LocalizeQuery(bearings=list(X[0])))
         assert est.neuron is None and est.neuron_probabilities is None
         assert engine.report(trained.version)["som"] == {"note": "SOM disabled in settings (graph.som=false)"}

@@ -154,7 +154,8 @@ def test_snapshot_npz_round_trip_without_pickle(tmp_path: Path) -> None:
         a, b = X[0], X[-1]
         assert back.graph is not None
         assert back.graph.distance(a, b).distance == snap.graph.distance(a, b).distance
-        assert snap.som is not None and back.som is not None and back.parts == snap.parts == ["cells", "graph", "som"]
+        assert snap.som is not None and back.som is not None
+        assert back.parts == snap.parts == ["cells", "robot_cells", "geometric", "graph", "som"]
         for metric in wire.MEASURES:
             P, unknown = snap.som.neuron_proba(X, metric, 1e-3)
             P_back, unknown_back = back.som.neuron_proba(X, metric, 1e-3)

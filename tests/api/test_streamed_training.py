@@ -140,7 +140,8 @@ def test_training_is_the_same_for_any_chunk_size_and_matches_a_read_of_everythin
         int((~hold).sum()),
         int(hold.sum()),
     )
-    assert report["accuracy"] == accuracy_report(clf, data.X[hold], data.cells[hold])
+    cells = {m: report["accuracy"][m] for m in wire.MEASURES}  # the cell measures' (geometric is scored beside)
+    assert cells == accuracy_report(clf, data.X[hold], data.cells[hold])
     for metric in wire.MEASURES:
         assert report["confusion"][metric] == confusion(clf, data.X[hold], data.cells[hold], metric).tolist()
 

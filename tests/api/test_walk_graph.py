@@ -78,7 +78,8 @@ def test_a_survey_posted_in_random_order_gives_no_graph_and_distance_says_why(tm
     with ThreadServer(settings) as srv, httpx.Client(base_url=srv.base_url, timeout=60) as c:
         assert c.post("/observations", json={"observations": shuffled_survey(400)}).status_code == 202
         trained = train(c)
-        assert trained["parts"] == ["cells"]  # the cells still train; the graph (and the SOM on it) do not
+        # the cells still train; the graph (and the SOM on it) do not
+        assert trained["parts"] == ["cells", "robot_cells", "geometric"]
         why = trained["notes"]["graph"]
         assert "'surveyor'" in why and "not near neighbours" in why
         report = c.get(f"/models/{trained['version']}/report").json()
@@ -94,7 +95,7 @@ def test_a_real_walk_keeps_its_graph_and_sensible_distances(tmp_path: Path) -> N
         rows = labelled_walk(400, "w1", seed=1) + labelled_walk(400, "w2", seed=2)
         c.post("/observations", json={"observations": rows})
         trained = train(c)
-        assert trained["parts"] == ["cells", "graph", "som"]
+        assert trained["parts"] == ["cells", "robot_cells", "geometric", "graph", "som"]
         assert "graph" not in trained["notes"]
         for (ax, ay), (bx, by) in [((0.5, 0.5), (2.5, 4.5)), ((0.5, 1.0), (2.5, 1.5)), ((1.5, 0.5), (1.5, 4.5))]:
             r = c.post("/distance", json={"a": bearings_at(ax, ay), "b": bearings_at(bx, by)})
@@ -125,7 +126,7 @@ def test_robots_interleaved_under_one_id_without_t_give_no_graph(tmp_path: Path)
     with ThreadServer(settings) as srv, httpx.Client(base_url=srv.base_url, timeout=60) as c:
         c.post("/observations", json={"observations": rows})
         trained = train(c)
-        assert trained["parts"] == ["cells"]
+        assert trained["parts"] == ["cells", "robot_cells", "geometric"]
         assert "'pair'" in trained["notes"]["graph"] and "interleaved" in trained["notes"]["graph"]
         assert "interleaved" in distance_409(c)
 
@@ -138,7 +139,7 @@ def test_a_robot_standing_still_gives_no_graph(tmp_path: Path) -> None:
     with ThreadServer(settings) as srv, httpx.Client(base_url=srv.base_url, timeout=60) as c:
         c.post("/observations", json={"observations": survey(12) + rows})  # 180 survey rows < 200
         trained = train(c)
-        assert trained["parts"] == ["cells"]
+        assert trained["parts"] == ["cells", "robot_cells", "geometric"]
         why = trained["notes"]["graph"]
         assert "'parked'" in why and "does not move" in why and "'surveyor'" not in why
         assert "does not move" in distance_409(c)

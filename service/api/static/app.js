@@ -5,7 +5,7 @@
 // reads them): scale, offsets, the room's rectangle, every label's box, the cells drawn as uncovered.
 "use strict";
 
-const MEASURES = ["euclidean", "naive_bayes", "mahalanobis"];
+const MEASURES = ["euclidean", "naive_bayes", "mahalanobis", "geometric"];
 const COLOURS = ["#d1242f", "#1a7f37", "#8250df", "#bf8700", "#0969da", "#cf4b9a", "#57606a", "#116329"];
 const ROOM_STROKE = "#222"; // the room's walls, and nothing else, are drawn in this colour (the test finds them)
 const HATCH = "#8c959f"; // uncovered cells: the model cannot predict them (too few samples)
