@@ -58,7 +58,7 @@ clean:
 # One module (or package) at a time, MUTATE=... to choose (those absent from the tree are skipped), with
 # MUTATE_CHILDREN workers; prints the score per file and every survivor, and fails below MUTATE_MIN percent.
 # mutants/ is rebuilt each run (a stale copy of an unmutated file would be tested otherwise) unless MUTATE_KEEP=1.
-MUTATE          ?= service.core.angles service.core.stats service.api.auth service.core.metrics service.core.measures service.store
+MUTATE          ?= service.core.angles service.core.stats service.api.auth service.core.metrics service.core.classifier service.core.locate service.core.measures service.store
 MUTATE_CHILDREN ?= 2
 MUTATE_MIN      ?= 95
 
