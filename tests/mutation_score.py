@@ -25,7 +25,9 @@ from collections import Counter
 from pathlib import Path
 
 #: mutmut's exit-code meanings (mutmut.stats.status_by_exit_code, repeated so this runs without mutmut installed)
-KILLED = {1, 3, 36, 24, -24, 152, 255, 37}  # killed, pytest internal error, timeouts, caught by the type check
+#: killed, pytest internal error, timeouts, caught by the type check, and the test process crashed (SIGABRT -6,
+#: SIGSEGV -11: a mutant that feeds a compiled kernel a wrong array; mutmut calls these suspicious / segfault)
+KILLED = {1, 3, 36, 24, -24, 152, 255, 37, -6, -11}
 SURVIVED = {0}
 NO_TESTS = {5, 33}
 NOT_COUNTED = {None, 34, 2}  # not checked yet, skipped, interrupted
