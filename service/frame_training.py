@@ -5,8 +5,10 @@
 * **geometric** (:func:`~service.core.geometric.train_geometric`): the landmarks' positions learned from the
   newest ``model.geometric_max_observations`` labelled observations that have a position: world-frame ones as
   they are, robot-frame ones turned into world bearings with their heading (a robot-frame one without a heading
-  is left out).  A survey without positions gives no geometric part, and ``notes["geometric"]`` says why: it is
-  not an error.  A site document's landmark x/y are never used, only reported beside what was learned.
+  is left out, unless no other is there: then the headings are learned with the landmarks,
+  :mod:`service.core.triangulation_heading`).  A survey without positions gives no geometric part, and
+  ``notes["geometric"]`` says why: it is not an error.  A site document's landmark x/y are never used, only
+  reported beside what was learned.
 * **robot_cells**: the three cell measures on heading-invariant features
   (:func:`~service.core.bearing_frames.heading_invariant`) of every labelled observation, whatever its frame;
   the reference landmark is the one seen in the most of them
@@ -136,24 +138,26 @@ def _geometric(
         world.n_landmarks, upto_id=upto, labelled=True, positioned=True, newest=settings.geometric_max_observations
     )
     posed = ~data.robot | np.isfinite(data.headings)
+    frame = "world"
+    if np.count_nonzero(posed) < 3 and np.count_nonzero(~posed) >= 3:
+        posed, frame = ~posed, "robot"  # robot-frame rows without headings only: learned with the landmarks
     n_robot = int(np.count_nonzero(data.robot & posed))
     if np.count_nonzero(posed) < 3:
-        without = int(np.count_nonzero(~posed))
-        why = f" ({without} robot-frame ones without a heading left out)" if without else ""
         notes["geometric"] = (
-            f"no geometric part: {int(np.count_nonzero(posed))} labelled observations with a position{why}; "
-            "the landmarks are learned from bearings at known positions (robot-frame ones with their heading)"
+            f"no geometric part: {int(np.count_nonzero(posed))} labelled observations with a position; the "
+            "landmarks are learned from bearings at known positions"
         )
         return None, None, None
-    X = _world_bearings(data.X[posed], data.robot[posed], data.headings[posed])
+    X = data.X[posed] if frame == "robot" else _world_bearings(data.X[posed], data.robot[posed], data.headings[posed])
     positions = data.positions[posed]
     try:
-        training = train_geometric(X, positions, world)
+        training = train_geometric(X, positions, world, frame=frame)
     except BearlocError as exc:
         notes["geometric"] = f"no geometric part: {exc.message}"
         return None, None, None
     report = dict(training.report)
     report["n_robot_frame"] = n_robot
+    report["headings"] = "learned" if frame == "robot" else "given"
     model = training.model
     if int(np.count_nonzero(model.usable)) < MIN_LANDMARKS_WORLD:
         why = "; ".join(f"landmark {j + 1}: {w}" for j, w in enumerate(training.triangulation.why) if w)
@@ -168,7 +172,7 @@ def _geometric(
     held_out_model: GeometricModel | None = None
     if np.count_nonzero(~hold) >= 3 and hold.any():
         try:
-            side = train_geometric(X[~hold], positions[~hold], world).model
+            side = train_geometric(X[~hold], positions[~hold], world, frame=frame).model
         except BearlocError:
             side = None
         if side is not None and np.count_nonzero(side.usable) >= MIN_LANDMARKS_WORLD:

@@ -32,6 +32,8 @@ class StoredObservationOut(BaseModel):
     position: wire.Position | None
     cell: int | None = Field(description="true cell: the one sent, or the cell of the position sent")
     source: str = Field(description="front door it came through: rest | zenoh")
+    frame: str = Field(default="world", description="world or robot: the frame its bearings were sent in")
+    heading: float | None = Field(default=None, description="the true heading sent with it, radians (robot frame)")
 
 
 class ObservationPage(BaseModel):
@@ -91,6 +93,8 @@ def get_observations(
                 position=None if r.position is None else wire.Position(x=r.position[0], y=r.position[1]),
                 cell=r.cell,
                 source=r.source,
+                frame=r.frame,
+                heading=r.heading,
             )
             for r in rows
         ]
