@@ -39,6 +39,7 @@ class QueryClient(Protocol):
         unit: wire.Unit = ...,
         metric: wire.Metric = ...,
         robot_id: str | None = ...,
+        frame: wire.Frame = ...,
     ) -> wire.Estimate: ...
 
     def distance(self, a: BearingsArg, b: BearingsArg, unit: wire.Unit = ...) -> wire.DistanceAnswer: ...

@@ -20,7 +20,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "or ID=BEARING by landmark id (e.g. tag-3=0.71), the ids left out unseen",
     )
     parser.add_argument("--deg", action="store_true", help="bearings are in degrees")
-    parser.add_argument("--metric", choices=("auto", *wire.MEASURES), default="auto", help="similarity measure")
+    parser.add_argument("--metric", choices=("auto", *wire.ALL_MEASURES), default="auto", help="similarity measure")
+    parser.add_argument(
+        "--frame",
+        choices=wire.FRAMES,
+        default="world",
+        help="world: absolute bearings; robot: counter-clockwise from the robot's own heading",
+    )
     parser.add_argument("--robot-id", default=None, help="tag the query with a robot id")
     add_connection_arguments(parser)
 
@@ -33,7 +39,8 @@ def format_estimate(est: wire.Estimate) -> str:
         neuron = getattr(est, "neuron", None)  # present once the wire schema carries SOM answers
         return f"neuron {neuron} (this model cannot place it on the map)  {tail}"
     p = est.probabilities[est.cell - 1] if est.probabilities else float("nan")
-    return f"cell {est.cell}  p={p:.3f}  position ({est.position.x:.2f}, {est.position.y:.2f}) m  {tail}"
+    heading = "" if est.heading is None else f"  heading {est.heading:.3f} rad"
+    return f"cell {est.cell}  p={p:.3f}  position ({est.position.x:.2f}, {est.position.y:.2f}) m{heading}  {tail}"
 
 
 def run(args: argparse.Namespace) -> int:
@@ -45,7 +52,8 @@ def run(args: argparse.Namespace) -> int:
         return 1
 
     def action(client: QueryClient) -> str:
-        est = client.localize(bearings, unit="deg" if args.deg else "rad", metric=args.metric, robot_id=args.robot_id)
+        unit: wire.Unit = "deg" if args.deg else "rad"
+        est = client.localize(bearings, unit=unit, metric=args.metric, robot_id=args.robot_id, frame=args.frame)
         return est.model_dump_json() if args.json else format_estimate(est)
 
     return run_with_client("bearloc localize", args, action)

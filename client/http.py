@@ -86,12 +86,13 @@ class HttpClient:
         unit: wire.Unit = "rad",
         metric: wire.Metric = "auto",
         robot_id: str | None = None,
+        frame: wire.Frame = "world",
     ) -> wire.Estimate:
         """Which cell ``bearings`` were seen in: ``POST /localize`` (of the client's site).
 
         ``bearings``: one per landmark in the site's order (``None`` = unseen), or ``{landmark id: bearing}``
-        (ids left out = unseen)."""
-        query = localize_query(bearings, unit, metric, robot_id)
+        (ids left out = unseen); ``frame="robot"``: counter-clockwise from the robot's own heading."""
+        query = localize_query(bearings, unit, metric, robot_id, frame)
         return self._call(wire.Estimate, "POST", self.site_root + "/localize", query)
 
     def localize_batch(self, queries: Sequence[wire.LocalizeQuery]) -> list[wire.Estimate]:

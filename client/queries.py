@@ -53,16 +53,20 @@ def localize_query(
     unit: wire.Unit = "rad",
     metric: wire.Metric = "auto",
     robot_id: str | None = None,
+    frame: wire.Frame = "world",
 ) -> wire.LocalizeQuery:
     """``bearings`` as a :class:`wire.LocalizeQuery` (returned as is when it already is one).
 
     ``bearings`` holds one angle per landmark in ``unit`` (``None`` = unseen), or a
-    mapping ``{landmark id: angle}`` (ids left out = unseen); the model validates it
+    mapping ``{landmark id: angle}`` (ids left out = unseen), in ``frame`` (``robot``: from the robot's own
+    heading); the model validates it
     exactly as the service will (which landmark ids a site has, only the service knows).
     """
     if isinstance(bearings, wire.LocalizeQuery):
         return bearings
-    return build(wire.LocalizeQuery, bearings=bearings_value(bearings), unit=unit, metric=metric, robot_id=robot_id)
+    return build(
+        wire.LocalizeQuery, bearings=bearings_value(bearings), unit=unit, metric=metric, robot_id=robot_id, frame=frame
+    )
 
 
 def check_site_id(site: str | None) -> str | None:

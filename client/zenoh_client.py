@@ -7,7 +7,8 @@ service's default site (keys ``{prefix}/...``) or, with ``site=ID``, the keys
 under ``{prefix}/sites/{ID}/`` (:func:`service.wire.site_prefix`).  A ``reply_err`` from the service (body: a
 :class:`service.wire.ErrorReply`) raises the matching
 :class:`client.errors.ServiceError`; no reply at all raises
-:class:`client.errors.TransportError`.
+:class:`client.errors.TransportError` (also what a localize on a site the
+service does not serve gets: no queryable is declared on its key).
 """
 
 from __future__ import annotations
@@ -139,8 +140,9 @@ class ZenohClient:
                     raise TransportError(f"no answer on {key} within {self.timeout:g} s (zenoh: {text})")
                 error: ServiceError = from_body(422, refusal)
                 raise error
+        serves = f", and does it serve the site {self.site!r}" if self.site is not None else ""
         raise TransportError(
-            f"no service answered on {key} (waited up to {self.timeout:g} s): is it running and reachable?"
+            f"no service answered on {key} (waited up to {self.timeout:g} s): is it running and reachable{serves}?"
         )
 
     def localize(
@@ -149,10 +151,11 @@ class ZenohClient:
         unit: wire.Unit = "rad",
         metric: wire.Metric = "auto",
         robot_id: str | None = None,
+        frame: wire.Frame = "world",
     ) -> wire.Estimate:
-        """Which cell ``bearings`` (a list in the site's landmark order, or ``{landmark id: bearing}``) were seen
-        in: one ``get`` on ``{keys}/localize``."""
-        query = localize_query(bearings, unit, metric, robot_id)
+        """Which cell ``bearings`` (a list in the site's landmark order, or ``{landmark id: bearing}``; in
+        ``frame``) were seen in: one ``get`` on ``{keys}/localize``."""
+        query = localize_query(bearings, unit, metric, robot_id, frame)
         return self._query(wire.Estimate, wire.localize_key(self.keys), query)
 
     def localize_batch(self, queries: Sequence[wire.LocalizeQuery]) -> list[wire.Estimate]:

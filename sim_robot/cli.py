@@ -49,6 +49,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--steps", type=int_in(0), default=None, help="stop after this many steps (default: run until stopped)"
     )
+    parser.add_argument(
+        "--frame",
+        choices=wire.FRAMES,
+        default="world",
+        help="world: absolute bearings (a compass); robot: bearings from the robot's own heading, which starts at "
+        "random and turns as it walks (a survey robot sends its heading, a localizing one does not know it)",
+    )
     parser.add_argument("--speed", type=float, default=0.5, help="walking speed, m/s (default 0.5)")
     parser.add_argument("--rate", type=float, default=5.0, help="observations per second (default 5)")
     parser.add_argument("--noise-deg", type=float, default=2.0, help="bearing noise std, degrees (default 2)")
@@ -130,6 +137,7 @@ def run(args: argparse.Namespace) -> int:
             speed=args.speed,
             rate=args.rate,
             survey=args.survey,
+            frame=args.frame,
             seed=args.seed if args.seed is not None else seed_for(args.robot_id),
         )
         build(wire.Observation, robot_id=args.robot_id, bearings=[0.0])  # checks the id as the service will

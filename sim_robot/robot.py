@@ -8,6 +8,11 @@ true position and cell (the service learns from those online); a localizing
 robot sends bearings only and just asks where it is.  Either way the robot
 knows the truth, so it scores every estimate it receives.
 
+In the robot frame (``frame="robot"``) the robot has no compass: it faces
+the way it walks (a random heading before its first step, then turning as the
+walk turns) and sends bearings counter-clockwise from that heading; a survey
+robot sends its heading with its position, a localizing one does not know it.
+
 It also reads, for each model version its estimates come from, that model's
 coverage from the service (``{prefix}/models`` over its link), and keeps a
 warning (:attr:`SimRobot.warning`) while the model leaves cells it cannot
@@ -24,9 +29,11 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import NDArray
 
 from client.coverage import coverage_warning
 from service import wire
+from service.core.angles import wrap
 from service.core.world import World
 
 from .noise import BearingSensor
@@ -46,6 +53,7 @@ class RobotConfig:
         survey: attach the true position and cell (online training data).
         seed: seed of its random generator (walk and noise).
         turn_std: heading change per step, radians (std).
+        frame: ``"world"`` (absolute bearings) or ``"robot"`` (from the robot's own heading).
     """
 
     robot_id: str
@@ -54,8 +62,11 @@ class RobotConfig:
     survey: bool = False
     seed: int = 0
     turn_std: float = 0.5
+    frame: str = "world"
 
     def __post_init__(self) -> None:
+        if self.frame not in wire.FRAMES:
+            raise ValueError(f"frame must be one of {list(wire.FRAMES)}, got {self.frame!r}")
         if not (self.speed > 0 and math.isfinite(self.speed)):
             raise ValueError(f"speed must be a positive number, got {self.speed}")
         if not (self.rate > 0 and math.isfinite(self.rate)):
@@ -77,22 +88,34 @@ class SimRobot:
         #: the warning about the model its latest estimate came from (:func:`coverage_warning`), or ``None``
         self.warning: str | None = None
         self._checked_version: int | None = None
+        #: the way the robot faces, radians, world frame (robot frame: random until its first step)
+        self.heading = float(self._rng.uniform(-math.pi, math.pi)) if config.frame == "robot" else 0.0
+        self._last: NDArray[np.float64] | None = None
 
     def step(self, t: float) -> wire.Observation | None:
         """Move, sense and publish once at robot time ``t`` (s); returns what was sent (``None``: nothing seen)."""
         xy = self.walker.next_position()
         self.steps += 1
+        if self._last is not None and np.any(xy != self._last):  # it faces the way it moves
+            self.heading = math.atan2(float(xy[1] - self._last[1]), float(xy[0] - self._last[0]))
+        self._last = np.array(xy)
         bearings = self.sensor.read(self.world, xy, self._rng)
         if bearings is None:
             return None
+        robot = self.config.frame == "robot"
+        if robot:
+            bearings = [None if b is None else float(wrap(b - self.heading)) for b in bearings]
         cell = int(self.world.cell_of(xy)[0])
         position = wire.Position(x=float(xy[0]), y=float(xy[1]))
+        survey = self.config.survey
         obs = wire.Observation(
             robot_id=self.config.robot_id,
             bearings=bearings,
             t=t,
-            position=position if self.config.survey else None,
-            cell=cell if self.config.survey else None,
+            position=position if survey else None,
+            cell=cell if survey else None,
+            frame="robot" if robot else "world",
+            heading=self.heading if survey and robot else None,
         )
         self.tracker.sent_observation(t, Truth(position.x, position.y, cell))
         self.link.publish(obs)

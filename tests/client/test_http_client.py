@@ -25,7 +25,7 @@ def test_world_models_and_localize_a_cell_centre(trained: ServiceThread) -> None
         assert (world.rows, world.cols, len(world.landmarks)) == (5, 3, 4)
         models = http.models()
         assert models.active == 1 and models.models[0].active
-        assert set(models.models[0].accuracy) <= set(wire.MEASURES)
+        assert set(models.models[0].accuracy) <= set(wire.ALL_MEASURES)
         for cell in (1, 8, 15):
             est = http.localize(centre_bearings(cell), metric="naive_bayes")
             assert isinstance(est, wire.Estimate)

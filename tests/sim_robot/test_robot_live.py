@@ -133,3 +133,31 @@ def test_waiting_for_the_service_ends_when_the_robot_is_stopped() -> None:
     with RobotLink("waiter", [f"tcp/127.0.0.1:{free_port()}"]) as link:
         threading.Timer(0.3, stop.set).start()
         assert link.wait_for_service(3600.0, stop) is False
+
+
+def test_robots_in_the_robot_frame_survey_with_their_heading_and_localize_without_one(tmp_path: Path) -> None:
+    """``--frame robot``: the survey robot sends robot-frame bearings with its heading, the service learns the
+    geometric and robot-frame cell parts from them, and a localizing robot that knows no heading is placed."""
+    with ServiceThread(tmp_path / "bearloc.db") as svc:
+        runs = []
+        for config in (
+            RobotConfig("rsurv", speed=3.0, rate=200, survey=True, seed=2, frame="robot"),
+            RobotConfig("rloc", speed=3.0, rate=100, seed=3, frame="robot"),
+        ):
+            with RobotLink(config.robot_id, [svc.zenoh_endpoint]) as link:
+                assert link.wait_for_service(10)
+                robot = SimRobot(config, paper_world(), BearingSensor(noise_deg=1.0), link)
+                runs.append(robot.run(600 if config.survey else 60, threading.Event(), linger_s=5.0))
+            if config.survey:
+                with HttpClient(svc.url) as http:
+                    wait_for(lambda: http.robots().robots and http.robots().robots[0].n_observations == 600, "stored")
+                    trained = http.train()
+                assert trained.parts == ["robot_cells", "geometric"] and trained.geometric is not None
+                assert trained.geometric["headings"] == "given" and trained.geometric["n_determined"] == 4
+        final = runs[-1]
+        assert final.estimates > 40 and final.accuracy > 0.7 and final.mean_error_m < 0.5
+        with HttpClient(svc.url) as http:
+            surveyed = http.get_json("/observations?robot=rsurv&limit=5")["observations"]
+            localized = http.get_json("/observations?robot=rloc&limit=5")["observations"]
+        assert all(r["frame"] == "robot" and r["heading"] is not None for r in surveyed)
+        assert all(r["frame"] == "robot" and r["heading"] is None and r["position"] is None for r in localized)
