@@ -248,8 +248,12 @@ def run(
     rounds: int = 2,
     seconds: float = 8.0,
     sites: int = 1,
+    metric: str = "auto",
 ) -> dict[str, Any]:
     """Benchmark both servers (alternating ``rounds`` times) and print the ratio; returns the figures.
+
+    Every query names ``metric`` (``auto``, as before, is the trained model's best held-out measure: the output
+    says which one answered; name ``geometric`` or ``mahalanobis`` to time one measure against the same bare route).
 
     With ``wrk`` installed each round lasts ``seconds`` per server over
     ``connections * 2`` connections; otherwise each round is ``requests``
@@ -263,7 +267,7 @@ def run(
     use_wrk = shutil.which("wrk") is not None
     from service.core.world import paper_world
 
-    query = {"bearings": list(map(float, paper_world().bearings((1.3, 2.7)))), "metric": "auto"}
+    query = {"bearings": list(map(float, paper_world().bearings((1.3, 2.7)))), "metric": metric}
     env = {**os.environ, "PYTHONPATH": str(REPO), "BEARLOC_LOG_LEVEL": "warning", "BEARLOC_ZENOH__ENABLED": "false"}
     with tempfile.TemporaryDirectory() as tmp:
         db = Path(tmp) / "bench.db"
@@ -281,6 +285,10 @@ def run(
         )
         try:
             results: dict[str, list[Result]] = {"bare": [], "service": []}
+            with httpx.Client(base_url=f"http://127.0.0.1:{svc_port}", timeout=30.0) as c:  # the measure auto is
+                first = c.post(svc_paths[0] if svc_paths else "/localize", json=query)
+                first.raise_for_status()
+                answered = first.json()["metric"]
             if documents:  # every site answers before timing starts
                 with httpx.Client(base_url=f"http://127.0.0.1:{svc_port}", timeout=30.0) as c:
                     for path in svc_paths:
@@ -311,6 +319,7 @@ def run(
     ratio = best["service"].rps / best["bare"].rps
     if documents:
         print(f"{sites} sites, each trained; the service's queries round robin over {', '.join(svc_paths)}")
+    print(f"query metric {metric!r} (answered with {answered})")
     if use_wrk:
         shape = f"{2 * connections} connections, {seconds:g} s x {rounds} rounds"
         print(f"REST POST /localize, wrk, {shape} (best round shown)")
@@ -328,6 +337,8 @@ def run(
         "load_generator": "wrk" if use_wrk else "python",
         "target": TARGET_RATIO,
         "sites": sites,
+        "metric": metric,
+        "answered_with": answered,
         **{f"{n}_{k}": getattr(r, k) for n, r in best.items() for k in ("rps", "p50_ms", "p99_ms")},
     }
 
@@ -341,12 +352,22 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rounds", type=int, default=2)
     p.add_argument("--seconds", type=float, default=8.0, help="duration of one wrk round per server")
     p.add_argument("--sites", type=int, default=1, help="sites served and queried round robin (default 1: paper)")
+    p.add_argument(
+        "--metric",
+        default="auto",
+        help="the measure the query names: auto (default, as before), euclidean, naive_bayes, mahalanobis, geometric",
+    )
     args = p.parse_args(argv)
     if args.serve_bare:
         serve_bare(args.serve_bare)
         return 0
     run(
-        connections=args.connections, requests=args.requests, rounds=args.rounds, seconds=args.seconds, sites=args.sites
+        connections=args.connections,
+        requests=args.requests,
+        rounds=args.rounds,
+        seconds=args.seconds,
+        sites=args.sites,
+        metric=args.metric,
     )
     return 0
 

@@ -361,8 +361,11 @@ def measure(
     rounds: int = ROUNDS,
     synchronous: str = "FULL",
     sites: int = 1,
+    metric: str | None = None,
 ) -> ZenohBenchResult:
-    """Start both servers, time the interleaved query rounds, then the ingest; see the module docstring."""
+    """Start both servers, time the interleaved query rounds, then the ingest; see the module docstring.
+
+    ``metric``: the measure every query names (``None``, the default: none, i.e. ``auto``, the body as before)."""
     db = workdir / "bench.db"
     documents = extra_site_documents(sites)
     extra = [doc["id"] for doc in documents]
@@ -383,7 +386,10 @@ def measure(
     echo_cmd = [sys.executable, "-m", "bench.zenoh_echo", "--key", ECHO_KEY, "--listen"]
     polled_cmd = [*echo_cmd, f"tcp/127.0.0.1:{polled_port}", "--poll-us", str(ECHO_POLL_US)]
     echo_cmd.append(f"tcp/127.0.0.1:{echo_port}")
-    body = json.dumps({"bearings": _survey(1, seed=1)[0]["bearings"]}).encode()
+    query: dict[str, Any] = {"bearings": _survey(1, seed=1)[0]["bearings"]}
+    if metric is not None:
+        query["metric"] = metric
+    body = json.dumps(query).encode()
     localize_keys = (wire.localize_key(), *(wire.localize_key(wire.site_prefix(site)) for site in extra))
     echo_keys = (ECHO_KEY,) * len(localize_keys)
     with (
@@ -503,6 +509,7 @@ def run(
     rounds: int = ROUNDS,
     synchronous: str = "FULL",
     sites: int = 1,
+    metric: str | None = None,
 ) -> dict[str, object]:
     """Measure in a temporary folder, print the report, return every figure (ratios and ``ok`` included);
     ``sites`` > 1 serves and spreads the load over that many sites (see the module docs)."""
@@ -517,10 +524,13 @@ def run(
             rounds=rounds,
             synchronous=synchronous,
             sites=sites,
+            metric=metric,
         )
+    print(f"localize queries name metric {metric!r}" if metric else "localize queries name no metric (auto)")
     print(report(result))
     return {
         **asdict(result),
+        "metric": metric or "auto",
         "ratios": result.ratios(),
         "ratios_to_polled": result.ratios_to_polled(),
         "round_ratios": result.round_ratios(),
@@ -544,6 +554,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--synchronous", choices=["FULL", "NORMAL"], default="FULL", help="SQLite synchronous")
     parser.add_argument("--sites", type=int, default=1, help="sites served and loaded round robin (default 1: paper)")
     parser.add_argument("--json", action="store_true", help="also print the figures as one JSON line")
+    parser.add_argument(
+        "--metric",
+        default=None,
+        help="the measure each localize query names (default: none, i.e. auto, the body as before); e.g. geometric",
+    )
     args = parser.parse_args(argv)
     figures = run(
         seconds=args.seconds,
@@ -552,6 +567,7 @@ def main(argv: list[str] | None = None) -> int:
         rounds=args.rounds,
         synchronous=args.synchronous,
         sites=args.sites,
+        metric=args.metric,
     )
     if args.json:
         print(json.dumps(figures))

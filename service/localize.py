@@ -247,9 +247,9 @@ class Localizer:
             return som_only_fields(self.snapshot, group_queries, raw_to_radians(raw, deg), metric, self._level, centres)
         K, version = self._K, self.snapshot.version
         located = self._locator(metric, robot)(raw, deg, centres.centres)
-        cov = centres.covariance(located[:, :K], located[:, K : K + 2]).tolist()
+        moments = centres.moments(located)
         out: list[EstimateFields] = []
-        for i, row, c in zip(group.idx, located.tolist(), cov, strict=True):
+        for i, row, mo in zip(group.idx, located.tolist(), moments, strict=True):
             q = queries[i]
             unknown = row[K + 3] > 0.0
             out.append(
@@ -264,7 +264,7 @@ class Localizer:
                     "t": q.t,
                     "neuron": None,
                     "neuron_probabilities": None,
-                    "position_covariance": covariance_fields(c),
+                    "position_covariance": covariance_fields(mo),
                     "heading": None,
                     "heading_std": None,
                     "unknown_reason": UNKNOWN_CELLS if unknown else None,

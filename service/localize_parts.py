@@ -83,34 +83,38 @@ def raw_to_radians(raw: NDArray[np.float64], deg: NDArray[np.bool_]) -> NDArray[
 
 
 class Centres:
-    """A snapshot's cell centres ``(K, 2)`` (C-ordered, metres) and what :meth:`covariance` needs of them."""
+    """A snapshot's cell centres ``(K, 2)`` (C-ordered, metres) and the weights of their moments.
 
-    __slots__ = ("centres", "origin", "squares")
+    :meth:`moments` is the one vectorised computation per group a cell posterior's covariance costs: one matrix
+    product of the locator's rows with weights ``dx^2, dx dy, dy^2, dx, dy`` of each centre from the room's
+    middle (zero rows for the columns after the ``K`` probabilities, so no slice of the rows is made);
+    :func:`covariance_fields` turns a row of it into the 2 x 2 matrix with three products.  Moments about the
+    room's middle lose little to rounding in the difference.
+    """
+
+    __slots__ = ("_by_width", "centres")
 
     def __init__(self, snapshot: Snapshot) -> None:
         w = snapshot.world
         self.centres = np.ascontiguousarray(snapshot.centres)
-        self.origin = np.array([w.width / 2.0, w.height / 2.0])
-        d = self.centres - self.origin
-        self.squares = np.ascontiguousarray(np.column_stack([d[:, 0] ** 2, d[:, 0] * d[:, 1], d[:, 1] ** 2]))
+        d = self.centres - np.array([w.width / 2.0, w.height / 2.0])
+        K = d.shape[0]
+        weights = np.column_stack([d[:, 0] ** 2, d[:, 0] * d[:, 1], d[:, 1] ** 2, d[:, 0], d[:, 1]])
+        located = np.zeros((K + 4, 5))  # a cell locator's row: K probabilities, the position, cell and unknown
+        located[:K] = weights
+        self._by_width = {K: weights, K + 4: located}
 
-    def covariance(self, P: NDArray[np.float64], mean: NDArray[np.float64]) -> NDArray[np.float64]:
-        """``(m, 3)`` ``sxx, sxy, syy`` of the cell centres under each row's posterior ``P`` ``(m, K)`` about its
-        ``mean`` ``(m, 2)`` (metres): second moments about the room's middle (so their differences lose little to
-        rounding) less the mean's; one matrix product per group."""
-        d = mean - self.origin
-        out = P @ self.squares
-        out[:, 0] -= d[:, 0] * d[:, 0]
-        out[:, 1] -= d[:, 0] * d[:, 1]
-        out[:, 2] -= d[:, 1] * d[:, 1]
-        np.maximum(out[:, 0], 0.0, out=out[:, 0])
-        np.maximum(out[:, 2], 0.0, out=out[:, 2])
-        return out
+    def moments(self, rows: NDArray[np.float64]) -> list[list[float]]:
+        """Per row of ``rows`` ``(m, K)`` (a posterior) or ``(m, K + 4)`` (a cell locator's rows) the moments
+        ``[E dx^2, E dx dy, E dy^2, E dx, E dy]`` of the cell centres under the posterior."""
+        return (rows @ self._by_width[rows.shape[1]]).tolist()
 
 
-def covariance_fields(c: list[float]) -> list[list[float]]:
-    """``[[sxx, sxy], [sxy, syy]]`` of a row ``[sxx, sxy, syy]`` of :meth:`Centres.covariance`."""
-    return [[c[0], c[1]], [c[1], c[2]]]
+def covariance_fields(mo: list[float]) -> list[list[float]]:
+    """``[[sxx, sxy], [sxy, syy]]`` (m²) from a row of :meth:`Centres.moments` (variances never below 0)."""
+    dx, dy = mo[3], mo[4]
+    sxy = mo[1] - dx * dy
+    return [[max(mo[0] - dx * dx, 0.0), sxy], [sxy, max(mo[2] - dy * dy, 0.0)]]
 
 
 def geometric_fields(
@@ -186,9 +190,8 @@ def som_only_fields(
     cov: list[list[float]] | None = None
     if som.has_calibration:
         C, xy = som.cell_estimate(P)
-        mean = C @ centres.centres
-        cells, pos = C.tolist(), (mean if xy is None else xy).tolist()
-        cov = centres.covariance(C, mean).tolist()
+        cells, pos = C.tolist(), (C @ centres.centres if xy is None else xy).tolist()
+        cov = centres.moments(C)
     out: list[EstimateFields] = []
     for i, q in enumerate(group):
         out.append(
