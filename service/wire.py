@@ -17,6 +17,9 @@ Input rules, decided once here and documented in the README:
   the front doors refuse bodies over :data:`MAX_PAYLOAD_BYTES`.
 * ``robot_id`` is 1-64 characters of ``[A-Za-z0-9_.-]`` so it is always a
   single, literal chunk of a zenoh key expression.
+* ``frame`` is ``"world"`` (default: absolute bearings) or ``"robot"`` (from the
+  robot's own heading); ``heading`` (radians, within ``[-2pi, 2pi]``) belongs to a
+  robot-frame observation with a ``position`` only.
 """
 
 from __future__ import annotations
