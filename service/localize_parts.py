@@ -152,7 +152,7 @@ def geometric_fields(
             {
                 "cell": cell if cell > 0 else None,
                 "probabilities": row[:K],
-                "position": {"x": x, "y": y} if x == x and y == y else None,
+                "position": {"x": x, "y": y} if fixed and x == x and y == y else None,
                 "unknown": e[gk.UNKNOWN] > 0.5,
                 "metric": wire.GEOMETRIC,
                 "model_version": version,
