@@ -16,8 +16,8 @@ a VM (:mod:`service.channel_poll`), and a worker per site would see a sparse
 stream each and pay a wake-up per query.  No call blocks on several channels at
 once, so when no query came for ``poll_s`` the worker naps between rounds,
 :data:`NAP_MIN_S` doubling up to :data:`NAP_MAX_S`: an idle service wakes about
-2,000 times a second, and a query that comes after a quiet spell waits at most
-:data:`NAP_MAX_S` more.  (A worker blocking on each channel beside one poller
+1,000 times a second (a few percent of a core), and a query that comes after a
+quiet spell waits at most :data:`NAP_MAX_S` (1 ms) more.  (A worker blocking on each channel beside one poller
 was tried and measured slower: each query then also wakes the blocked worker.)
 
 Each take is a group (up to :data:`LOCALIZE_COALESCE` waiting queries of one
@@ -55,7 +55,7 @@ log = logging.getLogger("bearloc.zenoh")
 LOCALIZE_COALESCE = 64
 #: the worker's first and longest nap between rounds once no query came for ``poll_s``, seconds
 NAP_MIN_S = 50e-6
-NAP_MAX_S = 500e-6
+NAP_MAX_S = 1e-3
 
 #: ``count(label, ok, failed, started)``: the node's telemetry of a group's answers
 Count = Callable[[str, int, int, float], None]
