@@ -104,11 +104,6 @@ class LocalizeQueryables:
         self._thread: threading.Thread | None = None
         self._closed = False
 
-    @property
-    def keys(self) -> tuple[str, ...]:
-        """The declared keys, as text."""
-        return tuple(k.text for k in self._keys if k.text in self._live)
-
     def sync(self) -> None:
         """Declare the keys of every site not declared yet and undeclare those of removed sites (their queries
         still waiting are answered); starts the worker the first time."""

@@ -298,6 +298,10 @@ def test_a_site_added_over_rest_is_served_over_zenoh_at_once(tmp_path: Path) -> 
         assert c.get("/observations").json()["observations"] == []
         assert c.delete("/sites/lab2", params={"purge": "true"}).status_code == 204
         assert err_json(ask(s, f"{prefix}/models")).status == 404
+        # its localize key is undeclared with it: nothing answers there any more, the other sites as before
+        body = json.dumps({"bearings": [0.1] * 5})
+        assert list(s.get(wire.localize_key(prefix), payload=body, timeout=DEADLINE_S)) == []
+        assert err_json(ask(s, wire.localize_key(), json.dumps({"bearings": [0.1] * 4}))).status == 409
 
 
 # -- one site's failure --------------------------------------------------------------------
