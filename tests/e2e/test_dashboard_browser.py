@@ -28,6 +28,7 @@ import httpx
 import pytest
 
 from client.http import HttpClient
+from service import wire
 from service.core.world import paper_world
 from sim_robot.noise import BearingSensor
 from sim_robot.publisher import RobotLink
@@ -147,7 +148,8 @@ def test_dashboard_draws_live_robots_without_errors(live_service: ServiceThread,
         assert browser.evaluate("document.getElementById('model').textContent").startswith("model v1")
         assert browser.evaluate("document.getElementById('connection').textContent") in ("live", "reconnecting…")
         assert browser.evaluate("document.querySelectorAll('#robots tbody tr').length") == 3  # s1, l1, surveyor
-        assert browser.evaluate("document.querySelectorAll('#measures tbody tr').length") == 3
+        measures = len(wire.MEASURES) + 1  # the cell measures and geometric
+        assert browser.evaluate("document.querySelectorAll('#measures tbody tr').length") == measures
         # held-out accuracy per measure is filled from the model
         assert "%" in browser.evaluate("document.querySelector('#measures tbody tr td:nth-child(2)').textContent")
         _keep(tmp_path, "live-1.png", shot1)
