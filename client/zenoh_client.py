@@ -7,8 +7,7 @@ service's default site (keys ``{prefix}/...``) or, with ``site=ID``, the keys
 under ``{prefix}/sites/{ID}/`` (:func:`service.wire.site_prefix`).  A ``reply_err`` from the service (body: a
 :class:`service.wire.ErrorReply`) raises the matching
 :class:`client.errors.ServiceError`; no reply at all raises
-:class:`client.errors.TransportError` (also what a localize on a site the
-service does not serve gets: no queryable is declared on its key).
+:class:`client.errors.TransportError`.
 """
 
 from __future__ import annotations

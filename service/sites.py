@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import logging
 import threading
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -54,7 +54,6 @@ class Sites:
         self._engines: dict[str, Engine] = {}
         self._started = False
         self._listeners: list[Listener] = []
-        self._change_listeners: list[Callable[[], None]] = []
         try:
             self._open_registered()
             for configured in [paper_site(), *(_configured(entry) for entry in settings.sites)]:
@@ -116,23 +115,6 @@ class Sites:
         for engine in self:
             engine.add_listener(fn)
 
-    def add_change_listener(self, fn: Callable[[], None]) -> None:
-        """Call ``fn()`` after every site added or removed (the zenoh node declares each site's keys)."""
-        self._change_listeners.append(fn)
-
-    def remove_change_listener(self, fn: Callable[[], None]) -> None:
-        """Stop calling ``fn`` (no error if it was not listening)."""
-        if fn in self._change_listeners:
-            self._change_listeners.remove(fn)
-
-    def _changed(self) -> None:
-        """Tell the change listeners; a failing one is logged, never raised to the caller of add or remove."""
-        for fn in list(self._change_listeners):
-            try:
-                fn()
-            except Exception:
-                log.exception("a sites change listener failed")
-
     # -- adding and removing ----------------------------------------------------------------
 
     def add(self, site: Site) -> tuple[Engine, bool]:
@@ -156,8 +138,7 @@ class Sites:
                 self._drop(engine)
                 raise
             self._publish(engine)  # visible only once registered and started
-        self._changed()
-        return engine, True
+            return engine, True
 
     def remove(self, site_id: str, *, purge: bool) -> None:
         """Stop serving ``site_id`` and forget it; its data is deleted.  NotReadyError (409) for the default
@@ -178,7 +159,6 @@ class Sites:
             path = engine.store.path
             self._drop(engine)
             _remove_files(path)
-        self._changed()
 
     # -- internals --------------------------------------------------------------------------
 

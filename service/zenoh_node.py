@@ -45,13 +45,13 @@ from pydantic import BaseModel
 
 from service import wire
 from service.channel_poll import PollingReceiver
-from service.core.errors import NotFoundError
+from service.core.errors import BearlocError, NotFoundError
+from service.localize import batch_json
 from service.settings import ZenohSettings
 from service.zenoh_config import build_config, config_dict, redacted
-from service.zenoh_decode import RejectedInputError, load_json, validate
+from service.zenoh_decode import RejectedInputError, load_json, read_localize, validate
 from service.zenoh_ingest import SOURCE, Ingest
-from service.zenoh_localize import LocalizeQueryables
-from service.zenoh_replies import JSON, DropLog, compute, payload, send_each
+from service.zenoh_replies import INTERNAL_ERROR, JSON, DropLog, compute, from_bearloc, payload, send
 
 if TYPE_CHECKING:
     from types import TracebackType
@@ -61,6 +61,8 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("bearloc.zenoh")
 
+#: most waiting localize queries the worker answers as one group (scored together: ``engine.localize_json``)
+LOCALIZE_COALESCE = 64
 #: how long :meth:`ZenohNode.close` waits for each worker thread, seconds
 JOIN_TIMEOUT_S = 10.0
 _ROBOT_ID = re.compile(wire.ROBOT_ID_PATTERN)
@@ -88,12 +90,12 @@ class ZenohNode:
         self._entities: list[Any] = []  # subscribers and queryables, undeclared on close
         self._token: zenoh.LivelinessToken | None = None
         self._threads: list[threading.Thread] = []
-        self._localize: LocalizeQueryables | None = None
         self._closed = False
         self._log_drop = DropLog()
-        #: each default-site key expression (P/localize...) and its text, made once (its answers go on it)
-        self._default_texts = {name: f"{self._prefix}/{name}" for name in ("localize", "distance", "models")}
-        self._default_keys = {name: zenoh.KeyExpr(text) for name, text in self._default_texts.items()}
+        #: each default-site queryable's key expression, made once (its answers go on it)
+        self._default_keys = {
+            name: zenoh.KeyExpr(f"{self._prefix}/{name}") for name in ("localize", "distance", "models")
+        }
         #: decodes, stores and answers the observation samples (its store pool lives while the workers do)
         self.ingest = Ingest(sites, self._prefix, self._engine_of, self._drop, self._put_estimate)
 
@@ -134,22 +136,20 @@ class ZenohNode:
             "distance": self._answer_distance,
             "models": self._answer_models,
         }
-        # localize: every site's own exact key, a blocking worker on each and one poller (zenoh_localize);
-        # distance and models, which no robot asks at a high rate: one queryable on every site's key (P/**/name)
-        self._localize = LocalizeQueryables(
-            session, p, self._sites, size, self._settings.query_poll_us / 1e6, self._count
-        )
-        self._localize.sync()
-        self._sites.add_change_listener(self._localize.sync)
-        for name, answer in answers.items():
-            queryable = session.declare_queryable(self._every_site_key(name), zenoh.handlers.FifoChannel(size))
-            self._entities.append(queryable)
-            self._spawn(f"zenoh-query-{name}", self._query_loop, queryable.handler, name, answer)
+        # per kind, a queryable on the default site's own key (P/localize: an exact key routes a query about 15 %
+        # faster than a wildcard, bench.service_zenoh) whose worker polls, and one on every site's (P/sites/*/...)
+        # whose worker blocks at once (two polling workers would spin against each other on two cores)
+        for prefix, sites in ((p, False), (wire.site_prefix("*", p), True)):
+            suffix, poll = ("-sites", False) if sites else ("", True)
+            localize = session.declare_queryable(wire.localize_key(prefix), zenoh.handlers.FifoChannel(size))
+            self._entities.append(localize)
+            self._spawn(f"zenoh-query-localize{suffix}", self._localize_loop, localize.handler, "localize", sites, poll)
+            for name, answer in answers.items():
+                queryable = session.declare_queryable(f"{prefix}/{name}", zenoh.handlers.FifoChannel(size))
+                self._entities.append(queryable)
+                args = (queryable.handler, name, sites, poll, answer)
+                self._spawn(f"zenoh-query-{name}{suffix}", self._query_loop, *args)
         self._token = session.liveliness().declare_token(wire.service_liveliness_key(p))
-
-    def _every_site_key(self, name: str) -> str:
-        """The key expression of every site's ``name`` queryable: ``P/**/name`` (``**`` matches no chunk too)."""
-        return f"{self._prefix}/**/{name}"
 
     def _spawn(self, name: str, target: Callable[..., None], *args: Any) -> None:
         thread = threading.Thread(target=target, args=args, name=name, daemon=True)
@@ -166,10 +166,6 @@ class ZenohNode:
         if self._token is not None:
             _quietly(self._token.undeclare)
             self._token = None
-        if self._localize is not None:
-            self._sites.remove_change_listener(self._localize.sync)
-            self._localize.close(JOIN_TIMEOUT_S)
-            self._localize = None
         for entity in self._entities:
             _quietly(entity.undeclare)  # closes its channel: the worker drains it, then recv raises
         self._entities.clear()
@@ -252,65 +248,122 @@ class ZenohNode:
         self,
         channel: zenoh.handlers.Handler[zenoh.Query],
         name: str,
+        sites: bool,
+        poll: bool,
         answer: Callable[[Engine, bytes | None], BaseModel],
     ) -> None:
-        """Answer each query of the ``name`` queryable with ``answer(its site's engine, payload)`` as JSON, or
-        ``reply_err`` with an ``ErrorReply``: once for each site key it covers (see :meth:`_targets`)."""
-        receiver = self._query_receiver(channel)
-        refused = self._every_site_key(name)
+        """Answer each query of the ``name`` queryable (the default site's, or with ``sites`` every site's) with
+        ``answer(its site's engine, payload)`` as JSON, or ``reply_err`` with an ``ErrorReply``."""
+        receiver = self._query_receiver(channel, poll)
+        key = self._metric_key(name, sites)
         while True:
             try:
                 (query,) = receiver.take(1)
             except zenoh.ZError:
                 return
             started = time.perf_counter()
-            targets = self._targets(query, name)
-            if isinstance(targets, wire.ErrorReply):
-                self._count(refused, 0, int(not send_each(query, [(targets, query.key_expr)])), started)
-                continue
-            body = payload(query)
-            replies = [(compute(partial(answer, engine, body)), key) for engine, key, _ in targets]
-            send_each(query, replies)
-            for (reply, _), (_, _, label) in zip(replies, targets, strict=True):
-                ok = isinstance(reply, bytes)
-                self._count(label, int(ok), int(not ok), started)
+            target = self._target(query, name, sites)
+            if isinstance(target, wire.ErrorReply):
+                ok = send(query, target, query.key_expr)
+            else:
+                engine, reply_key = target
+                ok = send(query, compute(partial(answer, engine, payload(query))), reply_key)
+            self._count(key, int(ok), int(not ok), started)
 
-    def _targets(self, query: zenoh.Query, name: str) -> list[tuple[Engine, zenoh.KeyExpr, str]] | wire.ErrorReply:
-        """Whom a query of the ``name`` queryable (``distance``, ``models``) is for: per site key it covers, the
-        site's engine, the key (its answer goes out on it) and the key's text (its count label).
+    def _target(self, query: zenoh.Query, name: str, sites: bool) -> tuple[Engine, zenoh.KeyExpr] | wire.ErrorReply:
+        """The engine a query of a queryable (``name``: ``localize``...; ``sites``: the one on every site's keys,
+        else the default site's) is for, and the key to answer on.
 
-        ``P/name`` is the default site's and ``P/sites/S/name`` site S's (the default site has both); any other
-        key without a wildcard is refused.  A wildcard get covers every such key it intersects, as it reaches
-        every localize queryable it intersects (``P/*``: the default site's; ``P/sites/*/models``: every
-        site's); one that covers none is refused, like a key of an unknown site (404, field ``site``).
+        ``P/name`` is the default site's and ``P/sites/S/name`` site S's, answered on that key; a wildcard get
+        is answered on the key of the one site it names: the default site's queryable answers it on ``P/name``,
+        the sites' on the site in it (``P/sites/lab/*``).  A key naming no single known site is refused.
         """
+        if not sites:  # this queryable's key is the default site's: any query reaching it is for that site
+            return self._sites.default, self._default_keys[name]
         key = query.key_expr
         text = str(key)
-        if text == self._default_texts[name]:
-            return [(self._sites.default, key, text)]
         if "*" not in text and "$" not in text:
             site = wire.site_from_key(text, self._prefix)
             if site is not None and text == f"{wire.site_prefix(site, self._prefix)}/{name}":
                 try:
-                    return [(self._engine_of(site), key, text)]
+                    return self._engine_of(site), key
                 except RejectedInputError as r:
                     return r.reply()
-            return RejectedInputError(
-                "no_site", f"{text!r} is not a {name} key of any site", field="site", status=404
-            ).reply()
-        covered = [(self._sites.default, self._default_keys[name])] if key.intersects(self._default_keys[name]) else []
-        for engine in self._sites:
-            site_key = zenoh.KeyExpr(f"{wire.site_prefix(engine.site.id, self._prefix)}/{name}")
-            if key.intersects(site_key):
-                covered.append((engine, site_key))
-        if not covered:
-            refusal = RejectedInputError("no_site", f"{text!r} covers no site's {name} key", field="site", status=404)
-            return refusal.reply()
-        return [(engine, k, str(k)) for engine, k in covered]
+        else:
+            site = wire.site_from_key(text, self._prefix)
+            if site is not None and "*" not in site and "$" not in site:
+                try:
+                    return self._engine_of(site), zenoh.KeyExpr(f"{wire.site_prefix(site, self._prefix)}/{name}")
+                except RejectedInputError as r:
+                    return r.reply()
+        return RejectedInputError("no_site", f"{text!r} names no single site", field="site", status=404).reply()
 
-    def _query_receiver(self, channel: zenoh.handlers.Handler[zenoh.Query]) -> PollingReceiver[zenoh.Query]:
-        """A query worker's receiver: it polls ``settings.query_poll_us`` before blocking (see channel_poll)."""
-        return PollingReceiver(channel, self._settings.query_poll_us / 1e6)
+    def _localize_loop(self, channel: zenoh.handlers.Handler[zenoh.Query], name: str, sites: bool, poll: bool) -> None:
+        """Answer localize queries; the ones already waiting in the channel are answered as a group.
+
+        The worker takes up to :data:`LOCALIZE_COALESCE` waiting queries at once
+        (one when it keeps up) and answers them in phases: parse all, answer the
+        single queries of each site in one ``engine.localize_json`` call (one
+        scoring pass over the same snapshot), then reply to each.  Every caller
+        gets exactly its own answer, the same as alone, or its own reason
+        (``reply_err``); a ``LocalizeBatch`` body is answered whole.  The group is
+        counted in the metrics once, after its last reply.
+        """
+        receiver = self._query_receiver(channel, poll)
+        key = self._metric_key(name, sites)
+        while True:
+            try:
+                queries = receiver.take(LOCALIZE_COALESCE)
+            except zenoh.ZError:
+                return
+            started = time.perf_counter()
+            try:
+                ok = self._answer_localize(queries, name, sites)
+            except Exception:  # a bug must not stop the worker; unanswered queries end empty when dropped
+                log.exception("zenoh: localize group of %d queries failed", len(queries))
+                continue
+            self._count(key, ok, len(queries) - ok, started)
+
+    def _query_receiver(self, channel: zenoh.handlers.Handler[zenoh.Query], poll: bool) -> PollingReceiver[zenoh.Query]:
+        """A query worker's receiver: with ``poll`` it polls ``settings.query_poll_us`` before blocking (see
+        channel_poll), else it blocks at once."""
+        return PollingReceiver(channel, self._settings.query_poll_us / 1e6 if poll else 0.0)
+
+    def _metric_key(self, name: str, sites: bool) -> str:
+        """The ``key`` label a queryable's queries are counted under: ``P/name``, or ``P/sites/*/name``."""
+        return f"{wire.site_prefix('*', self._prefix) if sites else self._prefix}/{name}"
+
+    def _answer_localize(self, queries: list[zenoh.Query], name: str, sites: bool) -> int:
+        """Parse every query, answer the single ones of each site together, reply to each; the count of ok answers.
+        Plain loops (no comprehension or generator): this runs once per group on the hot path."""
+        answers: list[bytes | wire.ErrorReply] = []
+        reply_keys: list[zenoh.KeyExpr] = []
+        singles: dict[Engine, tuple[list[int], list[wire.LocalizeQuery]]] = {}  # per site: where, what
+        for query in queries:
+            target = self._target(query, name, sites)
+            if isinstance(target, wire.ErrorReply):
+                answers.append(target)
+                reply_keys.append(query.key_expr)
+                continue
+            engine, reply_key = target
+            reply_keys.append(reply_key)
+            request = _read_localize(query)
+            if isinstance(request, wire.LocalizeQuery):
+                where, requests = singles.setdefault(engine, ([], []))
+                where.append(len(answers))
+                requests.append(request)
+                answers.append(b"")  # filled in below
+            elif isinstance(request, wire.LocalizeBatch):
+                answers.append(compute(partial(_batch, engine, request)))
+            else:
+                answers.append(request)
+        for engine, (where, requests) in singles.items():
+            for i, body in zip(where, _localize(engine, requests), strict=True):
+                answers[i] = body
+        ok = 0
+        for query, answer, reply_key in zip(queries, answers, reply_keys, strict=True):
+            ok += send(query, answer, reply_key)
+        return ok
 
     def _count(self, key: str, ok: int, failed: int, started: float) -> None:
         """Count ``ok`` answers and ``failed`` ones (``reply_err``) on ``key``, each taking the time since ``started``.
@@ -337,6 +390,38 @@ class ZenohNode:
     @staticmethod
     def _answer_models(engine: Engine, payload: bytes | None) -> BaseModel:
         return engine.list_models()
+
+
+def _batch(engine: Engine, request: wire.LocalizeBatch) -> bytes:
+    """A ``LocalizeBatch``'s reply body: every estimate, or the first query's error."""
+    return batch_json(engine.localize_json(request.queries))
+
+
+def _localize(engine: Engine, requests: list[wire.LocalizeQuery]) -> list[bytes | wire.ErrorReply]:
+    """``engine.localize_json`` as reply bodies; never raises (a bug answers each query 500)."""
+    try:
+        bodies = engine.localize_json(requests)
+    except BearlocError as e:  # no model yet: the same reason for every one
+        return [from_bearloc(e, "rejected").reply()] * len(requests)
+    except Exception:
+        log.exception("zenoh: localize of %d queries failed", len(requests))
+        return [INTERNAL_ERROR] * len(requests)
+    answers: list[bytes | wire.ErrorReply] = []
+    for body in bodies:
+        answers.append(body if isinstance(body, bytes) else from_bearloc(body, "rejected").reply())
+    return answers
+
+
+def _read_localize(query: zenoh.Query) -> wire.LocalizeQuery | wire.LocalizeBatch | wire.ErrorReply:
+    """The request in a localize query's payload, or the reply that refuses it.  Never raises: a bug reading it
+    is logged and answered 500 (:data:`INTERNAL_ERROR`), the rest of its group as ever."""
+    try:
+        return read_localize(payload(query))
+    except RejectedInputError as r:
+        return r.reply()
+    except Exception:
+        log.exception("zenoh: reading a localize query failed")
+        return INTERNAL_ERROR
 
 
 def _quietly(fn: Callable[[], object]) -> None:

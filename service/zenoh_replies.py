@@ -51,33 +51,14 @@ class DropLog:
 def send(query: zenoh.Query, answer: bytes | wire.ErrorReply, key: zenoh.KeyExpr) -> bool:
     """Reply to ``query`` (bytes with ``reply`` on ``key``, an ``ErrorReply`` with ``reply_err``), then finalise it.
 
-    ``key`` is the key of the site the answer is for: a ``get`` on a wildcard
-    (``bearloc/*``) then gets each answer under the name of the queryable that
-    sent it, not the wildcard it asked for.
+    ``key`` is the queryable's own key: a ``get`` on a wildcard (``bearloc/*``) then
+    gets each answer under the name of the queryable that sent it, not the
+    wildcard it asked for.
 
     Whether the answer was not an error.  Never raises.  The final message follows
     the reply with nothing in between, so zenoh can send both in one batch; the
     caller's ``get()`` ends with it.
     """
-    ok = _reply(query, answer, key)
-    try:
-        query.drop()
-    except Exception as e:  # as _quietly, without its call on every query
-        log.debug("zenoh: ignoring error while finalising a query: %s", e)
-    return ok
-
-
-def send_each(query: zenoh.Query, answers: list[tuple[bytes | wire.ErrorReply, zenoh.KeyExpr]]) -> int:
-    """:func:`send` of several answers to one query (a wildcard get covering several sites' keys), each on its
-    key, then finalise it once; the number of answers that were not errors."""
-    ok = 0
-    for answer, key in answers[:-1]:
-        ok += _reply(query, answer, key)
-    return ok + send(query, *answers[-1])
-
-
-def _reply(query: zenoh.Query, answer: bytes | wire.ErrorReply, key: zenoh.KeyExpr) -> bool:
-    """One ``reply`` (bytes, on ``key``) or ``reply_err``; whether it was not an error.  Never raises."""
     ok = isinstance(answer, bytes)
     try:
         if isinstance(answer, bytes):
@@ -86,6 +67,10 @@ def _reply(query: zenoh.Query, answer: bytes | wire.ErrorReply, key: zenoh.KeyEx
             query.reply_err(answer.model_dump_json(), encoding=JSON)
     except zenoh.ZError as e:
         log.debug("zenoh: reply on %s not sent: %s", query.key_expr, e)
+    try:
+        query.drop()
+    except Exception as e:  # as _quietly, without its call on every query
+        log.debug("zenoh: ignoring error while finalising a query: %s", e)
     return ok
 
 

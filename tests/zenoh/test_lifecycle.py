@@ -24,7 +24,7 @@ def test_start_and_close_are_idempotent_and_join_every_worker(tmp_path: Path) ->
         names = _node_threads()
         assert sorted(names) == sorted(
             ["zenoh-ingest-0", "zenoh-ingest-1", "zenoh-liveliness"]
-            + [f"zenoh-query-{k}" for k in ("localize", "distance", "models")]
+            + [f"zenoh-query-{k}{s}" for k in ("localize", "distance", "models") for s in ("", "-sites")]
         )
         svc.node.close()
         svc.node.close()

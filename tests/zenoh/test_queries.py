@@ -11,10 +11,10 @@ from typing import NoReturn
 import pytest
 import zenoh
 
-from service import wire, zenoh_localize
+from service import wire, zenoh_node
 from service.core.errors import BearlocError
 from service.engine import Engine
-from service.zenoh_localize import LOCALIZE_COALESCE
+from service.zenoh_node import LOCALIZE_COALESCE
 from tests.answers import localize_all, localize_one
 
 from .conftest import (
@@ -158,30 +158,29 @@ def test_queries_are_counted_in_telemetry(trained: Service, client: zenoh.Sessio
     _wait_for_counts(trained.engine, wire.localize_key(), ok=1, failed=1)
 
 
+BAD_IN_GROUP = {3: json.dumps({"bearings": [0.1]}), 5: "{"}
+
+
 def _hold_then_pile_up(
     engine: Engine, client: zenoh.Session, monkeypatch: pytest.MonkeyPatch, bodies: list[str]
 ) -> tuple[list[list[zenoh.Reply]], list[int]]:
-    """Hold the localize workers on a first query, queue ``bodies`` behind it, release; their replies and the
-    sizes of the groups scored after the first.
+    """Hold the localize worker on a first query, queue ``bodies`` behind it, release; their replies and group sizes.
 
-    Every ``engine.localize_json`` call waits on a gate until it opens, so while
-    the first query is held, whatever a second taker (the poller or the key's
-    blocking worker) takes is held too, and every later query piles up in the
-    channel; a ``bearloc/models`` query answered afterwards proves they have all
-    arrived (one link, in order).
+    The first query, answered alone, waits on a gate in ``engine.localize_json``,
+    so every later query piles up in the worker's channel; a ``bearloc/models``
+    query answered afterwards proves they have all arrived (one link, in order).
+    The group sizes are those of the worker's later ``engine.localize_json`` calls.
     """
     gate, first_in = threading.Event(), threading.Event()
     real = engine.localize_json
     group_sizes: list[int] = []
-    lock = threading.Lock()
 
     def spy(queries: list[wire.LocalizeQuery]) -> list[bytes | BearlocError]:
-        with lock:
-            first = not first_in.is_set()
+        if not first_in.is_set():
             first_in.set()
-            if not first:
-                group_sizes.append(len(queries))
-        gate.wait(DEADLINE_S)  # hold the takers so the next queries pile up in the channel
+            gate.wait(DEADLINE_S)  # hold the worker so the next queries pile up in its channel
+        else:
+            group_sizes.append(len(queries))
         return real(queries)
 
     monkeypatch.setattr(engine, "localize_json", spy)
@@ -220,10 +219,9 @@ def test_waiting_queries_are_scored_together_each_with_exactly_its_own_answer(
         else:  # scored among the others, yet bit for bit the engine's answer to it alone
             expected = localize_one(trained.engine, wire.LocalizeQuery.model_validate_json(body))
             assert ok_json(reply) == expected.model_dump()
-    # one scoring call per group taken (at most LOCALIZE_COALESCE), holding every parseable query: the queries
-    # that piled up are scored in few groups (a second taker may have taken one query before they piled up)
+    # one scoring call per group the worker took (at most LOCALIZE_COALESCE), holding every parseable query
     assert sum(group_sizes) == n - int(with_bad) and max(group_sizes) <= LOCALIZE_COALESCE
-    assert len(group_sizes) <= (2 if n <= LOCALIZE_COALESCE else 3) and max(group_sizes) >= min(n, 8) - 4
+    assert len(group_sizes) == (1 if n <= LOCALIZE_COALESCE else 2)
     failed = 3 if with_bad else 0
     _wait_for_counts(trained.engine, wire.localize_key(), ok=1 + n - failed, failed=failed)
 
@@ -253,14 +251,14 @@ def test_unreadable_json_in_a_group_is_refused_alone_and_the_others_answered(
 def test_a_query_that_fails_to_parse_on_a_bug_is_answered_500_alone(
     trained: Service, client: zenoh.Session, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    real = zenoh_localize.read_localize
+    real = zenoh_node.read_localize
 
     def broken_on_marker(payload: bytes | None) -> wire.LocalizeQuery | wire.LocalizeBatch:
         if payload and b"MARKER" in payload:
             raise RuntimeError("a bug")
         return real(payload)
 
-    monkeypatch.setattr(zenoh_localize, "read_localize", broken_on_marker)
+    monkeypatch.setattr(zenoh_node, "read_localize", broken_on_marker)
     good = _bodies(2)
     bodies = [good[0], json.dumps({"bearings": BEARINGS, "robot_id": "MARKER"}), good[1]]
     replies, _ = _hold_then_pile_up(trained.engine, client, monkeypatch, bodies)
@@ -295,7 +293,7 @@ def test_a_localize_failure_answers_500_and_the_worker_goes_on(
 
     monkeypatch.setattr(trained.engine, "localize_json", broken_after_the_first)
     replies, group_sizes = _hold_then_pile_up(trained.engine, client, monkeypatch, _bodies(3))
-    assert sum(group_sizes) == 3
+    assert group_sizes == [3]
     assert [(err_json(r).status, err_json(r).error) for (r,) in replies] == [(500, "internal error")] * 3
     monkeypatch.undo()
     assert ok_json(ask(client, wire.localize_key(), json.dumps(GOOD))) == expected

@@ -11,7 +11,6 @@ refused with its reason.
 from __future__ import annotations
 
 import json
-import time
 from collections.abc import Iterator
 from pathlib import Path
 from types import SimpleNamespace
@@ -209,20 +208,11 @@ def test_an_unknown_landmark_in_a_query_is_a_422_naming_it(both: Service, sessio
     assert (err.status, err.field) == (422, "a.tag-9"), err
 
 
-@pytest.mark.parametrize("name", ["distance", "models"])
+@pytest.mark.parametrize("name", ["localize", "distance", "models"])
 def test_an_unknown_sites_query_is_a_404_reply_err(both: Service, session: zenoh.Session, name: str) -> None:
     body = json.dumps({"bearings": [0.1] * 4, "a": [0.1], "b": [0.1]})
     err = err_json(ask(session, f"{wire.site_prefix('nope')}/{name}", body))
     assert (err.status, err.field) == (404, "site") and "unknown site 'nope'" in err.error, err
-
-
-def test_no_queryable_answers_localize_on_an_unknown_sites_key(both: Service, session: zenoh.Session) -> None:
-    """Each site's localize key is declared on its own (exact keys route fastest), so a get on a site the service
-    does not serve reaches nothing: no reply, at once (the client raises naming the site)."""
-    started = time.monotonic()
-    body = json.dumps({"bearings": [0.1] * 4})
-    assert list(session.get(wire.localize_key(wire.site_prefix("nope")), payload=body, timeout=DEADLINE_S)) == []
-    assert time.monotonic() - started < DEADLINE_S / 2
 
 
 def test_a_wildcard_get_on_one_site_gets_each_answer_on_that_sites_own_key(
@@ -238,16 +228,9 @@ def test_a_wildcard_get_on_one_site_gets_each_answer_on_that_sites_own_key(
     assert answers[wire.localize_key(LAB)] == _one(lab, q)
     assert wire.ModelList.model_validate_json(answers[f"{LAB}/models"]) == lab.list_models()
     assert sum(r.err is not None for r in replies) == 1
-    # a wildcard get covering several sites' keys gets each site's answer, each on that site's key
-    replies = list(session.get(wire.site_prefix("*") + "/models", timeout=DEADLINE_S))
-    answers = {str(r.ok.key_expr): r.ok.payload.to_bytes() for r in replies if r.ok is not None}
-    assert set(answers) == {f"{wire.site_prefix(s)}/models" for s in ("paper", "lab")} and len(replies) == 2
-    assert wire.ModelList.model_validate_json(answers[f"{LAB}/models"]) == lab.list_models()
-    (partial,) = list(session.get(wire.site_prefix("la$*") + "/models", timeout=DEADLINE_S))
-    assert partial.ok is not None and str(partial.ok.key_expr) == f"{LAB}/models"
-    for nowhere in (wire.site_prefix("nope$*") + "/models", "bearloc/robot/r1/models"):
-        (refused,) = list(session.get(nowhere, timeout=DEADLINE_S))
-        assert (err_json(refused).field, err_json(refused).status) == ("site", 404), nowhere
+    for every in (wire.site_prefix("*") + "/models", wire.site_prefix("la$*") + "/models"):
+        (refused,) = list(session.get(every, timeout=DEADLINE_S))
+        assert (err_json(refused).field, err_json(refused).status) == ("site", 404), every
 
 
 def test_a_robots_liveliness_token_on_a_sites_key_marks_it_alive_there(both: Service) -> None:
@@ -297,10 +280,8 @@ def test_a_site_added_over_rest_is_served_over_zenoh_at_once(tmp_path: Path) -> 
         wait_for(lambda: c.get("/sites/lab2/observations").json()["observations"], "stored in lab2")
         assert c.get("/observations").json()["observations"] == []
         assert c.delete("/sites/lab2", params={"purge": "true"}).status_code == 204
-        assert err_json(ask(s, f"{prefix}/models")).status == 404
-        # its localize key is undeclared with it: nothing answers there any more, the other sites as before
-        body = json.dumps({"bearings": [0.1] * 5})
-        assert list(s.get(wire.localize_key(prefix), payload=body, timeout=DEADLINE_S)) == []
+        for name in ("models", "localize"):  # gone at once: its keys are refused, the default site's answered
+            assert err_json(ask(s, f"{prefix}/{name}", json.dumps({"bearings": [0.1] * 5}))).status == 404
         assert err_json(ask(s, wire.localize_key(), json.dumps({"bearings": [0.1] * 4}))).status == 409
 
 
