@@ -106,26 +106,52 @@ class MeasureResult:
         return float(np.std(self.per_seed))
 
 
-def run_experiment(world: World, config: ExperimentConfig) -> dict[str, MeasureResult]:
-    """The paper's cell-accuracy experiment on ``world``: measure name -> result."""
-    accuracies: dict[str, list[float]] = {m: [] for m in MEASURES}
-    confusions = {m: np.zeros((world.n_cells, world.n_cells), dtype=np.int64) for m in MEASURES}
+@dataclass(frozen=True)
+class SeedDraw:
+    """One seed's draw of the experiment: training and test positions (metres), their 1-based cells and their
+    noisy world-frame bearings (radians), ``(m, 2)``, ``(m,)`` and ``(m, L)``."""
+
+    train_xy: NDArray[np.float64]
+    train_cells: NDArray[np.int64]
+    test_xy: NDArray[np.float64]
+    test_cells: NDArray[np.int64]
+    X_train: NDArray[np.float64]
+    X_test: NDArray[np.float64]
+
+
+def draw_seed(world: World, config: ExperimentConfig, rng: np.random.Generator) -> SeedDraw:
+    """The training layout, the uniform test points and the bearings of both with the configured noise, drawn
+    from ``rng`` in a fixed order (so every experiment on the same seed sees the same points)."""
     noise_rad = float(np.deg2rad(config.noise_deg))
+    if config.train == "lattice":
+        train_xy, train_cells = world.lattice_positions(config.per_side)
+    else:
+        train_xy, train_cells = world.random_positions(config.per_side**2, rng)
+    test_xy, test_cells = world.random_positions(config.per_cell, rng)
+    X_train = noisy_bearings(world, train_xy, noise_rad, rng)
+    X_test = noisy_bearings(world, test_xy, noise_rad, rng)
+    return SeedDraw(train_xy, train_cells, test_xy, test_cells, X_train, X_test)
+
+
+def classifier_options(config: ExperimentConfig) -> dict[str, float | int]:
+    """The :class:`CellClassifier` options the configuration sets (``reg``, ``min_samples``)."""
     options: dict[str, float | int] = {}
     if config.reg is not None:
         options["reg"] = config.reg
     if config.min_samples is not None:
         options["min_samples"] = config.min_samples
+    return options
+
+
+def run_experiment(world: World, config: ExperimentConfig) -> dict[str, MeasureResult]:
+    """The paper's cell-accuracy experiment on ``world``: measure name -> result."""
+    accuracies: dict[str, list[float]] = {m: [] for m in MEASURES}
+    confusions = {m: np.zeros((world.n_cells, world.n_cells), dtype=np.int64) for m in MEASURES}
+    options = classifier_options(config)
     for seed in config.seeds:
-        rng = np.random.default_rng(seed)
-        if config.train == "lattice":
-            train_xy, train_cells = world.lattice_positions(config.per_side)
-        else:
-            train_xy, train_cells = world.random_positions(config.per_side**2, rng)
-        test_xy, test_cells = world.random_positions(config.per_cell, rng)
-        X_train = noisy_bearings(world, train_xy, noise_rad, rng)
-        X_test = noisy_bearings(world, test_xy, noise_rad, rng)
-        clf = CellClassifier(world.n_cells, **options).fit(X_train, train_cells)  # type: ignore[arg-type]
+        d = draw_seed(world, config, np.random.default_rng(seed))
+        X_test, test_cells = d.X_test, d.test_cells
+        clf = CellClassifier(world.n_cells, **options).fit(d.X_train, d.train_cells)  # type: ignore[arg-type]
         for metric in MEASURES:
             matrix = confusion(clf, X_test, test_cells, metric)
             confusions[metric] += matrix

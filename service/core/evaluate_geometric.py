@@ -31,10 +31,10 @@ from numpy.typing import NDArray
 from .angles import wrap
 from .bearing_frames import Frame, check_frame, choose_reference, heading_invariant, to_robot
 from .classifier import MEASURES, CellClassifier
-from .evaluate import ExperimentConfig, MeasureResult
+from .evaluate import ExperimentConfig, MeasureResult, classifier_options, draw_seed
 from .geometric import train_geometric
 from .limits import bayes_cells, crb_rmse
-from .world import World, noisy_bearings
+from .world import World
 
 #: the geometric measure's name, after the three cell measures
 GEOMETRIC = "geometric"
@@ -88,21 +88,13 @@ def run_geometric_experiment(world: World, config: ExperimentConfig, frame: str 
     heading_sq, n_points, unknown = 0.0, 0, 0
     crb_sq, crb_h_sq, lm_err, sigmas, per_seed_crb = 0.0, 0.0, [], [], []
     noise_rad = float(np.deg2rad(config.noise_deg))
-    options: dict[str, float | int] = {}
-    if config.reg is not None:
-        options["reg"] = config.reg
-    if config.min_samples is not None:
-        options["min_samples"] = config.min_samples
+    options = classifier_options(config)
     centres = world.cell_centres()
     for seed in config.seeds:
         rng = np.random.default_rng(seed)
-        if config.train == "lattice":
-            train_xy, train_cells = world.lattice_positions(config.per_side)
-        else:
-            train_xy, train_cells = world.random_positions(config.per_side**2, rng)
-        test_xy, test_cells = world.random_positions(config.per_cell, rng)
-        X_train = noisy_bearings(world, train_xy, noise_rad, rng)
-        X_test = noisy_bearings(world, test_xy, noise_rad, rng)
+        d = draw_seed(world, config, rng)
+        train_xy, train_cells, test_xy, test_cells = d.train_xy, d.train_cells, d.test_xy, d.test_cells
+        X_train, X_test = d.X_train, d.X_test
         headings_train = headings_test = None
         if fr == "robot":
             headings_train = rng.uniform(-np.pi, np.pi, X_train.shape[0])
