@@ -60,7 +60,7 @@ services:
       test: ["CMD", "python", "-c", "import sys, urllib.request; sys.exit(0 if urllib.request.urlopen('http://127.0.0.1:8000/healthz', timeout=2).status == 200 else 1)"]
       interval: 5s
       timeout: 3s
-      start_period: 20s
+      start_period: 90s
       retries: 3
     depends_on:
       - router
