@@ -26,7 +26,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.special import chdtri
 
 from .bearing_frames import check_frame
-from .geometric_kernel import robust_pose
+from .pose_kernel import robust_pose
 from .world import World
 
 #: half-width of the integration window, in Laplace standard deviations of each coordinate
