@@ -53,7 +53,14 @@ from service.core.errors import BearlocError, InvalidInputError, NotReadyError
 from service.core.site import Site
 
 # the Estimate's fields as plain values and the answers beside the world-frame cells: part of this one path
-from service.localize_parts import UNKNOWN_CELLS, Centres, covariance_fields, geometric_fields, som_only_fields
+from service.localize_parts import (
+    UNKNOWN_CELLS,
+    Centres,
+    covariance_fields,
+    geometric_fields,
+    neuron_columns,
+    som_only_fields,
+)
 from service.localize_parts import BearingQuery as BearingQuery
 from service.localize_parts import EstimateFields as EstimateFields
 from service.localize_parts import PositionFields as PositionFields
@@ -244,19 +251,21 @@ class Localizer:
                     field="metric",
                 )
             group_queries = [queries[i] for i in group.idx]
-            return som_only_fields(self.snapshot, group_queries, raw_to_radians(raw, deg), metric, self._level, centres)
+            return som_only_fields(self.snapshot, group_queries, raw, deg, metric, self._level, centres)
         K, version = self._K, self.snapshot.version
-        located = self._locator(metric, robot)(raw, deg, centres.centres)
-        moments = centres.moments(located)
+        cx, cy = centres.middle
+        # per row: the posterior [:K], the position [K:K+2], the second moments [K+2:K+5], the cell, unknown
+        located = self._locator(metric, robot)(raw, deg, centres.extended)
         out: list[EstimateFields] = []
-        for i, row, mo in zip(group.idx, located.tolist(), moments, strict=True):
+        for i, row in zip(group.idx, located.tolist(), strict=True):
             q = queries[i]
-            unknown = row[K + 3] > 0.0
+            x, y = row[K], row[K + 1]
+            unknown = row[K + 6] > 0.0
             out.append(
                 {
-                    "cell": int(row[K + 2]) + 1,
+                    "cell": int(row[K + 5]) + 1,
                     "probabilities": row[:K],
-                    "position": {"x": row[K], "y": row[K + 1]},
+                    "position": {"x": x, "y": y},
                     "unknown": unknown,
                     "metric": metric,
                     "model_version": version,
@@ -264,16 +273,15 @@ class Localizer:
                     "t": q.t,
                     "neuron": None,
                     "neuron_probabilities": None,
-                    "position_covariance": covariance_fields(mo),
+                    "position_covariance": covariance_fields(row[K + 2], row[K + 3], row[K + 4], x - cx, y - cy),
                     "heading": None,
                     "heading_std": None,
                     "unknown_reason": UNKNOWN_CELLS if unknown else None,
                 }
             )
         if som is not None:
-            P, _ = som.neuron_proba(raw_to_radians(raw, deg), metric, self._level)
-            best = (np.argmax(P, axis=1) + 1).tolist()
-            for f, neuron, p in zip(out, best, P.tolist(), strict=True):
+            P, best, _ = neuron_columns(self.snapshot, raw, deg, metric, self._level)
+            for f, neuron, p in zip(out, best, P, strict=True):
                 f["neuron"], f["neuron_probabilities"] = neuron, p
         return out
 

@@ -83,38 +83,51 @@ def raw_to_radians(raw: NDArray[np.float64], deg: NDArray[np.bool_]) -> NDArray[
 
 
 class Centres:
-    """A snapshot's cell centres ``(K, 2)`` (C-ordered, metres) and the weights of their moments.
+    """A snapshot's cell centres ``(K, 2)`` (C-ordered, metres), extended with the weights of their second moments.
 
-    :meth:`moments` is the one vectorised computation per group a cell posterior's covariance costs: one matrix
-    product of the locator's rows with weights ``dx^2, dx dy, dy^2, dx, dy`` of each centre from the room's
-    middle (zero rows for the columns after the ``K`` probabilities, so no slice of the rows is made);
-    :func:`covariance_fields` turns a row of it into the 2 x 2 matrix with three products.  Moments about the
-    room's middle lose little to rounding in the difference.
+    A cell locator called with :attr:`extended` ``(K, 5)`` (columns ``x, y, dx^2, dx dy, dy^2``, each centre's
+    offset ``dx, dy`` from the room's middle) writes in the same compiled call the posterior-weighted position
+    and the second moments about the middle, from which :func:`covariance_fields` makes the 2 x 2 covariance of
+    the posterior's centres with three products.  Moments about the room's middle lose little to rounding in
+    the difference.  :meth:`moments` does the same for a posterior computed elsewhere (the SOM part's).
     """
 
-    __slots__ = ("_by_width", "centres")
+    __slots__ = ("_weights", "centres", "extended", "middle")
 
     def __init__(self, snapshot: Snapshot) -> None:
         w = snapshot.world
         self.centres = np.ascontiguousarray(snapshot.centres)
-        d = self.centres - np.array([w.width / 2.0, w.height / 2.0])
-        K = d.shape[0]
-        weights = np.column_stack([d[:, 0] ** 2, d[:, 0] * d[:, 1], d[:, 1] ** 2, d[:, 0], d[:, 1]])
-        located = np.zeros((K + 4, 5))  # a cell locator's row: K probabilities, the position, cell and unknown
-        located[:K] = weights
-        self._by_width = {K: weights, K + 4: located}
+        self.middle = (w.width / 2.0, w.height / 2.0)
+        d = self.centres - np.array(self.middle)
+        second = np.column_stack([d[:, 0] ** 2, d[:, 0] * d[:, 1], d[:, 1] ** 2])
+        self.extended = np.ascontiguousarray(np.column_stack([self.centres, second]))
+        self._weights = np.column_stack([second, d])
 
-    def moments(self, rows: NDArray[np.float64]) -> list[list[float]]:
-        """Per row of ``rows`` ``(m, K)`` (a posterior) or ``(m, K + 4)`` (a cell locator's rows) the moments
-        ``[E dx^2, E dx dy, E dy^2, E dx, E dy]`` of the cell centres under the posterior."""
-        return (rows @ self._by_width[rows.shape[1]]).tolist()
+    def moments(self, P: NDArray[np.float64]) -> list[list[float]]:
+        """Per row of the posteriors ``P`` ``(m, K)`` the moments ``[E dx^2, E dx dy, E dy^2, E dx, E dy]`` of the
+        cell centres' offsets from the room's middle (m^2, m)."""
+        return (P @ self._weights).tolist()
 
 
-def covariance_fields(mo: list[float]) -> list[list[float]]:
-    """``[[sxx, sxy], [sxy, syy]]`` (m²) from a row of :meth:`Centres.moments` (variances never below 0)."""
-    dx, dy = mo[3], mo[4]
-    sxy = mo[1] - dx * dy
-    return [[max(mo[0] - dx * dx, 0.0), sxy], [sxy, max(mo[2] - dy * dy, 0.0)]]
+def covariance_fields(sxx: float, sxy: float, syy: float, dx: float, dy: float) -> list[list[float]]:
+    """``[[sxx, sxy], [sxy, syy]]`` (m^2) from the second moments ``E dx^2, E dx dy, E dy^2`` about a point and the
+    mean offset ``dx, dy`` from it (variances never below 0)."""
+    cxy = sxy - dx * dy
+    return [[max(sxx - dx * dx, 0.0), cxy], [cxy, max(syy - dy * dy, 0.0)]]
+
+
+def neuron_columns(
+    snapshot: Snapshot, raw: NDArray[np.float64], deg: NDArray[np.bool_], metric: str, level: float
+) -> tuple[list[list[float]], list[int], list[bool]]:
+    """The SOM part's columns of each row of bearings ``raw`` ``(m, L)`` as sent (rows in degrees where ``deg``):
+    the neuron probabilities under ``metric``, the 1-based best neuron and the unknown test on the neurons, from
+    one compiled call of the neuron classifier's locator (:meth:`CellClassifier.locator`)."""
+    som = snapshot.som
+    assert som is not None
+    classifier = som.classifier
+    K = classifier.n_cells
+    out = classifier.locator(metric, level)(raw, deg, np.empty((K, 0)))
+    return out[:, :K].tolist(), (out[:, K] + 1.0).astype(np.int64).tolist(), (out[:, K + 1] > 0.0).tolist()
 
 
 def geometric_fields(
@@ -138,8 +151,10 @@ def geometric_fields(
         )
     K, version = snapshot.world.n_cells, snapshot.version
     located = model.locator(level)(raw, deg, robot)
-    som = None if robot else snapshot.som
-    P = None if som is None else som.neuron_proba(raw_to_radians(raw, deg), "mahalanobis", level)[0]
+    P: list[list[float]] | None = None
+    best: list[int] | None = None
+    if not robot and snapshot.som is not None:  # the neurons' Mahalanobis measure
+        P, best, _ = neuron_columns(snapshot, raw, deg, "mahalanobis", level)
     out: list[EstimateFields] = []
     for k, (i, row) in enumerate(zip(idx, located.tolist(), strict=True)):
         q = queries[i]
@@ -158,8 +173,8 @@ def geometric_fields(
                 "model_version": version,
                 "robot_id": q.robot_id,
                 "t": q.t,
-                "neuron": None if P is None else int(np.argmax(P[k])) + 1,
-                "neuron_probabilities": None if P is None else P[k].tolist(),
+                "neuron": None if best is None else best[k],
+                "neuron_probabilities": None if P is None else P[k],
                 "position_covariance": [[sxx, sxy], [sxy, syy]] if fixed else None,
                 "heading": heading if heading == heading else None,
                 "heading_std": heading_var**0.5 if heading_var == heading_var and heading_var < np.inf else None,
@@ -170,9 +185,16 @@ def geometric_fields(
 
 
 def som_only_fields(
-    snapshot: Snapshot, group: list[BearingQuery], X: NDArray[np.float64], metric: str, level: float, centres: Centres
+    snapshot: Snapshot,
+    group: list[BearingQuery],
+    raw: NDArray[np.float64],
+    deg: NDArray[np.bool_],
+    metric: str,
+    level: float,
+    centres: Centres,
 ) -> list[EstimateFields]:
-    """Estimates from the SOM part alone, for radians ``X`` ``(m, L)`` (the snapshot has no usable cells).
+    """Estimates from the SOM part alone, for bearings ``raw`` ``(m, L)`` as sent (rows in degrees where ``deg``;
+    the snapshot has no usable cells).
 
     ``unknown`` is the chi-square test on the best neuron.  With a calibration
     (training rows that carried a position or cell) ``cell``, ``probabilities``
@@ -183,13 +205,12 @@ def som_only_fields(
     """
     som = snapshot.som
     assert som is not None
-    P, unknown = som.neuron_proba(X, metric, level)
-    best = (np.argmax(P, axis=1) + 1).tolist()
+    P, best, unknown = neuron_columns(snapshot, raw, deg, metric, level)
     cells: list[list[float]] | None = None
     pos: list[list[float]] | None = None
     cov: list[list[float]] | None = None
     if som.has_calibration:
-        C, xy = som.cell_estimate(P)
+        C, xy = som.cell_estimate(np.array(P))
         cells, pos = C.tolist(), (C @ centres.centres if xy is None else xy).tolist()
         cov = centres.moments(C)
     out: list[EstimateFields] = []
@@ -199,14 +220,14 @@ def som_only_fields(
                 "cell": None if cells is None else int(np.argmax(cells[i])) + 1,
                 "probabilities": None if cells is None else cells[i],
                 "position": None if pos is None else {"x": pos[i][0], "y": pos[i][1]},
-                "unknown": bool(unknown[i]),
+                "unknown": unknown[i],
                 "metric": metric,
                 "model_version": snapshot.version,
                 "robot_id": q.robot_id,
                 "t": q.t,
                 "neuron": best[i],
-                "neuron_probabilities": P[i].tolist(),
-                "position_covariance": None if cov is None else covariance_fields(cov[i]),
+                "neuron_probabilities": P[i],
+                "position_covariance": None if cov is None else covariance_fields(*cov[i]),
                 "heading": None,
                 "heading_std": None,
                 "unknown_reason": "the bearings fit no neuron well (chi-square test)" if unknown[i] else None,

@@ -222,7 +222,9 @@ def test_cell_model_answers_carry_the_neuron_too(tmp_path: Path) -> None:
             # the same measure as the cell estimate (a geometric one: the neurons' Mahalanobis measure)
             som_metric = est.metric if est.metric in wire.MEASURES else "mahalanobis"
             P, _ = snap.som.neuron_proba(np.asarray([q]), som_metric, settings.model.unknown_level)
-            assert est.neuron_probabilities == P[0].tolist()
+            # the compiled locator's posterior: the numpy reference path's up to rounding, the same best neuron
+            np.testing.assert_allclose(est.neuron_probabilities, P[0], rtol=1e-9, atol=1e-300)
+            assert est.neuron == int(np.argmax(P[0])) + 1
             three = [wire.LocalizeQuery(bearings=q, metric=metric)] * 3  # type: ignore[arg-type]
             assert engine.localize_json(three) == [e.model_dump_json().encode() for e in localize_all(engine, three)]
         assert engine.som_info(trained.version).calibrated  # survey rows are labelled
