@@ -18,6 +18,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "evaluate": ("service.commands.evaluate", "reproduce the paper's cell-accuracy table (Section 2)"),
     "plot": ("service.commands.plot", "draw the ground partition each measure induces (Figs. 3-5)"),
     "evaluate-graph": ("service.commands.evaluate_graph", "compare geodesic metrics and SOMs on random walks"),
+    "evaluate-unlabelled": (
+        "service.commands.evaluate_unlabelled",
+        "the geometric measure learned from unlabelled walks against the surveyed one",
+    ),
     "serve": ("service.commands.serve", "run the localization service (REST + zenoh)"),
     "robot": ("sim_robot.cli", "run a simulated robot that publishes observations over zenoh"),
     "localize": ("client.cli_localize", "localize one bearing vector against a running service"),

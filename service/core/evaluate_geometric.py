@@ -97,8 +97,7 @@ def run_geometric_experiment(world: World, config: ExperimentConfig, frame: str 
         X_train, X_test = d.X_train, d.X_test
         headings_train = headings_test = None
         if fr == "robot":
-            headings_train = rng.uniform(-np.pi, np.pi, X_train.shape[0])
-            headings_test = rng.uniform(-np.pi, np.pi, X_test.shape[0])
+            headings_train, headings_test = draw_headings(rng, X_train.shape[0], X_test.shape[0])
             X_train = to_robot(X_train, headings_train)
             X_test = to_robot(X_test, headings_test)
             bayes = bayes_cells(world, X_test, noise_rad, "robot")
@@ -144,6 +143,29 @@ def run_geometric_experiment(world: World, config: ExperimentConfig, frame: str 
     )
 
 
+def draw_headings(
+    rng: np.random.Generator, n_train: int, n_test: int
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The robot frame's uniform random headings ``(n_train,)`` and ``(n_test,)`` (radians), drawn from ``rng``
+    after the seed's world-frame draws (:func:`~service.core.evaluate.draw_seed`), training rows first."""
+    return rng.uniform(-np.pi, np.pi, n_train), rng.uniform(-np.pi, np.pi, n_test)
+
+
+def answer_errors(position: NDArray[np.float64], xy: NDArray[np.float64]) -> NDArray[np.float64]:
+    """``(m,)`` squared position errors (m²) of answers ``position`` ``(m, 2)`` at true points ``xy`` ``(m, 2)``; a
+    point without a position counts as twice the test points' longer extent squared (about the room's diagonal)."""
+    err = np.sum((position - xy) ** 2, axis=1)
+    return np.asarray(np.where(np.isfinite(err), err, np.max(np.ptp(xy, axis=0)) ** 2 * 2))
+
+
+def cell_accuracy(
+    predicted: NDArray[np.int64], cells: NDArray[np.int64], n_cells: int
+) -> tuple[float, NDArray[np.int64]]:
+    """``(accuracy %, confusion (K, K))`` of 1-based predicted cells (0: no answer) against the true ``cells``."""
+    matrix = _confusion(cells, predicted, n_cells)
+    return 100.0 * float(np.trace(matrix)) / cells.size, matrix
+
+
 def _score(
     metric: str,
     predicted: NDArray[np.int64],
@@ -154,10 +176,8 @@ def _score(
     conf: dict[str, NDArray[np.int64]],
     sq: dict[str, float],
 ) -> None:
-    """Add one seed's answers of ``metric`` to the tallies (a point without a position counts as the room's
-    diagonal away)."""
-    matrix = _confusion(cells, predicted, conf[metric].shape[0])
+    """Add one seed's answers of ``metric`` to the tallies (:func:`cell_accuracy`, :func:`answer_errors`)."""
+    accuracy, matrix = cell_accuracy(predicted, cells, conf[metric].shape[0])
     conf[metric] += matrix
-    acc[metric].append(100.0 * float(np.trace(matrix)) / cells.size)
-    err = np.sum((position - xy) ** 2, axis=1)
-    sq[metric] += float(np.sum(np.where(np.isfinite(err), err, np.max(np.ptp(xy, axis=0)) ** 2 * 2)))
+    acc[metric].append(accuracy)
+    sq[metric] += float(np.sum(answer_errors(position, xy)))
