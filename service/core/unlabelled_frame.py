@@ -38,6 +38,8 @@ from .errors import InvalidInputError
 
 #: share of the points the room fit allows to lie anywhere within nine times the room (bad positions)
 STRAY = 0.01
+#: the smallest log-chance a point may get of lying in the room (the stray share takes over long before)
+LOG_FLOOR = -700.0
 
 
 @dataclass(frozen=True)
@@ -143,10 +145,14 @@ def _room_loglik(
 
 def _log_interval(q: NDArray[np.float64], sd: NDArray[np.float64], length: float) -> NDArray[np.float64]:
     """``log(Phi((length - q) / sd) - Phi(-q / sd))``: the chance that a point seen at ``q`` with error ``sd``
-    lies in ``[0, length]``."""
-    hi = log_ndtr((length - q) / sd)
-    lo = log_ndtr(-q / sd)
-    return np.asarray(hi + np.log1p(-np.exp(np.minimum(lo - hi, -1e-300))))
+    lies in ``[0, length]``, computed on the side of the interval's midpoint where both tails are small (so a
+    point far outside still gets a finite log), never below :data:`LOG_FLOOR`."""
+    below = q < length / 2  # mirror: the same chance as a point at length - q
+    u = np.where(below, length - q, q)
+    hi = log_ndtr((length - u) / sd)
+    lo = log_ndtr(-u / sd)
+    gap = np.minimum(lo - hi, -1e-300)
+    return np.asarray(np.maximum(hi + np.log1p(-np.exp(gap)), LOG_FLOOR))
 
 
 def fit_to_room(
