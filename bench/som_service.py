@@ -12,8 +12,9 @@ default settings: 3 x 5 neurons, graph of the newest 2000 observations):
 * **5 % surveyed** -- the same walk with every 20th observation carrying its
   position (too few for a full labelled cell model): the SOM calibrated to the
   room answers ``cell`` and ``position`` for fresh queries;
-* **hot path** -- a localize call of 200 queries with the SOM part against the
-  same snapshot without it (the ratio is the cost of the ``neuron`` fields).
+* **hot path** -- a localize call of 200 queries, and 200 calls of one query each
+  (the service's usual case: one zenoh or REST query), with the SOM part against
+  the same snapshot without it (the ratios are the cost of the ``neuron`` fields).
 
 Run with ``.venv/bin/python -m bench.som_service`` from the repository root (``--seeds N``).
 """
@@ -127,6 +128,11 @@ def run_seed(seed: int, folder: Path) -> dict[str, float]:
         without = Localizer(dataclasses.replace(snap, som=None), "mahalanobis", level)  # the same model, no SOM part
         with_som_s, without_s = _timed(lambda: with_som.answer(queries)), _timed(lambda: without.answer(queries))
         out["batch_ms_with_som"], out["batch_ms_without"] = 1e3 * with_som_s, 1e3 * without_s
+        singles = [[q] for q in queries]
+        one_with = _timed(lambda: [with_som.answer(one) for one in singles])
+        one_without = _timed(lambda: [without.answer(one) for one in singles])
+        out["single_us_with_som"] = 1e6 * one_with / len(singles)
+        out["single_us_without"] = 1e6 * one_without / len(singles)
     finally:
         engine.close()
         store.close()
@@ -154,6 +160,8 @@ def main() -> None:
         print(f"{key:>20}: {np.mean(values):.3f}  (per walk: {', '.join(f'{v:.3f}' for v in values)})")
     ratio = np.mean([r["batch_ms_with_som"] / r["batch_ms_without"] for r in rows])
     print(f"{'hot-path ratio':>20}: {ratio:.2f}x  (200 queries answered with the SOM part / without)")
+    single = np.mean([r["single_us_with_som"] / r["single_us_without"] for r in rows])
+    print(f"{'one-query ratio':>20}: {single:.2f}x  (one query per call, with the SOM part / without)")
 
 
 if __name__ == "__main__":
