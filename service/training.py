@@ -44,6 +44,7 @@ from service.snapshot import ClassifierOptions, Snapshot
 from service.som_summary import som_summary
 from service.store import ObservationArrays, Store
 from service.streamed_training import LabelledPass, accumulate, held_out_confusion
+from service.unlabelled_training import build_unlabelled_part, with_unlabelled
 
 #: when accuracies tie, the simpler measure wins
 _MEASURE_ORDER: tuple[str, ...] = wire.ALL_MEASURES
@@ -154,6 +155,8 @@ class Trainer:
             lambda: self.labelled_chunks(upto_id=upto),
             upto,
         )
+        if frames.geometric is None:  # no survey with positions fixes the landmarks: learn them from the walks
+            frames = with_unlabelled(frames, build_unlabelled_part(self.store, self.world, self.settings.graph, upto))
         if not cells_ok and som is None and frames.robot_cells is None and frames.geometric is None:
             raise self._not_enough(labelled, graph_note or som_note)
         if cells_ok:
@@ -225,10 +228,13 @@ class Trainer:
 
     def _auto(self, cells: bool, som: bool, frames: FrameParts, accuracy: dict[str, float]) -> tuple[str, str]:
         """What ``auto`` stands for in the world and the robot frame: the best held-out measure of those the
-        version can answer in that frame (a SOM-only model answers Mahalanobis on its neurons)."""
+        version can answer in that frame (a SOM-only model answers Mahalanobis on its neurons; with a geometric
+        part learned without labels, and no held-out accuracy to choose by, the geometric measure)."""
         default = self.settings.model.default_metric
         geometric = [wire.GEOMETRIC] if frames.geometric is not None else []
-        world = [*wire.MEASURES, *geometric] if cells else ["mahalanobis", *geometric] if som else geometric
+        unlabelled = bool((frames.geometric_report or {}).get("learned_without_labels"))
+        som_first = ["mahalanobis", *geometric] if not unlabelled else [*geometric, "mahalanobis"]
+        world = [*wire.MEASURES, *geometric] if cells else som_first if som else geometric
         best = best_measure(accuracy, world, default if cells else world[0] if world else default)
         robot = [*wire.MEASURES, *geometric] if frames.robot_cells is not None else geometric
         return best, best_measure(frames.accuracy_robot, robot, default)

@@ -229,9 +229,10 @@ def train_unlabelled(
     room_xy = sim.apply(positions)
     why = _determination(landmarks, cov, sightings, room_xy, sigma)
     usable = np.array([w is None for w in why], dtype=np.bool_)
-    if int(usable.sum()) < 2:
+    need = 3 if fr == "robot" else 2  # a robot-frame pose has 3 unknowns
+    if int(usable.sum()) < need:
         raise InvalidInputError(
-            "fewer than 2 landmarks are well determined without labels: "
+            f"fewer than {need} landmarks are well determined without labels: "
             + "; ".join(f"landmark {j + 1}: {w}" for j, w in enumerate(why) if w),
             field="bearings",
         )
