@@ -38,6 +38,10 @@ from .errors import InvalidInputError
 
 #: share of the points the room fit allows to lie anywhere within nine times the room (bad positions)
 STRAY = 0.01
+#: rows (evenly spaced) the room fit tries each candidate turn on before fitting the best on all
+SEARCH_ROWS = 1000
+#: the largest |log| of a scale or noise factor the room fit tries
+MAX_LOG = 50.0
 #: the smallest log-chance a point may get of lying in the room (the stray share takes over long before)
 LOG_FLOOR = -700.0
 
@@ -126,6 +130,8 @@ def _room_loglik(
     """The log-likelihood of the room fit at ``theta`` = ``(tx, ty, log nu[, log scale][, rotation])``."""
     tx, ty, log_nu = theta[0], theta[1], theta[2]
     at = 3
+    if max(abs(float(log_nu)), abs(float(theta[at])) if scale is None else 0.0) > MAX_LOG:
+        return -math.inf  # a scale or noise factor beyond any room: Nelder-Mead strayed
     k = scale if scale is not None else math.exp(theta[at])
     at += scale is None
     phi = rotation if rotation is not None else float(theta[at])
@@ -152,7 +158,7 @@ def _log_interval(q: NDArray[np.float64], sd: NDArray[np.float64], length: float
     hi = log_ndtr((length - u) / sd)
     lo = log_ndtr(-u / sd)
     gap = np.minimum(lo - hi, -1e-300)
-    return np.asarray(np.maximum(hi + np.log1p(-np.exp(gap)), LOG_FLOOR))
+    return np.asarray(np.maximum(hi + np.log(-np.expm1(gap)), LOG_FLOOR))
 
 
 def fit_to_room(
@@ -181,7 +187,21 @@ def fit_to_room(
         major = math.atan2(evecs[1, 1], evecs[0, 1])  # the walk's long axis goes along the room's long side
         base = -major + (0.0 if width >= height else math.pi / 2)
         phis = [base + k * math.pi / 2 for k in range(4)]
-    best: tuple[float, Similarity] | None = None
+    fixed_rot = None if rotate else 0.0
+
+    def fit(
+        theta0: NDArray[np.float64], Yf: NDArray[np.float64], Cf: NDArray[np.float64]
+    ) -> tuple[float, NDArray[np.float64]]:
+        def cost(theta: NDArray[np.float64]) -> float:
+            value = -_room_loglik(theta, Yf, Cf, width, height, scale, fixed_rot)
+            return value if math.isfinite(value) else 1e300
+
+        res = minimize(cost, theta0, method="Nelder-Mead", options={"xatol": 1e-6, "fatol": 1e-7, "maxiter": 4000})
+        return float(res.fun), np.asarray(res.x, dtype=np.float64)
+
+    # each candidate turn on a subsample first (robot frame: four), then the best on every row
+    sub = np.linspace(0, len(Y) - 1, min(SEARCH_ROWS, len(Y))).astype(np.intp)
+    candidates = []
     for phi in phis:
         c, s = math.cos(phi), math.sin(phi)
         Yr = np.column_stack((c * Y[:, 0] - s * Y[:, 1], s * Y[:, 0] + c * Y[:, 1]))
@@ -189,21 +209,10 @@ def fit_to_room(
         k0 = scale if scale is not None else 0.98 * 0.5 * (width / (hi[0] - lo[0]) + height / (hi[1] - lo[1]))
         t0 = np.array([width / 2, height / 2]) - k0 * (lo + hi) / 2
         theta0 = [t0[0], t0[1], 0.0, *([math.log(k0)] if scale is None else []), *([phi] if rotate else [])]
-        fixed_rot = None if rotate else 0.0
-
-        def cost(theta: NDArray[np.float64], fixed_rot: float | None = fixed_rot) -> float:
-            value = -_room_loglik(theta, Y, C, width, height, scale, fixed_rot)
-            return value if math.isfinite(value) else 1e300
-
-        res = minimize(
-            cost, np.array(theta0), method="Nelder-Mead", options={"xatol": 1e-6, "fatol": 1e-7, "maxiter": 4000}
-        )
-        at = 3
-        k = scale if scale is not None else math.exp(res.x[at])
-        at += scale is None
-        rotation = float(res.x[at]) if rotate else 0.0
-        sim = Similarity(k, rotation, np.array(res.x[:2], dtype=np.float64), "room", math.exp(res.x[2]), rotate)
-        if best is None or res.fun < best[0]:
-            best = (float(res.fun), sim)
-    assert best is not None
-    return best[1]
+        candidates.append(fit(np.array(theta0), Y[sub], C[sub]) if len(phis) > 1 else (0.0, np.array(theta0)))
+    _, x = fit(min(candidates, key=lambda cand: cand[0])[1], Y, C)
+    at = 3
+    k = scale if scale is not None else math.exp(x[at])
+    at += scale is None
+    rotation = float(x[at]) if rotate else 0.0
+    return Similarity(k, rotation, np.array(x[:2], dtype=np.float64), "room", math.exp(x[2]), rotate)

@@ -39,6 +39,9 @@ from .errors import InvalidInputError
 
 #: the start's position variance, in units of the noise's (a diffuse first position)
 DIFFUSE = 1e6
+#: rows whose position variance exceeds this many times the median are left out of the walk model (kept as
+#: unobserved steps)
+LOOSE = 4.0
 #: Nelder-Mead starts of the velocity correlation (the likelihood may have more than one mode in it)
 RHO_STARTS = (0.5, 0.9)
 
@@ -184,6 +187,9 @@ def fit_walk(Y: NDArray[np.float64], R: NDArray[np.float64], segment: NDArray[np
     Y = np.ascontiguousarray(Y, dtype=np.float64)
     R = np.ascontiguousarray(np.where(np.isfinite(R), R, 0.0), dtype=np.float64)
     ok = np.isfinite(Y).all(axis=1) & (np.linalg.det(R) > 0)
+    spread = np.trace(R, axis1=1, axis2=2)
+    if ok.any():  # rows the bearings barely fix have heavy-tailed errors a Gaussian model mistakes for motion
+        ok &= spread <= LOOSE * float(np.median(spread[ok]))
     if int(ok.sum()) < 3:
         raise InvalidInputError("a walk needs at least 3 positioned rows to fix its step", field="bearings")
     Y = np.where(ok[:, None], Y, np.nan)

@@ -19,8 +19,9 @@ least-squares null vector of all rows' minors (each normalised) gives them up
 to the exact null directions the expansion's identities add whatever the data
 (found as singular values below :data:`STRUCTURAL`): the map is the point whose
 monomials ``(y, y y)`` lie in the span of the null vectors, found by least squares
-from :data:`STARTS` seeded random starts, the one whose poses leave the smallest
-angular residuals winning (:func:`robot_start`).  Each row's pose is then the null vector of its
+from :data:`STARTS` seeded random starts; of the best distinct candidates (no two
+landmarks at one point), the one whose poses leave the smallest angular
+residuals wins (:func:`robot_start`).  Each row's pose is then the null vector of its
 ``A_i(l)``: ``h_i`` from ``(c_i, s_i)``, ``p_i = R(h_i) u_i``, the sign (a half-turn
 of the heading, which the sight lines cannot see) the one that points the
 bearings at the landmarks.
@@ -50,6 +51,9 @@ STRUCTURAL = 1e-9
 #: random starts of the search for the map in the null space, and their seed (the start is reproducible)
 STARTS = 40
 SEED = 0
+#: rows (evenly spaced) that judge the candidates by their angular residuals, and how many candidates
+JUDGE_ROWS = 500
+JUDGED = 12
 
 
 @dataclass(frozen=True)
@@ -149,15 +153,29 @@ def robot_start(X: NDArray[np.float64]) -> RobotStart:
     d = int(np.count_nonzero(sv < STRUCTURAL * sv[0])) + 1
     V = Vt[-d:].T
     rng = np.random.default_rng(SEED)
-    best: tuple[float, NDArray[np.float64]] | None = None
+    roots = []
     for _ in range(STARTS):
         fit = least_squares(_off_span, rng.normal(0.0, 2.0, 2 * len(free)), args=(V, linear, bilinear, len(free)))
+        roots.append((float(fit.cost), fit.x))
+    # distinct candidates with distinct landmarks (all of them at one point fits every minor), the best few
+    # by the null-space fit, each judged by the angular residuals of its poses
+    judge = pick[np.linspace(0, pick.size - 1, min(JUDGE_ROWS, pick.size)).astype(np.intp)]
+    best: tuple[float, NDArray[np.float64]] | None = None
+    tried: list[NDArray[np.float64]] = []
+    for _, y in sorted(roots, key=lambda r: r[0]):
         lm = np.full((L, 2), np.nan)
         lm[gauge[0]], lm[gauge[1]] = (0.0, 0.0), (1.0, 0.0)
-        lm[free] = fit.x.reshape(len(free), 2)
-        cost = _angular_cost(Xa[pick], lm)
-        if best is None or cost < best[0]:
-            best = (cost, lm)
+        lm[free] = y.reshape(len(free), 2)
+        placed = lm[np.isfinite(lm).all(axis=1)]
+        gaps = np.hypot(*(placed[:, None, :] - placed[None, :, :]).transpose(2, 0, 1))
+        if len(tried) >= JUDGED or gaps[np.triu_indices(len(placed), 1)].min() < 1e-3:
+            continue
+        if any(np.allclose(y, t, atol=1e-6) for t in tried):
+            continue
+        tried.append(y)
+        angular = _angular_cost(Xa[judge], lm)
+        if best is None or angular < best[0]:
+            best = (angular, lm)
     assert best is not None
     landmarks = best[1]
     positions, headings = robot_poses(Xa, landmarks)
