@@ -144,7 +144,10 @@ def _room_loglik(
     vy = s * s * C[:, 0, 0] + 2 * c * s * C[:, 0, 1] + c * c * C[:, 1, 1]
     sx, sy = k * np.sqrt(nu * np.maximum(vx, 1e-300)), k * np.sqrt(nu * np.maximum(vy, 1e-300))
     inside = _log_interval(qx, sx, width) + _log_interval(qy, sy, height) - math.log(width * height)
-    stray = -math.log(9.0 * width * height)
+    # strays: evenly over the room grown by its own size on every side (none beyond, so no scale wins by
+    # throwing every point out of the room)
+    near = (qx > -width) & (qx < 2 * width) & (qy > -height) & (qy < 2 * height)
+    stray = np.where(near, -math.log(9.0 * width * height), LOG_FLOOR)
     ll = np.logaddexp(math.log1p(-STRAY) + inside, math.log(STRAY) + stray) + 2.0 * math.log(k)
     return float(np.sum(ll))
 
