@@ -219,7 +219,9 @@ def train_unlabelled(
     positions, covariances = bundle.positions.copy(), bundle.row_covariances.copy()
     scale_from_step = None
     if walk is not None and step is not None:
-        positions[walk_rows], covariances[walk_rows] = walk.positions, walk.covariances
+        smoothed = walk_rows[np.isfinite(walk.positions).all(axis=1)]  # the others keep their own position
+        keep = np.isfinite(walk.positions).all(axis=1)
+        positions[smoothed], covariances[smoothed] = walk.positions[keep], walk.covariances[keep]
         scale_from_step = step / walk.step
     sim = _frame(frame_from, fr, world, bundle.landmarks, positions, covariances, lab, scale_from_step)
     landmarks = sim.apply(bundle.landmarks)

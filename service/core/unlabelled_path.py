@@ -22,7 +22,7 @@ are found by Nelder-Mead on its logarithm, the streams sharing them.  The
 likelihood is Gaussian, but only second moments enter the estimate, which is
 therefore consistent for a walk of fixed step length too (a wall's bounce
 breaks the model a little).  The Rauch-Tung-Striebel smoother then gives each
-row's smoothed position and covariance (:func:`smooth_streams`).
+row's smoothed position and covariance (:func:`fit_walk`).
 """
 
 from __future__ import annotations
@@ -76,7 +76,8 @@ def _kalman(
     """The log-likelihood of positions ``Y`` ``(n, 2)`` (NaN rows: no observation) with noise ``nu R`` ``(n, 2,
     2)`` under the AR(1)-velocity walk of step ``speed`` and correlation ``rho``, streams starting at ``starts``
     (the first observation of each is the diffuse start and adds nothing); with ``smooth`` also write each row's
-    smoothed position ``out_mean`` ``(n, 2)`` and covariance ``out_cov`` ``(n, 2, 2)``."""
+    smoothed position ``out_mean`` ``(n, 2)`` and covariance ``out_cov`` ``(n, 2, 2)`` (NaN and ``inf`` for rows
+    before a stream's first observation)."""
     n = Y.shape[0]
     q = (1.0 - rho * rho) * speed * speed / 2.0
     keep = n if smooth else 0
@@ -93,6 +94,7 @@ def _kalman(
         x[:] = 0.0
         P[:, :] = 0.0
         started = False
+        first = b  # the stream's first observed row (rows before it have no estimate)
         for i in range(a, b):
             if started:
                 _predict(x, P, rho, q)
@@ -105,6 +107,7 @@ def _kalman(
                     big = DIFFUSE * nu * (R[i, 0, 0] + R[i, 1, 1])
                     P[0, 0] = P[1, 1] = big
                     P[2, 2] = P[3, 3] = speed * speed / 2.0
+                    first = i
                     if smooth:
                         xp[i] = x
                         Pp[i] = P
@@ -135,7 +138,11 @@ def _kalman(
             if smooth:
                 xf[i] = x
                 Pf[i] = P
-        if smooth and b > a:
+        if smooth:
+            for i in range(a, first):
+                out_mean[i, 0] = out_mean[i, 1] = math.nan
+                out_cov[i, :, :] = math.inf
+        if smooth and first < b:
             xs = xf[b - 1].copy()
             Ps = Pf[b - 1].copy()
             out_mean[b - 1] = xs[:2]
@@ -143,8 +150,9 @@ def _kalman(
             F = np.eye(4)
             F[0, 2] = F[1, 3] = 1.0
             F[2, 2] = F[3, 3] = rho
-            for i in range(b - 2, a - 1, -1):
-                G = Pf[i] @ F.T @ np.linalg.inv(Pp[i + 1])
+            jitter = 1e-12 * np.eye(4)
+            for i in range(b - 2, first - 1, -1):
+                G = Pf[i] @ F.T @ np.linalg.inv(Pp[i + 1] + jitter * (Pp[i + 1, 0, 0] + Pp[i + 1, 2, 2]))
                 xs = xf[i] + G @ (xs - xp[i + 1])
                 Ps = Pf[i] + G @ (Ps - Pp[i + 1]) @ G.T
                 out_mean[i] = xs[:2]

@@ -119,6 +119,12 @@ def test_walk_model_finds_the_step_where_the_fitted_steps_do_not() -> None:
     assert naive > 0.2  # the noisy positions' steps are more than twice the true 0.1 m
     smoothed = np.sqrt(np.mean(np.sum((fit.positions / kappa - P) ** 2, axis=1)))
     assert smoothed < 0.5 * np.sqrt(0.15**2 + 0.25**2)
+    # a stream whose first rows are not observed (or left out as too loose) still fits; they get no position
+    Y[:5] = np.nan
+    C[1500:1505] *= 100.0
+    gappy = fit_walk(Y, C, np.r_[np.zeros(1500), np.ones(1500)].astype(np.int64))
+    assert np.isnan(gappy.positions[:5]).all() and np.isnan(gappy.positions[1500:1505]).all()
+    assert np.isfinite(gappy.positions[5:1500]).all() and abs(gappy.step / (0.1 * kappa) - 1.0) < 0.05
 
 
 def test_fit_to_points_recovers_a_similarity() -> None:
