@@ -294,7 +294,10 @@ def refine_pose(
         longest = max(math.hypot(step[0], step[1]) / (STEP_SHARE * near), abs(step[2]) / 0.5)
         lam = 1.0 / longest if longest > 1.0 else 1.0
         moved = False
+        longest_step = max(abs(step[0]), abs(step[1]), abs(step[2]))
         for _half in range(20):
+            if lam * longest_step < STEP_TOL:  # converged: a shorter step changes nothing that matters
+                break
             nx, ny, nh = px + lam * step[0], py + lam * step[1], h + lam * step[2]
             new = _residual_cost(lm, b, idx, s, nx, ny, nh)
             if new <= cost:
@@ -302,8 +305,7 @@ def refine_pose(
                 moved = True
                 break
             lam *= 0.5
-        size = lam * max(abs(step[0]), abs(step[1]), abs(step[2]))
-        if not moved or size < STEP_TOL:
+        if not moved or lam * longest_step < STEP_TOL:
             break
     _information(lm, idx, s, px, py, robot, H)
     if _relative_det(H, n, lm, idx, s, px, py) < DEGENERATE:
