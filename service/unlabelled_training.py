@@ -127,6 +127,9 @@ def build_unlabelled_part(store: Store, world: World, graph: GraphSettings, upto
         )
     except BearlocError as exc:
         return UnlabelledPart(None, None, f"no geometric part learned without labels: {exc.message}")
+    except (ArithmeticError, ValueError, np.linalg.LinAlgError) as exc:  # an optional part: the others still train
+        log.warning("training: the geometric part without labels failed", exc_info=True)
+        return UnlabelledPart(None, None, f"no geometric part learned without labels: the fit failed ({exc})")
     report = dict(fit.report)
     report["streams"] = summary
     report["seconds"] = time.perf_counter() - started
