@@ -21,6 +21,8 @@ import numpy as np
 import pytest
 
 from service.core.angles import wrap
+from service.core.bearing_frames import to_robot
+from service.core.site import load_site_file
 from service.core.walk import random_walk
 from service.core.world import noisy_bearings, paper_world
 from tests.api.servers import ThreadServer, settings_for
@@ -37,6 +39,7 @@ BLIND = {
     "landmarks": [{"id": f"L{i + 1}", "x": None, "y": None} for i in range(4)],
 }
 QUERIES = [(1.5, 2.5), (0.5, 0.5), (2.5, 4.5)]
+LAB_FILE = "service/core/sites/lab.json"
 
 
 def walk_rows(n: int, *, seed: int, robot: str, noise_deg: float = 1.0) -> list[dict[str, Any]]:
@@ -133,3 +136,28 @@ def test_the_background_retrain_learns_it_too(tmp_path: Path) -> None:
         models = c.get("/models").json()["models"]
         assert "geometric" in models[-1]["parts"]
         _check_estimates(c)
+
+
+def test_robot_frame_walks_learn_the_map_and_the_headings(tmp_path: Path) -> None:
+    lab = load_site_file(LAB_FILE)
+    world = lab.world
+    rng = np.random.default_rng(9)
+    P = random_walk(world, 2000, 0.1, rng)
+    d = np.diff(P, axis=0)
+    heading = np.r_[np.arctan2(d[:, 1], d[:, 0]), 0.0]  # the robot faces the way it walks; no compass
+    X = to_robot(noisy_bearings(world, P, math.radians(1.0), rng), heading)
+    rows = [{"robot_id": "r", "t": float(i), "frame": "robot", "bearings": X[i].tolist()} for i in range(len(X))]
+    settings = settings_for(tmp_path / "robot.db", graph={**GRAPH, "rebuild_every": None})
+    with ThreadServer(settings) as srv, httpx.Client(base_url=srv.base_url, timeout=120.0) as c:
+        assert c.post("/sites", json=lab.to_document()).status_code in (200, 201)
+        assert c.post("/sites/lab/observations", json={"observations": rows}).status_code == 202
+        answer = c.post("/sites/lab/models/train", json={})
+        assert answer.status_code == 200, answer.text
+        report = answer.json()["geometric"]
+        assert report["frame"] == "robot" and report["headings"] == "learned" and report["frame_from"] == "landmarks"
+        assert report["landmark_rms_error_m"] < 0.02
+        x, y, h = 3.0, 2.0, -2.0
+        body = {"bearings": wrap(world.bearings([[x, y]])[0] - h).tolist(), "frame": "robot"}
+        est = c.post("/sites/lab/localize", json=body).json()
+        assert est["metric"] == "geometric" and abs(float(wrap(est["heading"] - h))) < 0.02
+        assert math.hypot(est["position"]["x"] - x, est["position"]["y"] - y) < 0.05
