@@ -86,17 +86,19 @@ DRAWN_JS = """(() => {
 
 @pytest.fixture()
 def live_service(tmp_path: Path) -> Iterator[ServiceThread]:
-    """A trained service with a survey robot and a localizing robot walking until the test ends."""
+    """A trained service with a survey robot, a localizing robot and a localizing robot without a compass
+    (robot-frame bearings: its estimates carry a heading) walking until the test ends."""
     stop = threading.Event()
     with ServiceThread(tmp_path / "dash.db") as svc:
         with HttpClient(svc.url) as http:
             http.observe(survey_observations(20))
             http.train()
         threads = []
-        links = [RobotLink(rid, [svc.zenoh_endpoint]) for rid in ("s1", "l1")]
+        links = [RobotLink(rid, [svc.zenoh_endpoint]) for rid in ("s1", "l1", "h1")]
+        kinds = ((True, "world"), (False, "world"), (False, "robot"))
         try:
-            for seed, (link, survey) in enumerate(zip(links, (True, False), strict=True)):
-                config = RobotConfig(link.robot_id, speed=1.0, rate=20, survey=survey, seed=seed)
+            for seed, (link, (survey, frame)) in enumerate(zip(links, kinds, strict=True)):
+                config = RobotConfig(link.robot_id, speed=1.0, rate=20, survey=survey, seed=seed, frame=frame)
                 robot = SimRobot(config, paper_world(), BearingSensor(), link)
                 thread = threading.Thread(target=robot.run, args=(None, stop), kwargs={"linger_s": 0}, daemon=True)
                 thread.start()
@@ -147,13 +149,51 @@ def test_dashboard_draws_live_robots_without_errors(live_service: ServiceThread,
         assert moved, (first, second)
         assert browser.evaluate("document.getElementById('model').textContent").startswith("model v1")
         assert browser.evaluate("document.getElementById('connection').textContent") in ("live", "reconnecting…")
-        assert browser.evaluate("document.querySelectorAll('#robots tbody tr').length") == 3  # s1, l1, surveyor
+        assert browser.evaluate("document.querySelectorAll('#robots tbody tr').length") == 4  # s1, l1, h1, surveyor
         measures = len(wire.MEASURES) + 1  # the cell measures and geometric
         assert browser.evaluate("document.querySelectorAll('#measures tbody tr').length") == measures
         # held-out accuracy per measure is filled from the model
         assert "%" in browser.evaluate("document.querySelector('#measures tbody tr td:nth-child(2)').textContent")
         _keep(tmp_path, "live-1.png", shot1)
         _keep(tmp_path, "live-2.png", shot2)
+        assert browser.evaluate("window.bearlocDashboard.errors.length") == 0
+        assert browser.errors == []
+
+
+HEADINGS_JS = """JSON.stringify((() => {
+  const d = window.bearlocDashboard;
+  if (!d || !d.layout || !d.state) return null;
+  const h1 = d.state.robots.find(r => r.robot_id === 'h1');
+  return { arrows: d.layout.headings, estimate: h1 && h1.estimate,
+           others: d.state.robots.filter(r => r.robot_id !== 'h1').map(r => r.estimate && r.estimate.heading) };
+})())"""
+
+
+def test_dashboard_draws_the_heading_of_a_robot_without_a_compass(live_service: ServiceThread, tmp_path: Path) -> None:
+    """h1 sends robot-frame bearings: its estimate (geometric) carries a heading, and the page draws an arrow from
+    its ring that way (canvas y points down); the world-frame robots get no arrow."""
+    with Browser(tmp_path / "profile") as browser:
+        browser.call("Page.navigate", url=live_service.url + "/")
+
+        def arrow_drawn() -> dict[str, Any] | None:
+            raw = browser.evaluate(HEADINGS_JS)
+            got = json.loads(raw) if raw else None
+            if not got or not got["estimate"] or got["estimate"].get("heading") is None:
+                return None
+            mine = [a for a in got["arrows"] if a["robot"] == "h1"]
+            return got if mine and mine[0]["heading"] == got["estimate"]["heading"] else None
+
+        got = wait_for(arrow_drawn, "the page draws h1's heading")
+        est = got["estimate"]
+        assert est["metric"] == "geometric" and est["heading_std"] is not None
+        (arrow,) = [a for a in got["arrows"] if a["robot"] == "h1"]
+        (x0, y0), (x1, y1) = arrow["from"], arrow["to"]
+        drawn = math.atan2(-(y1 - y0), x1 - x0)  # back to counter-clockwise from +x
+        assert abs(math.remainder(drawn - est["heading"], 2 * math.pi)) < 1e-6, (arrow, est)
+        assert math.isclose(math.hypot(x1 - x0, y1 - y0), 24.0, rel_tol=1e-9)
+        assert {a["robot"] for a in got["arrows"]} == {"h1"}  # world-frame estimates have no heading
+        assert all(h is None for h in got["others"])
+        _keep(tmp_path, "heading.png", browser.screenshot())
         assert browser.evaluate("window.bearlocDashboard.errors.length") == 0
         assert browser.errors == []
 

@@ -143,7 +143,7 @@ function draw() {
   ctx.fillStyle = "#555";
   ctx.fillText(cap.text, cap.x, cap.y + 1);
 
-  if (state) drawRobots(state, f, labels);
+  const headings = state ? drawRobots(state, f, labels) : [];
   dashboard.layout = {
     site: site.id,
     canvas: { width: f.width, height: f.height },
@@ -155,11 +155,15 @@ function draw() {
     shaded,
     hiddenCellLabels,
     unplaced: site.landmarks.filter((lm) => !L.isPlaced(lm)).map((lm) => lm.id),
+    headings,
   };
 }
 
-// robots: truth (filled dot) and estimate (ring), joined by a dashed line, each labelled with its id
+// robots: truth (filled dot) and estimate (ring), joined by a dashed line, each labelled with its id; an estimate
+// with a heading (robot-frame bearings, geometric measure) gets an arrow from its ring the way the robot faces.
+// Returns the arrows drawn: [{robot, heading, from: [x, y], to: [x, y]}] in canvas pixels.
 function drawRobots(state, f, labels) {
+  const arrows = [];
   for (const r of state.robots) {
     const c = colour(r.robot_id);
     const t = r.truth, e = r.estimate && r.estimate.position ? r.estimate : null;
@@ -185,6 +189,7 @@ function drawRobots(state, f, labels) {
       ctx.beginPath();
       ctx.arc(f.px(e.position.x), f.py(e.position.y), 9, 0, 2 * Math.PI);
       ctx.stroke();
+      if (typeof e.heading === "number") arrows.push(drawHeading(r.robot_id, c, f, e.position, e.heading));
     }
     const at = t || (e && e.position);
     if (at) {
@@ -199,6 +204,27 @@ function drawRobots(state, f, labels) {
       ctx.font = `${L.FONT_PX}px system-ui, sans-serif`;
     }
   }
+  return arrows;
+}
+
+/** An arrow from the ring at ``at`` (metres) the way ``heading`` points (radians, counter-clockwise from +x;
+ * the canvas's y axis points down), 24 px long with a 7 px head; returns where it was drawn. */
+function drawHeading(robotId, c, f, at, heading) {
+  const x0 = f.px(at.x), y0 = f.py(at.y);
+  const dx = Math.cos(heading), dy = -Math.sin(heading);
+  const x1 = x0 + 24 * dx, y1 = y0 + 24 * dy;
+  ctx.strokeStyle = c;
+  ctx.lineWidth = 2;
+  ctx.beginPath();
+  ctx.moveTo(x0 + 9 * dx, y0 + 9 * dy);
+  ctx.lineTo(x1, y1);
+  for (const side of [-1, 1]) {
+    const a = Math.atan2(dy, dx) + Math.PI + side * 0.5;
+    ctx.moveTo(x1, y1);
+    ctx.lineTo(x1 + 7 * Math.cos(a), y1 + 7 * Math.sin(a));
+  }
+  ctx.stroke();
+  return { robot: robotId, heading, from: [x0, y0], to: [x1, y1] };
 }
 
 /** A light backdrop under a label's box, so the label reads over cell numbers, hatching and lines. */
