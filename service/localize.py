@@ -26,7 +26,9 @@ to one compiled call for all of them:
   landmark is refused);
 * ``geometric``, either frame: the geometric model's compiled locator (the
   ML position and its covariance, the cells' posterior masses, the heading in
-  the robot frame, the unknown test and its reason).
+  the robot frame, the unknown test and its reason); the SOM part adds the
+  neuron columns, in the robot frame of the bearings turned by the estimated
+  heading (the SOM was trained on world-frame bearings).
 
 ``auto`` stands for the best held-out measure among those the query's frame
 allows (:meth:`Localizer.of`).  Every answer carries ``position_covariance``:

@@ -15,6 +15,7 @@ from numpy.typing import NDArray
 
 from service import wire
 from service.core import geometric_kernel as gk
+from service.core.bearing_frames import to_world
 from service.core.errors import NotReadyError
 from service.core.geometric import REASONS
 from service.snapshot import Snapshot
@@ -151,10 +152,13 @@ def geometric_fields(
         )
     K, version = snapshot.world.n_cells, snapshot.version
     located = model.locator(level)(raw, deg, robot)
-    P: list[list[float]] | None = None
-    best: list[int] | None = None
-    if not robot and snapshot.som is not None:  # the neurons' Mahalanobis measure
-        P, best, _ = neuron_columns(snapshot, raw, deg, "mahalanobis", level)
+    P: Sequence[list[float] | None] | None = None
+    best: Sequence[int | None] | None = None
+    if snapshot.som is not None:  # the neurons' Mahalanobis measure
+        if robot:
+            P, best = _robot_neurons(snapshot, raw, deg, located[:, K + gk.HEADING], level)
+        else:
+            P, best, _ = neuron_columns(snapshot, raw, deg, "mahalanobis", level)
     out: list[EstimateFields] = []
     for k, (i, row) in enumerate(zip(idx, located.tolist(), strict=True)):
         q = queries[i]
@@ -182,6 +186,24 @@ def geometric_fields(
             }
         )
     return out
+
+
+def _robot_neurons(
+    snapshot: Snapshot, raw: NDArray[np.float64], deg: NDArray[np.bool_], headings: NDArray[np.float64], level: float
+) -> tuple[list[list[float] | None], list[int | None]]:
+    """The SOM part's neuron columns of robot-frame rows ``raw`` ``(m, L)`` as sent, from their world-frame bearings
+    under the geometric measure's estimated ``headings`` ``(m,)`` (radians; NaN where it fixed none, and those rows
+    get ``None``): the SOM was trained on world-frame bearings."""
+    m = raw.shape[0]
+    P: list[list[float] | None] = [None] * m
+    best: list[int | None] = [None] * m
+    fixed = np.flatnonzero(np.isfinite(headings))
+    if fixed.size:
+        world = np.ascontiguousarray(to_world(raw_to_radians(raw[fixed], deg[fixed]), headings[fixed]))
+        rows, tops, _ = neuron_columns(snapshot, world, np.zeros(fixed.size, dtype=np.bool_), "mahalanobis", level)
+        for k, row, top in zip(fixed.tolist(), rows, tops, strict=True):
+            P[k], best[k] = row, top
+    return P, best
 
 
 def som_only_fields(

@@ -230,6 +230,36 @@ def test_cell_model_answers_carry_the_neuron_too(tmp_path: Path) -> None:
         assert engine.som_info(trained.version).calibrated  # survey rows are labelled
 
 
+def test_a_robot_frame_geometric_answer_carries_the_neuron_of_its_world_bearings(tmp_path: Path) -> None:
+    """The SOM is trained on world-frame bearings: a robot-frame query answered by ``geometric`` gets the neuron
+    columns of its bearings turned by the estimated heading (the world-frame query's best neuron at that spot); a
+    robot-frame query answered by a cell measure (heading-invariant features, no heading) gets none."""
+    settings = settings_for(tmp_path / "db.sqlite", graph=GRAPH)
+    with running_engine(settings) as engine:
+        engine.observe_many([wire.Observation(**o) for o in survey(15)])  # type: ignore[arg-type]
+        trained = engine.train(wire.TrainRequest())
+        assert {"geometric", "som"} <= set(trained.parts)
+        for (x, y), heading in (((0.7, 1.3), 2.0), ((2.2, 3.9), -2.9), ((1.5, 0.4), 0.3)):
+            world = WORLD.bearings([[x, y]])[0]
+            robot = np.mod(world - heading + np.pi, 2 * np.pi) - np.pi
+            at_world = localize_one(engine, wire.LocalizeQuery(bearings=world.tolist(), metric="geometric"))
+            at_robot = localize_one(
+                engine, wire.LocalizeQuery(bearings=robot.tolist(), metric="geometric", frame="robot")
+            )
+            assert at_robot.heading is not None and at_robot.heading_std is not None
+            assert abs(np.angle(np.exp(1j * (at_robot.heading - heading)))) < 3 * at_robot.heading_std
+            assert at_robot.neuron_probabilities is not None and at_robot.neuron == at_world.neuron
+            # exactly the world-frame columns of its bearings turned by the estimated heading
+            turned = np.mod(robot + at_robot.heading + np.pi, 2 * np.pi) - np.pi
+            at_turned = localize_one(engine, wire.LocalizeQuery(bearings=turned.tolist(), metric="geometric"))
+            assert at_turned.neuron_probabilities is not None and at_turned.neuron == at_robot.neuron
+            np.testing.assert_allclose(at_robot.neuron_probabilities, at_turned.neuron_probabilities, rtol=1e-9)
+            by_cells = localize_one(
+                engine, wire.LocalizeQuery(bearings=robot.tolist(), metric="mahalanobis", frame="robot")
+            )
+            assert by_cells.neuron is None and by_cells.neuron_probabilities is None and by_cells.cell is not None
+
+
 def test_no_som_when_disabled_and_409_without_labels(tmp_path: Path) -> None:
     settings = settings_for(tmp_path / "db.sqlite", graph={**GRAPH, "som": False})
     _, X = walk_data(200, seed=2)
