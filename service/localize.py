@@ -283,7 +283,7 @@ class Localizer:
             )
         if som is not None:
             P, best, _ = neuron_columns(self.snapshot, raw, deg, metric, self._level)
-            for f, neuron, p in zip(out, best, P, strict=True):
+            for f, neuron, p in zip(out, best, P.tolist(), strict=True):
                 f["neuron"], f["neuron_probabilities"] = neuron, p
         return out
 

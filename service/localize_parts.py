@@ -119,16 +119,16 @@ def covariance_fields(sxx: float, sxy: float, syy: float, dx: float, dy: float) 
 
 def neuron_columns(
     snapshot: Snapshot, raw: NDArray[np.float64], deg: NDArray[np.bool_], metric: str, level: float
-) -> tuple[list[list[float]], list[int], list[bool]]:
+) -> tuple[NDArray[np.float64], list[int], list[bool]]:
     """The SOM part's columns of each row of bearings ``raw`` ``(m, L)`` as sent (rows in degrees where ``deg``):
-    the neuron probabilities under ``metric``, the 1-based best neuron and the unknown test on the neurons, from
-    one compiled call of the neuron classifier's locator (:meth:`CellClassifier.locator`)."""
+    the neuron probabilities ``(m, K)`` under ``metric``, the 1-based best neuron and the unknown test on the
+    neurons, from one compiled call of the neuron classifier's locator (:meth:`CellClassifier.locator`)."""
     som = snapshot.som
     assert som is not None
     classifier = som.classifier
     K = classifier.n_cells
     out = classifier.locator(metric, level)(raw, deg, np.empty((K, 0)))
-    return out[:, :K].tolist(), (out[:, K] + 1.0).astype(np.int64).tolist(), (out[:, K + 1] > 0.0).tolist()
+    return out[:, :K], (out[:, K] + 1.0).astype(np.int64).tolist(), (out[:, K + 1] > 0.0).tolist()
 
 
 def geometric_fields(
@@ -158,7 +158,8 @@ def geometric_fields(
         if robot:
             P, best = _robot_neurons(snapshot, raw, deg, located[:, K + gk.HEADING], level)
         else:
-            P, best, _ = neuron_columns(snapshot, raw, deg, "mahalanobis", level)
+            neurons, best, _ = neuron_columns(snapshot, raw, deg, "mahalanobis", level)
+            P = neurons.tolist()
     out: list[EstimateFields] = []
     for k, (i, row) in enumerate(zip(idx, located.tolist(), strict=True)):
         q = queries[i]
@@ -201,7 +202,7 @@ def _robot_neurons(
     if fixed.size:
         world = np.ascontiguousarray(to_world(raw_to_radians(raw[fixed], deg[fixed]), headings[fixed]))
         rows, tops, _ = neuron_columns(snapshot, world, np.zeros(fixed.size, dtype=np.bool_), "mahalanobis", level)
-        for k, row, top in zip(fixed.tolist(), rows, tops, strict=True):
+        for k, row, top in zip(fixed.tolist(), rows.tolist(), tops, strict=True):
             P[k], best[k] = row, top
     return P, best
 
@@ -228,11 +229,12 @@ def som_only_fields(
     som = snapshot.som
     assert som is not None
     P, best, unknown = neuron_columns(snapshot, raw, deg, metric, level)
+    neurons = P.tolist()
     cells: list[list[float]] | None = None
     pos: list[list[float]] | None = None
     cov: list[list[float]] | None = None
     if som.has_calibration:
-        C, xy = som.cell_estimate(np.array(P))
+        C, xy = som.cell_estimate(P)
         cells, pos = C.tolist(), (C @ centres.centres if xy is None else xy).tolist()
         cov = centres.moments(C)
     out: list[EstimateFields] = []
@@ -248,7 +250,7 @@ def som_only_fields(
                 "robot_id": q.robot_id,
                 "t": q.t,
                 "neuron": best[i],
-                "neuron_probabilities": P[i],
+                "neuron_probabilities": neurons[i],
                 "position_covariance": None if cov is None else covariance_fields(*cov[i]),
                 "heading": None,
                 "heading_std": None,
