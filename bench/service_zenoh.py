@@ -13,10 +13,10 @@ Three processes, as in ``bench/service_rest.py``:
   channel size and worker-thread model) whose queryable answers every query
   with its payload; its worker blocks on the channel (the bare echo the target
   is measured against);
-* for context, a second echo whose worker polls its channel before blocking, as
-  the service's query workers do (``--poll-us``, the service's default
-  ``zenoh.query_poll_us``): it shows what polling alone gives a worker that does
-  nothing, so the service's gain from polling is not mistaken for cheap work;
+* for context, a second echo whose worker polls its channel for 300 µs before
+  blocking (``--poll-us``; the service's query workers do so with
+  ``zenoh.query_poll_us = 300``, off by default): it shows what polling alone
+  gives a worker that does nothing on this host;
 * this process, the load generator: one client session per server, each
   connected to that server's endpoint only.
 
@@ -95,8 +95,8 @@ from sim_robot.survey import survey_observations  # noqa: E402
 QUERY_TARGET = 0.70
 INGEST_TARGET = 5_000.0
 ECHO_KEY = "bench/echo"
-#: how long the polled echo polls, microseconds: the service's default ``zenoh.query_poll_us``
-ECHO_POLL_US = ZenohSettings().query_poll_us
+#: how long the polled echo polls, microseconds (what ``zenoh.query_poll_us = 300`` gives the service's workers)
+ECHO_POLL_US = 300
 START_TIMEOUT_S = 60.0
 #: gets sent before each timed round (not timed)
 WARMUP = 50
@@ -178,6 +178,12 @@ class ZenohBenchResult:
     def ok(self) -> bool:
         """Whether every target is met."""
         return min(self.ratios().values()) >= QUERY_TARGET and (self.ingest_rate >= INGEST_TARGET and self.lost == 0)
+
+
+def _service_polling() -> str:
+    """How the service's query workers wait, from the same settings (and environment) the service reads."""
+    poll_us = ZenohSettings().query_poll_us
+    return f"poll {poll_us} us before blocking" if poll_us else "block at once"
 
 
 def _client_config(port: int) -> zenoh.Config:
@@ -485,8 +491,8 @@ def report(r: ZenohBenchResult) -> str:
         [
             *sites,
             "zenoh queries: bearloc/localize of `python -m service` vs a bare echo queryable process, same config",
-            f"  (the service's query workers poll {ECHO_POLL_US} us before blocking, as does the polled echo;",
-            "  the bare echo blocks at once);",
+            f"  (the service's query workers {_service_polling()}; the polled echo polls {ECHO_POLL_US} us",
+            "  before blocking; the bare echo blocks at once);",
             f"  median of {rounds} interleaved rounds of {r.seconds:g} s each:",
             *(
                 line(f"{w} in flight:", r.localize[w], r.echo[w], r.echo_polled[w], paired)

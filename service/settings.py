@@ -200,7 +200,7 @@ class ZenohSettings(_Group):
         default=512, ge=1, description="most observations a zenoh worker stores in one transaction"
     )
     query_poll_us: int = Field(
-        default=300,
+        default=0,
         ge=0,
         le=100_000,
         description="how long a query worker polls its channel before it blocks, microseconds (0: block at once)",

@@ -13,10 +13,11 @@ What the node declares (``P`` is ``settings.prefix``, default ``bearloc``):
 
 Threading: every entity is declared with a bounded ``FifoChannel``; zenoh's own
 threads only push into it (no work, no zenoh calls in callbacks).  Worker
-threads take from it, do the work and answer; query workers poll their channel
-for ``settings.query_poll_us`` before they block on ``handler.recv()``
-(:mod:`service.channel_poll`: a worker woken from sleep answers far slower on
-a VM), the ingest worker blocks at once.  A full observation
+threads take from it, do the work and answer; query workers may poll their
+channel for ``settings.query_poll_us`` before they block on ``handler.recv()``
+(:mod:`service.channel_poll`; 0 by default, blocking at once: on a 2-core host
+the polling took CPU from the threads that had work), the ingest worker blocks
+at once.  A full observation
 channel blocks zenoh's receive path, which pushes back through reliable,
 ``CongestionControl.BLOCK`` publishers to the robots, so ingest never drops.
 Estimates are put with ``CongestionControl.DROP``: an estimate is only useful

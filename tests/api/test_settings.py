@@ -47,9 +47,9 @@ def test_unknown_fields_are_refused() -> None:
 
 
 def test_query_poll_window_comes_from_the_environment_and_is_bounded(monkeypatch: pytest.MonkeyPatch) -> None:
-    assert Settings().zenoh.query_poll_us == 300
-    monkeypatch.setenv("BEARLOC_ZENOH__QUERY_POLL_US", "0")
     assert Settings().zenoh.query_poll_us == 0
+    monkeypatch.setenv("BEARLOC_ZENOH__QUERY_POLL_US", "300")
+    assert Settings().zenoh.query_poll_us == 300
     for bad in ("-1", "100001"):
         monkeypatch.setenv("BEARLOC_ZENOH__QUERY_POLL_US", bad)
         with pytest.raises(ValidationError, match="query_poll_us"):
