@@ -55,6 +55,23 @@ class StoreSettings(_Group):
         ),
     )
     busy_timeout_ms: int = Field(default=5000, ge=0, description="how long a writer waits for the SQLite lock, ms")
+    url: SecretStr | None = Field(
+        default=None,
+        description=(
+            "PostgreSQL instead of SQLite: a libpq URL (`postgresql://user:password@host:5432/dbname`); `store.path` "
+            "is then unused. The main store is the schema `bearloc`, every other site the schema `site_<id>`; "
+            "`synchronous` sets `synchronous_commit` (FULL: on, NORMAL: off), `busy_timeout_ms` `lock_timeout`; "
+            "never logged (it may hold a password)"
+        ),
+    )
+
+    @field_validator("url")
+    @classmethod
+    def _postgresql_url(cls, value: SecretStr | None) -> SecretStr | None:
+        """Only PostgreSQL URLs: SQLite is chosen by leaving ``url`` unset (then ``path`` is the file)."""
+        if value is not None and not value.get_secret_value().startswith(("postgresql://", "postgres://")):
+            raise ValueError("store.url must be a postgresql:// URL (leave it unset for SQLite at store.path)")
+        return value
 
 
 class ApiSettings(_Group):
@@ -248,7 +265,7 @@ class Settings(BaseSettings):
             "the shipped site `paper` is always there"
         ),
     )
-    store: StoreSettings = Field(default_factory=StoreSettings, description="SQLite store")
+    store: StoreSettings = Field(default_factory=StoreSettings, description="SQLite (default) or PostgreSQL store")
     api: ApiSettings = Field(default_factory=ApiSettings, description="REST front door")
     model: ModelSettings = Field(default_factory=ModelSettings, description="classifier, training, online updates")
     graph: GraphSettings = Field(default_factory=GraphSettings, description="geodesic graph")

@@ -1,12 +1,18 @@
-"""The sites one service serves: each site's document, its own store file and its own engine.
+"""The sites one service serves: each site's document, its own store and its own engine.
 
 Sites are equals: each has its observations, model versions (numbered per
-site), cell models, graph and SOM in its own SQLite file and is served by its
-own :class:`~service.engine.Engine`, so training or posting to one site never
+site), cell models, graph and SOM in its own store and is served by its own
+:class:`~service.engine.Engine`, so training or posting to one site never
 changes another's answers (and their writers never wait on each other).  The
-site documents are registered in the main store (``store.path``), which also
-holds the data of the shipped site ``paper``; any other site's data lives in
-``<store.path stem>.sites/<id>.db`` beside it.
+site documents are registered in the main store, which also holds the data of
+the shipped site ``paper``.  With SQLite (the default) the main store is the
+file ``store.path`` and any other site's data lives in
+``<store.path stem>.sites/<id>.db`` beside it.  With PostgreSQL (``store.url``)
+everything is in that one database: the main store is the schema ``bearloc``,
+any other site's data the schema ``site_<id>``
+(:func:`service.store.postgres.site_schema`; always quoted as an identifier),
+recorded in the registry where SQLite records the file; removing a site drops
+its schema.
 
 Where sites come from: the registry in the main store (sites added over REST
 survive a restart), the ``sites`` setting and ``bearloc serve --site FILE``
@@ -48,8 +54,7 @@ class Sites:
     def __init__(self, settings: Settings, telemetry: Telemetry) -> None:
         self.settings = settings
         self.telemetry = telemetry
-        s = settings.store
-        self.main = Store(s.path, synchronous=s.synchronous, busy_timeout_ms=s.busy_timeout_ms)
+        self.main = self._store("")
         self._lock = threading.Lock()  # adding and removing sites; reads take no lock (one dict reference)
         self._engines: dict[str, Engine] = {}
         self._started = False
@@ -128,7 +133,7 @@ class Sites:
                 return existing, False
             self.main.require_writable()
             file = self._file_of(site.id)
-            _remove_files(self.main.path.parent / file)  # left by a removal that crashed before deleting them
+            self._remove_data(file)  # left by a removal that crashed before deleting it
             engine = self._open(site, file, publish=False)
             try:
                 self.main.add_site(site.id, site.to_document(), file)
@@ -156,9 +161,9 @@ class Sites:
                     field="site",
                 )
             self.main.delete_site(site_id)
-            path = engine.store.path
+            store = engine.store
             self._drop(engine)
-            _remove_files(path)
+            self._remove_data(store.schema if store.path is None else str(store.path))
 
     # -- internals --------------------------------------------------------------------------
 
@@ -183,16 +188,41 @@ class Sites:
             self.main.add_site(site.id, site.to_document(), file)
 
     def _file_of(self, site_id: str) -> str:
-        """Where a site's data lives, relative to the main store's folder."""
-        return f"{self.main.path.stem}.sites/{site_id}.db"
+        """Where a site's data lives: a file relative to the main store's folder, or a PostgreSQL schema."""
+        if self.settings.store.url is not None:
+            from service.store.postgres import site_schema
+
+            return site_schema(site_id)
+        return f"{self.settings.store.path.stem}.sites/{site_id}.db"
+
+    def _store(self, file: str) -> Store:
+        """A store over ``file`` (``""``: the main store): a SQLite file, or a schema of the PostgreSQL database."""
+        s = self.settings.store
+        options: dict[str, Any] = {"synchronous": s.synchronous, "busy_timeout_ms": s.busy_timeout_ms}
+        if s.url is not None:
+            from service.store.postgres import MAIN_SCHEMA
+
+            return Store.postgresql(s.url.get_secret_value(), schema=file or MAIN_SCHEMA, **options)
+        return Store(s.path.parent / file if file else s.path, **options)
+
+    def _remove_data(self, file: str | None) -> None:
+        """Delete a site's data (``file`` as :meth:`_file_of` says, or the SQLite file's path): its SQLite file
+        and the WAL and shared-memory files, or its PostgreSQL schema."""
+        s = self.settings.store
+        if not file:
+            return
+        if s.url is not None:
+            from service.store.postgres import drop_schema
+
+            drop_schema(s.url.get_secret_value(), file)
+            return
+        path = s.path.parent / file
+        for suffix in ("", "-wal", "-shm"):
+            Path(f"{path}{suffix}").unlink(missing_ok=True)
 
     def _open(self, site: Site, file: str, *, publish: bool = True) -> Engine:
-        """The engine of ``site`` over its store file (``""``: the main store); served at once when ``publish``."""
-        if file:
-            s = self.settings.store
-            store = Store(self.main.path.parent / file, synchronous=s.synchronous, busy_timeout_ms=s.busy_timeout_ms)
-        else:
-            store = self.main
+        """The engine of ``site`` over its store (``""``: the main store); served at once when ``publish``."""
+        store = self._store(file) if file else self.main
         engine = Engine(store, self.settings, self.telemetry, site=site)
         for fn in self._listeners:
             engine.add_listener(fn)
@@ -208,12 +238,6 @@ class Sites:
         engine.close()
         if engine.store is not self.main:
             engine.store.close()
-
-
-def _remove_files(path: Path) -> None:
-    """Delete a site's SQLite file and its WAL and shared-memory files (those that exist)."""
-    for suffix in ("", "-wal", "-shm"):
-        Path(f"{path}{suffix}").unlink(missing_ok=True)
 
 
 def _configured(entry: str | dict[str, Any]) -> Site:

@@ -1,4 +1,8 @@
-"""The durable store: SQLite holding observations, model versions and the active version.
+"""The durable store: SQLite (the default) or PostgreSQL holding observations, model versions and the active version.
+
+SQLite is described here; PostgreSQL (``store.url``, :meth:`Store.postgresql`)
+has the same behaviour, its own durability and failure notes in
+:mod:`~service.store.postgres`.
 
 Durability: the database runs in WAL journal mode and every write is one
 explicit ``BEGIN IMMEDIATE .. COMMIT`` transaction (a whole batch of
@@ -17,18 +21,20 @@ unseen landmark; model versions as opaque npz bytes (written and read by
 
 Modules:
 
-* :mod:`~service.store.repository`: :class:`Store`, the queries.
-* :mod:`~service.store.connections`: writer, per-thread readers, read-only mode and its probe.
+* :mod:`~service.store.repository`: :class:`Store`, the queries (the same for both databases).
+* :mod:`~service.store.backend`: what the queries need of a database, and the few places the dialects differ.
+* :mod:`~service.store.connections`: SQLite's writer, per-thread readers, read-only mode and its probe.
+* :mod:`~service.store.postgres`, :mod:`~service.store.pg_schema`: PostgreSQL's connections and tables.
 * :mod:`~service.store.access`: whether the file can be written now, and why not.
 * :mod:`~service.store.errors`: the errors, members of the core's ``BearlocError`` family (503).
 * :mod:`~service.store.records`: the records that go in and come out.
-* :mod:`~service.store.schema`: the SQL schema and the bearings blob format.
+* :mod:`~service.store.schema`: the SQLite schema and the bearings blob format (the same in both).
 """
 
 from __future__ import annotations
 
 from service.store.access import unwritable_reason
-from service.store.connections import WriterPragmas
+from service.store.backend import WriterPragmas
 from service.store.errors import StoreOpenError, StoreReadOnlyError, StoreUnavailableError
 from service.store.records import (
     ModelRecord,

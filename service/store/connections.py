@@ -45,32 +45,18 @@ import threading
 import time
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager, suppress
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from service.store.access import unwritable_reason
+from service.store.backend import OBSERVATION_COLUMNS, Tx, WriterPragmas
 from service.store.errors import StoreOpenError, StoreReadOnlyError, StoreUnavailableError
-from service.store.schema import SCHEMA, SCHEMA_VERSION, bearings_complete, migrate
+from service.store.schema import ADDED_COLUMNS, SCHEMA, SCHEMA_VERSION, bearings_complete, migrate
 
 log = logging.getLogger("service.store")
 
 #: ``PRAGMA synchronous`` values by the number SQLite reports
 _SYNCHRONOUS_NAMES = {0: "OFF", 1: "NORMAL", 2: "FULL", 3: "EXTRA"}
-
-
-@dataclass(frozen=True)
-class WriterPragmas:
-    """The durability settings of the write connection, as SQLite reports them.
-
-    Attributes:
-        journal_mode: ``"wal"`` for a store this code opened for writing.
-        synchronous: ``"FULL"`` (fsync the WAL at every commit) or ``"NORMAL"``
-            (safe against process kills, not power loss); ``"OFF"`` would be a bug.
-    """
-
-    journal_mode: str
-    synchronous: str
 
 
 class Connections:
@@ -103,6 +89,7 @@ class Connections:
         self._generation = 0  # bumped when read connections must be reopened (read-only <-> writable)
         self._probed_at = time.monotonic()
         self._writer: sqlite3.Connection | None = None
+        self._has_frames = False  # whether the file has the frame and heading columns (see frames)
         reason = unwritable_reason(self.path)
         if reason is None:
             try:
@@ -360,6 +347,30 @@ class Connections:
         log.warning("store %s is writable again (was: %s): writes resume", self.path, self._read_only)
         self._read_only = None
         self._write_failure = None
+
+    # -- the SQLite dialect of the queries (service.store.backend.Backend) -------------
+
+    def frames(self) -> str:
+        """``frame, heading``, or ``'world', NULL`` for a file of the first schema opened read-only (a writable one
+        is migrated when it opens)."""
+        if not self._has_frames:
+            names = {r[1] for r in self.fetchall("PRAGMA table_info(observations)")}
+            self._has_frames = all(name in names for name, _ in ADDED_COLUMNS)
+            if not self._has_frames:
+                return "'world', NULL"
+        return "frame, heading"
+
+    def insert_observations(self, tx: Tx, rows: Sequence[tuple[Any, ...]]) -> list[int]:
+        """One ``executemany``; AUTOINCREMENT hands out seq+1, seq+2, ... inside this (write-locked) transaction."""
+        seq = tx.execute("SELECT seq FROM sqlite_sequence WHERE name = 'observations'").fetchone()
+        first = (0 if seq is None else int(seq[0])) + 1
+        tx.executemany(f"INSERT INTO observations ({OBSERVATION_COLUMNS}) VALUES ({', '.join('?' * 11)})", rows)
+        return list(range(first, first + len(rows)))
+
+    def insert_model(self, tx: Tx, created: float, blob: bytes, meta: str) -> int:
+        """The new row's id (the AUTOINCREMENT version)."""
+        tx.execute("INSERT INTO models (created, blob, meta) VALUES (?, ?, ?)", (created, blob, meta))
+        return int(tx.execute("SELECT last_insert_rowid()").fetchone()[0])
 
     # -- diagnostics and closing ------------------------------------------------------
 

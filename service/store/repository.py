@@ -1,15 +1,17 @@
 """The store's queries: observations, model versions, activations and robot summaries.
 
-:class:`Store` is what the rest of the service holds.  It owns a
+:class:`Store` is what the rest of the service holds.  It owns a backend (see
+:mod:`service.store.backend`): the SQLite
 :class:`~service.store.connections.Connections` (writer, readers, read-only
-mode) and speaks SQL through it only: reads are one query each on the calling
-thread's read connection, writes one transaction each on the writer.
+mode) or, built by :meth:`Store.postgresql`, the PostgreSQL
+:class:`~service.store.postgres.PgConnections`, and speaks SQL through it only:
+reads are one query each on a read connection, writes one transaction each on
+the writer.  The queries are the same for both databases.
 """
 
 from __future__ import annotations
 
 import json
-import sqlite3
 import time
 from collections.abc import Iterator, Sequence
 from pathlib import Path
@@ -18,7 +20,8 @@ from typing import Any
 import numpy as np
 
 from service.core.errors import NotFoundError
-from service.store.connections import Connections, WriterPragmas
+from service.store.backend import Backend, Tx, WriterPragmas
+from service.store.connections import Connections
 from service.store.errors import StoreOpenError
 from service.store.records import (
     ModelRecord,
@@ -28,11 +31,12 @@ from service.store.records import (
     SiteRecord,
     StoredObservation,
 )
-from service.store.schema import ADDED_COLUMNS, decode_bearings, encode_bearings
+from service.store.schema import decode_bearings, encode_bearings
 
 
 class Store:
-    """SQLite store; safe to share between threads; :meth:`close` when done.
+    """The store (SQLite by default, PostgreSQL by :meth:`postgresql`); safe to share between threads; :meth:`close`
+    when done.
 
     Read-only mode (see :mod:`service.store.connections`): when the file (or its
     folder) cannot be written, at open time or later, the store keeps answering
@@ -40,8 +44,9 @@ class Store:
     before SQLite is asked to write, so the file stays byte-identical.  At most
     every ``probe_every_s`` a write attempt or :meth:`check_writable` (readiness)
     looks again and leaves read-only mode once the file can be written.
+    (PostgreSQL: a server that refuses writes, a standby, see :mod:`service.store.postgres`.)
 
-    Every SQLite failure comes out as :class:`~service.store.StoreUnavailableError`
+    Every database failure comes out as :class:`~service.store.StoreUnavailableError`
     (503); an unknown model version as :class:`~service.core.errors.NotFoundError`.
 
     Args:
@@ -50,6 +55,11 @@ class Store:
             or ``"NORMAL"`` (faster; still survive a killed process).
         busy_timeout_ms: how long a statement waits for a lock held by another process.
         probe_every_s: at most how often read-only mode looks again whether the file is writable.
+
+    Attributes:
+        path: the SQLite file; ``None`` for a PostgreSQL store.
+        schema: the PostgreSQL schema of the store's tables; ``None`` for a SQLite store.
+        location: where the data is, for messages (the file, or the server, database and schema).
 
     Raises:
         ValueError: ``synchronous`` is neither ``"FULL"`` nor ``"NORMAL"``.
@@ -64,27 +74,48 @@ class Store:
         busy_timeout_ms: int = 5000,
         probe_every_s: float = 1.0,
     ) -> None:
-        if synchronous not in ("FULL", "NORMAL"):
-            raise ValueError(f"synchronous must be FULL or NORMAL, got {synchronous!r}")
-        self.path = Path(path)
+        _check_synchronous(synchronous)
+        file = Path(path)
         try:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
+            file.parent.mkdir(parents=True, exist_ok=True)
         except OSError as exc:  # a parent that is a file, a path under /proc, no permission
-            raise StoreOpenError(self.path, f"cannot create its folder: {exc.strerror or exc}") from None
-        self._db = Connections(
-            self.path, synchronous=synchronous, busy_timeout_ms=busy_timeout_ms, probe_every_s=probe_every_s
+            raise StoreOpenError(file, f"cannot create its folder: {exc.strerror or exc}") from None
+        self.path: Path | None = file
+        self.schema: str | None = None
+        self.location = str(file)
+        self._db: Backend = Connections(
+            file, synchronous=synchronous, busy_timeout_ms=busy_timeout_ms, probe_every_s=probe_every_s
         )
-        self._has_frames = False  # whether the file has the frame and heading columns (see _frames)
 
-    def _frames(self) -> str:
-        """The select list of an observation's frame and heading: the columns, or ``'world', NULL`` for a file of
-        the first schema opened read-only (a writable one is migrated when it opens)."""
-        if not self._has_frames:
-            names = {r[1] for r in self._db.fetchall("PRAGMA table_info(observations)")}
-            self._has_frames = all(name in names for name, _ in ADDED_COLUMNS)
-            if not self._has_frames:
-                return "'world', NULL"
-        return "frame, heading"
+    @classmethod
+    def postgresql(
+        cls,
+        url: str,
+        *,
+        schema: str,
+        synchronous: str = "FULL",
+        busy_timeout_ms: int = 5000,
+        probe_every_s: float = 1.0,
+    ) -> Store:
+        """A store in the PostgreSQL database ``url`` (``postgresql://user@host:port/db``), its tables in ``schema``
+        (created when missing).  ``synchronous`` sets ``synchronous_commit`` (``FULL``: ``on``, ``NORMAL``: ``off``),
+        ``busy_timeout_ms`` the ``lock_timeout`` a write waits for another writer of the same schema.
+
+        Raises:
+            StoreOpenError: the server cannot be reached, or refuses the schema (the server's reason).
+        """
+        from service.store.postgres import PgConnections  # psycopg is loaded only by a PostgreSQL store
+
+        _check_synchronous(synchronous)
+        store = cls.__new__(cls)
+        db = PgConnections(
+            url, schema=schema, synchronous=synchronous, busy_timeout_ms=busy_timeout_ms, probe_every_s=probe_every_s
+        )
+        store.path = None
+        store.schema = schema
+        store.location = db.location
+        store._db = db
+        return store
 
     # -- state, readiness, diagnostics ----------------------------------------------
 
@@ -105,11 +136,12 @@ class Store:
         self._db.check_writable()
 
     def pragma(self, name: str) -> Any:
-        """The value of ``PRAGMA name`` on a read connection (for tests and diagnostics)."""
+        """The value of ``PRAGMA name`` on a read connection (for tests and diagnostics); PostgreSQL: ``SHOW name``."""
         return self._db.reader_pragma(name)
 
     def pragmas(self) -> WriterPragmas:
-        """The write connection's durability settings (journal mode, ``synchronous``), as SQLite reports them.
+        """The write connection's durability settings (journal mode, ``synchronous``), as SQLite reports them
+        (PostgreSQL: ``"wal"`` and ``synchronous_commit``, see :class:`~service.store.WriterPragmas`).
 
         Raises :class:`~service.store.StoreReadOnlyError` when the store was opened
         read-only and has no write connection yet.
@@ -144,15 +176,7 @@ class Store:
         if not rows:
             return []
         with self._db.transaction() as conn:
-            # AUTOINCREMENT hands out seq+1, seq+2, ... inside this (write-locked) transaction.
-            seq = conn.execute("SELECT seq FROM sqlite_sequence WHERE name = 'observations'").fetchone()
-            first = (0 if seq is None else int(seq[0])) + 1
-            conn.executemany(
-                "INSERT INTO observations (robot_id, t, received, n_landmarks, bearings, x, y, cell, source, frame,"
-                " heading) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                rows,
-            )
-        return list(range(first, first + len(rows)))
+            return self._db.insert_observations(conn, rows)
 
     def count_observations(self, *, labelled: bool | None = None) -> int:
         """How many observations are stored (all, only labelled, or only unlabelled)."""
@@ -165,7 +189,7 @@ class Store:
 
     def list_observations(self, robot_id: str | None = None, limit: int = 100) -> list[StoredObservation]:
         """The newest ``limit`` observations (of ``robot_id`` when given), newest first."""
-        sql = f"SELECT id, robot_id, t, received, bearings, x, y, cell, source, {self._frames()} FROM observations"
+        sql = f"SELECT id, robot_id, t, received, bearings, x, y, cell, source, {self._db.frames()} FROM observations"
         params: tuple[Any, ...] = ()
         if robot_id is not None:
             sql += " WHERE robot_id = ?"
@@ -230,7 +254,7 @@ class Store:
             clauses.append("cell IS NOT NULL" if labelled else "cell IS NULL")
         if complete:
             clauses.append("bearings_complete(bearings)")
-        frames = self._frames()
+        frames = self._db.frames()
         if frame is not None:
             clauses.append("frame = ?" if frames == "frame, heading" else "'world' = ?")
             params.append(frame)
@@ -238,7 +262,7 @@ class Store:
             clauses.append("x IS NOT NULL")
         sql = f"SELECT id, bearings, cell, x, y, robot_id, t, {frames} FROM observations WHERE " + " AND ".join(clauses)
         if newest is not None:
-            sql = f"SELECT * FROM ({sql} ORDER BY id DESC LIMIT {int(newest)}) ORDER BY id"
+            sql = f"SELECT * FROM ({sql} ORDER BY id DESC LIMIT {int(newest)}) AS newest ORDER BY id"
         elif oldest is not None:
             sql += f" ORDER BY id LIMIT {int(oldest)}"
         else:
@@ -302,10 +326,7 @@ class Store:
         """Store a model version (and make it active when ``activate``) in one transaction; returns its number."""
         created = float(meta.get("created", time.time()))
         with self._db.transaction() as conn:
-            cur = conn.execute(
-                "INSERT INTO models (created, blob, meta) VALUES (?, ?, ?)", (created, blob, json.dumps(meta))
-            )
-            version = int(cur.lastrowid or 0)
+            version = self._db.insert_model(conn, created, blob, json.dumps(meta))
             if activate:
                 _set_active(conn, version)
         return version
@@ -353,11 +374,11 @@ class Store:
     def previous_active(self) -> int | None:
         """The most recently active version that still exists and is not the active one (for rollback)."""
         active = self.active_version()
-        row = self._db.fetchone(
-            "SELECT a.version FROM activations a JOIN models m ON m.version = a.version"
-            " WHERE a.version IS NOT ? ORDER BY a.id DESC LIMIT 1",
-            (active,),
-        )
+        sql = "SELECT a.version FROM activations a JOIN models m ON m.version = a.version"
+        if active is None:
+            row = self._db.fetchone(sql + " ORDER BY a.id DESC LIMIT 1")
+        else:
+            row = self._db.fetchone(sql + " WHERE a.version <> ? ORDER BY a.id DESC LIMIT 1", (active,))
         return None if row is None else int(row[0])
 
     # -- site documents (kept in the main store; each site's data lives in the file it names) --------
@@ -382,7 +403,12 @@ class Store:
                 raise NotFoundError(f"unknown site {site_id!r}", field="site")
 
 
-def _set_active(conn: sqlite3.Connection, version: int) -> None:
+def _check_synchronous(synchronous: str) -> None:
+    if synchronous not in ("FULL", "NORMAL"):
+        raise ValueError(f"synchronous must be FULL or NORMAL, got {synchronous!r}")
+
+
+def _set_active(conn: Tx, version: int) -> None:
     """Record ``version`` as active and in the activation history (inside the caller's transaction)."""
     conn.execute(
         "INSERT INTO state (key, value) VALUES ('active', ?) ON CONFLICT(key) DO UPDATE SET value = excluded.value",

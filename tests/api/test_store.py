@@ -1,16 +1,24 @@
-"""The SQLite store and the snapshot format, without a server."""
+"""The store and the snapshot format, without a server.
+
+The tests that take ``make_store`` run on both backends (SQLite and a temporary
+PostgreSQL cluster, see ``tests/api/conftest.py``); the others are about one
+backend and say which in their name.
+"""
 
 from __future__ import annotations
 
 import io
 import sqlite3
 import zipfile
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import httpx
 import numpy as np
 import pytest
 
+from client.local import free_port
 from service import wire
 from service.core.errors import BearlocError, InvalidInputError, NotFoundError
 from service.engine import Engine
@@ -18,40 +26,59 @@ from service.snapshot import Snapshot
 from service.store import NewObservation, Store, StoreOpenError, StoreUnavailableError, WriterPragmas
 from tests.api.servers import ThreadServer, settings_for, survey, walk
 
+MakeStore = Callable[..., Store]
+
 
 def _obs(i: int, cell: int | None = None) -> NewObservation:
     return NewObservation("r", float(i), np.array([0.1, np.nan, -3.0, 3.1]), None, cell, "test")
 
 
 @pytest.mark.parametrize("synchronous", ["FULL", "NORMAL"])
-def test_the_writer_runs_wal_with_the_configured_synchronous(tmp_path: Path, synchronous: str) -> None:
-    """The WRITE connection's durability (the only one that commits): WAL, and FULL or NORMAL as configured.
+def test_the_writer_runs_wal_with_the_configured_synchronous(
+    make_store: MakeStore, backend: str, synchronous: str
+) -> None:
+    """The WRITE connection's durability (the only one that commits): WAL, and FULL or NORMAL as configured
+    (PostgreSQL: always its WAL, and ``synchronous_commit`` on or off).
 
     A writer opened with ``synchronous = OFF`` would lose acknowledged rows on
     power loss; this fails on it even when the read connections are right.
     """
-    store = Store(tmp_path / "a" / "b.db", synchronous=synchronous)
-    try:
-        store.add_observations([_obs(0)])  # the writer has committed: its settings are the ones in use
+    store = make_store("a", synchronous=synchronous)
+    store.add_observations([_obs(0)])  # the writer has committed: its settings are the ones in use
+    if backend == "sqlite":
         assert store.pragmas() == WriterPragmas(journal_mode="wal", synchronous=synchronous)
         assert store.pragma("journal_mode") == "wal"  # the readers read the same WAL database
-    finally:
-        store.close()
+    else:
+        commit = {"FULL": "on", "NORMAL": "off"}[synchronous]
+        assert store.pragmas() == WriterPragmas(journal_mode="wal", synchronous=commit)
+        assert store.pragma("synchronous_commit") == commit
 
 
-def test_a_sqlite_failure_is_a_store_unavailable_error_and_readiness_recovers(tmp_path: Path) -> None:
-    """A write that SQLite refuses (the file locked by another process) comes out as the core's 503 error
-    with SQLite's reason, not as ``sqlite3``; readiness stays false until a write goes through again."""
-    db = tmp_path / "s.db"
-    store = Store(db, busy_timeout_ms=50)
-    other = sqlite3.connect(db, isolation_level=None)
-    try:
+def test_a_locked_store_is_a_store_unavailable_error_and_readiness_recovers(
+    make_store: MakeStore, backend: str
+) -> None:
+    """A write that the database refuses (another process holds the store's write lock) comes out as the core's
+    503 error with the database's reason, not as ``sqlite3`` or ``psycopg``; readiness stays false until a write
+    goes through again."""
+    store = make_store(busy_timeout_ms=50)
+    if backend == "sqlite":
+        assert store.path is not None
+        other: Any = sqlite3.connect(store.path, isolation_level=None)
         other.execute("BEGIN IMMEDIATE")  # another process holds the write lock
+        reason = "database is locked"
+    else:
+        import psycopg
+
+        other = psycopg.connect(store._db._conninfo, autocommit=True)  # type: ignore[attr-defined]
+        other.execute("BEGIN")
+        other.execute("SELECT pg_advisory_xact_lock(%s)", (store._db._lock_key,))  # type: ignore[attr-defined]
+        reason = "canceling statement due to lock timeout"
+    try:
         with pytest.raises(StoreUnavailableError) as refused:
             store.add_observations([_obs(0)])
         assert isinstance(refused.value, BearlocError) and refused.value.status == 503
-        assert refused.value.reason == "database is locked"
-        assert str(refused.value) == "store unavailable: database is locked"
+        assert refused.value.reason == reason
+        assert str(refused.value) == f"store unavailable: {reason}"
         with pytest.raises(StoreUnavailableError):
             store.check_writable()
         assert store.count_observations() == 0  # reads go on meanwhile
@@ -60,16 +87,26 @@ def test_a_sqlite_failure_is_a_store_unavailable_error_and_readiness_recovers(tm
         assert store.add_observations([_obs(1)]) == [1]
     finally:
         other.close()
-        store.close()
 
 
-def test_a_file_that_is_not_a_store_refuses_to_open_with_one_clear_line(tmp_path: Path) -> None:
+def test_sqlite_a_file_that_is_not_a_store_refuses_to_open_with_one_clear_line(tmp_path: Path) -> None:
     db = tmp_path / "s.db"
     db.write_bytes(b"this is not an SQLite database, not even close" * 100)
     with pytest.raises(StoreOpenError) as refused:
         Store(db)
     assert str(refused.value).startswith(f"cannot open the store {db}: ")
     assert refused.value.status == 503 and refused.value.path == db
+
+
+def test_postgresql_a_server_that_cannot_be_reached_refuses_to_open_with_one_clear_line() -> None:
+    port = free_port()  # nothing listens there
+    with pytest.raises(StoreOpenError) as refused:
+        Store.postgresql(f"postgresql://someone:secret@127.0.0.1:{port}/db", schema="s")
+    where = f"postgresql://someone@127.0.0.1:{port}/db schema s"  # never the password
+    assert refused.value.status == 503 and refused.value.path == where
+    message = str(refused.value)
+    assert message.startswith(f"cannot open the store {where}: connection failed: ")
+    assert "Connection refused" in message and "\n" not in message and "secret" not in message
 
 
 def test_a_store_failure_answers_rest_503_store_unavailable_with_retry_after(
@@ -90,8 +127,8 @@ def test_a_store_failure_answers_rest_503_store_unavailable_with_retry_after(
     }
 
 
-def test_observations_round_trip_with_ids(tmp_path: Path) -> None:
-    store = Store(tmp_path / "s.db")
+def test_observations_round_trip_with_ids(make_store: MakeStore) -> None:
+    store = make_store()
     assert store.add_observations([_obs(0), _obs(1, cell=3)]) == [1, 2]
     assert store.add_observations([_obs(2)]) == [3]
     rows = store.list_observations()
@@ -105,17 +142,19 @@ def test_observations_round_trip_with_ids(tmp_path: Path) -> None:
     store.close()
 
 
-def test_a_failing_batch_stores_nothing(tmp_path: Path) -> None:
-    store = Store(tmp_path / "s.db")
+def test_a_failing_batch_stores_nothing(make_store: MakeStore, backend: str) -> None:
+    store = make_store()
     bad = NewObservation(None, None, np.zeros(4), None, None, "test")  # type: ignore[arg-type]  # NOT NULL
-    with pytest.raises(StoreUnavailableError, match="NOT NULL"):
+    message = "NOT NULL" if backend == "sqlite" else 'null value in column "robot_id"'
+    with pytest.raises(StoreUnavailableError, match=message):
         store.add_observations([_obs(0), _obs(1), bad])
     assert store.count_observations() == 0
-    store.close()
+    assert store.add_observations([_obs(2)])  # the writer goes on after the rollback
+    assert store.count_observations() == 1
 
 
-def test_versions_activation_history(tmp_path: Path) -> None:
-    store = Store(tmp_path / "s.db")
+def test_versions_activation_history(make_store: MakeStore) -> None:
+    store = make_store()
     v1 = store.add_model(b"one", {"created": 1.0}, activate=True)
     v2 = store.add_model(b"two", {"created": 2.0}, activate=False)
     assert (v1, v2, store.active_version()) == (1, 2, 1)
@@ -131,9 +170,9 @@ def test_versions_activation_history(tmp_path: Path) -> None:
     store.close()
 
 
-def test_snapshot_npz_round_trip_without_pickle(tmp_path: Path) -> None:
+def test_snapshot_npz_round_trip_without_pickle(tmp_path: Path, make_store: MakeStore) -> None:
     settings = settings_for(tmp_path / "s.db")
-    store = Store(settings.store.path)
+    store = make_store()
     engine = Engine(store, settings)
     engine.start()
     try:
@@ -172,11 +211,13 @@ def test_snapshot_npz_round_trip_without_pickle(tmp_path: Path) -> None:
         store.close()
 
 
-def test_a_batch_is_stored_in_radians_as_each_observation_converts_itself(tmp_path: Path) -> None:
+def test_a_batch_is_stored_in_radians_as_each_observation_converts_itself(
+    tmp_path: Path, make_store: MakeStore
+) -> None:
     """observe_many converts a batch's bearings in one numpy pass; each stored row equals its own radians()
     bit for bit (degrees, radians out of [-pi, pi), unseen landmarks), and a wrong length is refused by name."""
     settings = settings_for(tmp_path / "s.db")
-    store = Store(settings.store.path)
+    store = make_store()
     engine = Engine(store, settings)
     engine.start()
     try:

@@ -1,8 +1,13 @@
-"""The store's contract, query by query, on real SQLite files and without a server (fast: mutmut runs it).
+"""The store's contract, query by query, on real databases and without a server (fast: mutmut runs it).
 
 Every filter, bound, limit and ordering of the observation queries; chunked
 iteration; robot summaries; model versions and activations; site records; the
-writer's pragmas; and read-only mode.  Root ignores permission bits, so read-only
+writer's pragmas; and read-only mode.  Every test that takes the ``store``
+fixture (or ``make_store``) runs on both backends: a SQLite file and a schema of
+a temporary PostgreSQL cluster (``tests/api/conftest.py``).  The tests named
+``test_sqlite_...`` and the read-only section are about the SQLite file only
+(its read-only file mode, WAL and pragmas have no PostgreSQL counterpart to test
+this way).  Root ignores permission bits, so read-only
 conditions are made here by answering ``os.access(..., W_OK)`` with ``False``
 for chosen paths (and ``os.statvfs`` with a read-only flag for a read-only file
 system): that is exactly what the store looks at.  The real conditions (an
@@ -15,7 +20,7 @@ import logging
 import os
 import sqlite3
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Any
@@ -38,6 +43,7 @@ from service.store import (
 )
 from service.store import access as store_access
 from service.store import connections as store_connections
+from service.store import postgres as store_postgres
 from service.store import repository as store_repository
 from service.store.schema import bearings_complete, encode_bearings
 
@@ -56,10 +62,9 @@ def _new(
 
 
 @pytest.fixture
-def store(tmp_path: Path) -> Iterator[Store]:
-    s = Store(tmp_path / "s.db")
-    yield s
-    s.close()
+def store(make_store: Callable[..., Store]) -> Store:
+    """An empty store of the test's backend (closed by ``make_store``)."""
+    return make_store()
 
 
 class _Clock:
@@ -79,6 +84,7 @@ class _Clock:
 def clock(monkeypatch: pytest.MonkeyPatch) -> _Clock:
     c = _Clock()
     monkeypatch.setattr(store_connections, "time", c)
+    monkeypatch.setattr(store_postgres, "time", c)
     monkeypatch.setattr(store_repository, "time", c)
     return c
 
@@ -343,16 +349,21 @@ def test_site_records(store: Store, clock: _Clock) -> None:
 
 
 @pytest.mark.parametrize("synchronous", ["FULL", "NORMAL"])
-def test_writer_pragmas_and_reader_pragma(tmp_path: Path, synchronous: str) -> None:
-    store = Store(tmp_path / "p.db", synchronous=synchronous, busy_timeout_ms=1234)
-    try:
+def test_writer_pragmas_and_reader_pragma(make_store: Callable[..., Store], backend: str, synchronous: str) -> None:
+    store = make_store("p", synchronous=synchronous, busy_timeout_ms=1234)
+    if backend == "sqlite":
         assert store.pragmas() == WriterPragmas(journal_mode="wal", synchronous=synchronous)
         assert store.pragma("busy_timeout") == 1234
         assert store.pragma("journal_mode") == "wal"
-        with pytest.raises(ValueError, match=r"^bad pragma name 'x; DROP TABLE models'$"):
-            store.pragma("x; DROP TABLE models")
-    finally:
-        store.close()
+    else:  # PostgreSQL: its WAL always, synchronous_commit for synchronous, lock_timeout for busy_timeout_ms
+        commit = {"FULL": "on", "NORMAL": "off"}[synchronous]
+        assert store.pragmas() == WriterPragmas(journal_mode="wal", synchronous=commit)
+        assert store.pragma("lock_timeout") == "1234ms"
+        assert store.pragma("search_path") == "p"
+    assert store.pragma("no_such_pragma") is None  # an unknown name answers nothing, on both
+    with pytest.raises(ValueError, match=r"^bad pragma name 'x; DROP TABLE models'$"):
+        store.pragma("x; DROP TABLE models")
+    store.close()
     store.close()  # twice is fine
     with pytest.raises(RuntimeError, match=r"^store is closed$"):
         store.pragmas()
@@ -362,9 +373,14 @@ def test_writer_pragmas_and_reader_pragma(tmp_path: Path, synchronous: str) -> N
         store.add_observations([_new()])
 
 
-def test_bad_synchronous_and_unopenable_files(tmp_path: Path) -> None:
+def test_bad_synchronous_on_both_backends(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match=r"^synchronous must be FULL or NORMAL, got 'OFF'$"):
         Store(tmp_path / "x.db", synchronous="OFF")
+    with pytest.raises(ValueError, match=r"^synchronous must be FULL or NORMAL, got 'OFF'$"):
+        Store.postgresql("postgresql://127.0.0.1:1/none", schema="s", synchronous="OFF")  # refused before connecting
+
+
+def test_sqlite_unopenable_files(tmp_path: Path) -> None:
     bad = tmp_path / "junk.db"
     bad.write_bytes(b"this is not a database, just some bytes " * 100)
     with pytest.raises(StoreOpenError) as exc:
@@ -373,7 +389,7 @@ def test_bad_synchronous_and_unopenable_files(tmp_path: Path) -> None:
     assert exc.value.path == bad and exc.value.reason == "file is not a database"
 
 
-# -- read-only mode -----------------------------------------------------------------------------------
+# -- read-only mode (SQLite only: an unwritable file; PostgreSQL's is in test_store_postgresql.py) -----
 
 
 def test_unwritable_reason(tmp_path: Path, denied: _Denied, monkeypatch: pytest.MonkeyPatch) -> None:
@@ -605,7 +621,7 @@ def test_an_unwritable_sqlite_file_that_is_not_a_bearloc_store_is_refused(tmp_pa
     assert "mode=ro: no such table: state; immutable=1: no such table: state" in str(exc.value)
 
 
-def test_read_connections_of_ended_threads_are_closed(store: Store) -> None:
+def test_read_connections_of_ended_threads_are_closed(store: Store, backend: str) -> None:
     store.add_observations([_new()])
     counts: list[int] = []
     for _ in range(3):
@@ -615,7 +631,10 @@ def test_read_connections_of_ended_threads_are_closed(store: Store) -> None:
     assert counts == [1, 1, 1]
     assert store.count_observations() == 1
     assert store.count_observations() == 1  # the same connection again
-    assert len(store._db._readers) == 1  # only this thread's: each ended thread's was closed
+    if backend == "sqlite":
+        assert len(store._db._readers) == 1  # type: ignore[attr-defined]  # this thread's: each ended one's closed
+    else:
+        assert len(store._db._idle) == 1  # type: ignore[attr-defined]  # one pooled reader served them all
 
 
 def test_list_observations_default_limit_is_100(store: Store) -> None:
@@ -633,7 +652,8 @@ def test_bearings_complete_refuses_what_is_not_a_blob_of_float64() -> None:
     assert bearings_complete(b"") == 1  # no bearing is unseen
 
 
-def test_pragma_failures_and_odd_values(store: Store, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_sqlite_pragma_failures_and_odd_values(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    store = Store(tmp_path / "s.db")
     assert store.pragma("no_such_pragma") is None  # SQLite answers an unknown pragma with no row
 
     class FakeWriter:
@@ -660,6 +680,7 @@ def test_pragma_failures_and_odd_values(store: Store, monkeypatch: pytest.Monkey
         assert exc.value.reason == "boom"
     finally:
         monkeypatch.setattr(store._db, "_writer", real)
+        store.close()
 
 
 def test_an_empty_sqlite_message_is_replaced_by_the_error_class() -> None:
@@ -675,23 +696,31 @@ def test_describe_unwritable_when_statvfs_fails(tmp_path: Path, monkeypatch: pyt
     assert store_access.describe_unwritable(tmp_path / "f.db") == _not_writable(tmp_path / "f.db")
 
 
-def test_a_failing_read_is_a_store_unavailable_error_with_sqlite_reason(tmp_path: Path) -> None:
-    db = tmp_path / "d.db"
-    store = Store(db)
-    try:
-        other = sqlite3.connect(db)
+def test_a_failing_read_is_a_store_unavailable_error_with_the_database_reason(
+    make_store: Callable[..., Store], backend: str
+) -> None:
+    store = make_store("d")
+    if backend == "sqlite":
+        assert store.path is not None
+        other = sqlite3.connect(store.path)
         other.execute("DROP TABLE sites")
         other.execute("DROP TABLE observations")
         other.commit()
         other.close()
-        with pytest.raises(StoreUnavailableError) as many:
-            store.list_sites()  # fetchall
-        assert many.value.reason == "no such table: sites"
-        with pytest.raises(StoreUnavailableError) as one:
-            store.count_observations()  # fetchone
-        assert one.value.reason == "no such table: observations"
-    finally:
-        store.close()
+        missing = "no such table: {}"
+    else:
+        import psycopg
+
+        with psycopg.connect(store._db._conninfo, autocommit=True) as pg:  # type: ignore[attr-defined]
+            pg.execute("DROP TABLE d.sites")
+            pg.execute("DROP TABLE d.observations")
+        missing = 'relation "{}" does not exist'
+    with pytest.raises(StoreUnavailableError) as many:
+        store.list_sites()  # fetchall
+    assert many.value.reason == missing.format("sites")
+    with pytest.raises(StoreUnavailableError) as one:
+        store.count_observations()  # fetchone
+    assert one.value.reason == missing.format("observations")
 
 
 def test_a_failed_probe_stays_read_only_and_says_why(
