@@ -1,4 +1,8 @@
-"""A store file written by the first schema (no frame, no heading) opens, keeps its data and is migrated."""
+"""A store file written by the first schema (no frame, no heading) opens, keeps its data and is migrated.
+
+SQLite only: old files exist only for SQLite; the PostgreSQL store began with the current schema
+(:data:`~service.store.SCHEMA_VERSION`, recorded in its ``state`` table).
+"""
 
 from __future__ import annotations
 
