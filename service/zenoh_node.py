@@ -24,17 +24,20 @@ Estimates are put with ``CongestionControl.DROP``: an estimate is only useful
 while fresh, and a slow estimate reader must not stall ingest (a blocking put
 here could deadlock against a robot whose own receive path is full).
 
-Workers hold ``subscriber.handler`` (not the subscriber): pyo3 refuses to
-undeclare an entity while another thread is inside its ``recv`` ("Already
-borrowed"), whereas undeclaring closes the handler's channel, and ``recv`` then
-raises ``ZError`` once the buffered items are drained; that is how workers stop.
+Two layouts share the same worker loops (:mod:`service.zenoh_workers`): in one
+process serving every site (the default) the node declares the wildcard
+entities above (and ``P/sites/*/...`` for every site); in replica mode
+(``cluster.replica_id``, :mod:`service.cluster`) it declares only the service
+token at start, and :meth:`ZenohNode.serve_site` declares the EXACT keys of one
+owned site (its ``P/sites/{site}/...`` keys, the default site's legacy keys too,
+its ``P/sites/{site}/rest`` queryable and its owner token), so that zenoh routes
+each site's samples and queries to its owner alone.
 """
 
 from __future__ import annotations
 
 import json
 import logging
-import re
 import threading
 import time
 from collections.abc import Callable
@@ -42,17 +45,16 @@ from functools import partial
 from typing import TYPE_CHECKING, Any
 
 import zenoh
-from pydantic import BaseModel
 
 from service import wire
-from service.channel_poll import PollingReceiver
-from service.core.errors import BearlocError, NotFoundError
+from service.core.errors import BearlocError
 from service.localize import batch_json
 from service.settings import ZenohSettings
 from service.zenoh_config import build_config, config_dict, redacted
-from service.zenoh_decode import RejectedInputError, load_json, read_localize, validate
+from service.zenoh_decode import RejectedInputError, read_localize
 from service.zenoh_ingest import SOURCE, Ingest
 from service.zenoh_replies import INTERNAL_ERROR, JSON, DropLog, compute, from_bearloc, payload, send
+from service.zenoh_workers import ANSWERS, Endpoints, Scope, Workers, quietly
 
 if TYPE_CHECKING:
     from types import TracebackType
@@ -64,9 +66,6 @@ log = logging.getLogger("bearloc.zenoh")
 
 #: most waiting localize queries the worker answers as one group (scored together: ``engine.localize_json``)
 LOCALIZE_COALESCE = 64
-#: how long :meth:`ZenohNode.close` waits for each worker thread, seconds
-JOIN_TIMEOUT_S = 10.0
-_ROBOT_ID = re.compile(wire.ROBOT_ID_PATTERN)
 
 
 # -- the node ------------------------------------------------------------------------------
@@ -75,30 +74,33 @@ _ROBOT_ID = re.compile(wire.ROBOT_ID_PATTERN)
 class ZenohNode:
     """The service's zenoh session and its worker threads.
 
-    ``start()`` opens the session and declares everything; ``close()`` undeclares,
-    lets the workers drain their channels, joins them and closes the session.
-    Both are idempotent; the node is also a context manager.  A closed node
-    cannot be started again (build a new one).
+    ``start()`` opens the session and declares everything (in replica mode: the
+    service token; each owned site's keys come with :meth:`serve_site`);
+    ``close()`` undeclares, lets the workers drain their channels, joins them and
+    closes the session.  Both are idempotent; the node is also a context manager.
+    A closed node cannot be started again (build a new one).
     """
 
-    def __init__(self, settings: ZenohSettings, sites: Sites) -> None:
+    def __init__(self, settings: ZenohSettings, sites: Sites, *, replica: bool = False) -> None:
         self._settings = settings
         self._sites = sites
         self._telemetry = sites.telemetry
         self._prefix = settings.prefix
+        self._replica = replica
         self._lock = threading.Lock()
         self._session: zenoh.Session | None = None
-        self._entities: list[Any] = []  # subscribers and queryables, undeclared on close
-        self._token: zenoh.LivelinessToken | None = None
-        self._threads: list[threading.Thread] = []
+        self._endpoints: Endpoints | None = None  # the wildcard layout's entities, or the service token alone
+        self._site_endpoints: dict[str, Endpoints] = {}  # replica mode: each owned site's
         self._closed = False
         self._log_drop = DropLog()
-        #: each default-site queryable's key expression, made once (its answers go on it)
-        self._default_keys = {
-            name: zenoh.KeyExpr(f"{self._prefix}/{name}") for name in ("localize", "distance", "models")
-        }
         #: decodes, stores and answers the observation samples (its store pool lives while the workers do)
         self.ingest = Ingest(sites, self._prefix, self._engine_of, self._drop, self._put_estimate)
+        self._workers = _LocalizeWorkers(settings, sites, self.ingest)
+
+    @property
+    def session(self) -> zenoh.Session | None:
+        """The open session (``None`` before start and after close)."""
+        return self._session
 
     # lifecycle ------------------------------------------------------------------------
 
@@ -113,49 +115,78 @@ class ZenohNode:
             session = zenoh.open(build_config(self._settings))
             self._session = session
             try:
-                self._declare(session)
+                self.ingest.start()
+                self._endpoints = Endpoints(session, self._settings.queue_size)
+                if not self._replica:
+                    self._declare_every_site(self._endpoints)
+                self._endpoints.token(wire.service_liveliness_key(self._prefix))
             except BaseException:
                 self._shutdown()
                 raise
             return self
 
-    def _declare(self, session: zenoh.Session) -> None:
-        """Declare subscribers and queryables with bounded channels, start their workers, then the token."""
-        size = self._settings.queue_size
-        p = self._prefix
+    def _declare_every_site(self, ends: Endpoints) -> None:
+        """The single-process layout: wildcard subscribers for every site's keys, and per kind a queryable on the
+        default site's own key (``P/localize``: an exact key routes a query about 15 % faster than a wildcard,
+        bench.service_zenoh) whose worker polls, and one on every site's (``P/sites/*/...``) whose worker blocks at
+        once (two polling workers would spin against each other on two cores)."""
+        w, p = self._workers, self._prefix
         every = f"{p}/**"  # the default site's keys and every site's (under {p}/sites/{site}/)
-        observations = session.declare_subscriber(wire.observation_wildcard(every), zenoh.handlers.FifoChannel(size))
-        robots = session.liveliness().declare_subscriber(
-            wire.robot_liveliness_wildcard(every), zenoh.handlers.FifoChannel(size), history=True
-        )
-        self._entities += [observations, robots]
-        self.ingest.start()
+        observations = ends.subscriber(wire.observation_wildcard(every))
+        robots = ends.liveliness_subscriber(wire.robot_liveliness_wildcard(every))
         for i in range(self._settings.workers):
-            self._spawn(f"zenoh-ingest-{i}", self._ingest_loop, observations.handler)
-        self._spawn("zenoh-liveliness", self._liveliness_loop, robots.handler)
-        answers: dict[str, Callable[[Engine, bytes | None], BaseModel]] = {
-            "distance": self._answer_distance,
-            "models": self._answer_models,
-        }
-        # per kind, a queryable on the default site's own key (P/localize: an exact key routes a query about 15 %
-        # faster than a wildcard, bench.service_zenoh) whose worker polls, and one on every site's (P/sites/*/...)
-        # whose worker blocks at once (two polling workers would spin against each other on two cores)
-        for prefix, sites in ((p, False), (wire.site_prefix("*", p), True)):
-            suffix, poll = ("-sites", False) if sites else ("", True)
-            localize = session.declare_queryable(wire.localize_key(prefix), zenoh.handlers.FifoChannel(size))
-            self._entities.append(localize)
-            self._spawn(f"zenoh-query-localize{suffix}", self._localize_loop, localize.handler, "localize", sites, poll)
-            for name, answer in answers.items():
-                queryable = session.declare_queryable(f"{prefix}/{name}", zenoh.handlers.FifoChannel(size))
-                self._entities.append(queryable)
-                args = (queryable.handler, name, sites, poll, answer)
-                self._spawn(f"zenoh-query-{name}{suffix}", self._query_loop, *args)
-        self._token = session.liveliness().declare_token(wire.service_liveliness_key(p))
+            ends.spawn(f"zenoh-ingest-{i}", w.ingest_loop, observations)
+        ends.spawn("zenoh-liveliness", w.liveliness_loop, robots)
+        for prefix, scope in ((p, (None, None)), (wire.site_prefix("*", p), None)):
+            self._declare_queryables(ends, prefix, scope, "" if scope else "-sites")
 
-    def _spawn(self, name: str, target: Callable[..., None], *args: Any) -> None:
-        thread = threading.Thread(target=target, args=args, name=name, daemon=True)
-        thread.start()
-        self._threads.append(thread)
+    def _declare_queryables(self, ends: Endpoints, prefix: str, scope: Any, suffix: str) -> None:
+        """``localize``, ``distance`` and ``models`` under ``prefix``; ``scope`` ``(site, None)`` names the one site
+        they answer for (on their own keys), ``None`` is every site's wildcard; the default site's poll."""
+        w = self._workers
+        poll = scope is not None and scope[0] is None
+        for name in ("localize", *ANSWERS):
+            handler = ends.queryable(f"{prefix}/{name}")
+            own: Scope = None if scope is None else (scope[0], zenoh.KeyExpr(f"{prefix}/{name}"))
+            if name == "localize":
+                ends.spawn(f"zenoh-query-localize{suffix}", w.localize_loop, handler, name, own, poll)
+            else:
+                ends.spawn(f"zenoh-query-{name}{suffix}", w.query_loop, handler, name, own, poll, ANSWERS[name])
+
+    # replica mode: one owned site's keys ------------------------------------------------
+
+    def serve_site(self, site: str, *, default: bool, owner: str, rest: Callable[[zenoh.Query], None]) -> None:
+        """Declare the exact keys of ``site`` (and, when it is the ``default`` site, its legacy keys without
+        ``sites/``), the ``P/sites/{site}/rest`` queryable whose queries go to ``rest`` (on a worker thread; it
+        must not block long), then the owner token ``P/sites/{site}/owner/{owner}``."""
+        with self._lock:
+            session = self._session
+            if session is None or site in self._site_endpoints:
+                return
+            w, sp = self._workers, wire.site_prefix(site, self._prefix)
+            ends = Endpoints(session, self._settings.queue_size)
+            try:
+                families = [(sp, site, f"-{site}")] + ([(self._prefix, None, "")] if default else [])
+                for prefix, scope_site, suffix in families:
+                    observations = ends.subscriber(wire.observation_wildcard(prefix))
+                    for i in range(self._settings.workers):
+                        ends.spawn(f"zenoh-ingest{suffix}-{i}", w.ingest_loop, observations)
+                    robots = ends.liveliness_subscriber(wire.robot_liveliness_wildcard(prefix))
+                    ends.spawn(f"zenoh-liveliness{suffix}", w.liveliness_loop, robots)
+                    self._declare_queryables(ends, prefix, (scope_site, None), suffix)
+                ends.spawn(f"zenoh-rest-{site}", _rest_loop, ends.queryable(rest_key(site, self._prefix)), rest)
+                ends.token(owner_key(site, owner, self._prefix))
+            except BaseException:
+                ends.close()
+                raise
+            self._site_endpoints[site] = ends
+
+    def drop_site(self, site: str) -> None:
+        """Undeclare a site's keys and owner token (its workers finish what their channels hold)."""
+        with self._lock:
+            ends = self._site_endpoints.pop(site, None)
+        if ends is not None:
+            ends.close()
 
     def close(self) -> None:
         """Undeclare everything, let workers drain and stop, join them, close the session. Idempotent."""
@@ -164,20 +195,13 @@ class ZenohNode:
             self._shutdown()
 
     def _shutdown(self) -> None:
-        if self._token is not None:
-            _quietly(self._token.undeclare)
-            self._token = None
-        for entity in self._entities:
-            _quietly(entity.undeclare)  # closes its channel: the worker drains it, then recv raises
-        self._entities.clear()
-        for thread in self._threads:
-            thread.join(JOIN_TIMEOUT_S)
-            if thread.is_alive():
-                log.error("zenoh: worker %s did not stop within %.0f s", thread.name, JOIN_TIMEOUT_S)
-        self._threads.clear()
+        for ends in [*self._site_endpoints.values(), *([self._endpoints] if self._endpoints else [])]:
+            ends.close()
+        self._site_endpoints.clear()
+        self._endpoints = None
         self.ingest.close()
         if self._session is not None:
-            _quietly(self._session.close)
+            quietly(self._session.close)
             self._session = None
 
     def __enter__(self) -> ZenohNode:
@@ -188,28 +212,10 @@ class ZenohNode:
     ) -> None:
         self.close()
 
-    # workers -------------------------------------------------------------------------
-
-    def _ingest_loop(self, channel: zenoh.handlers.Handler[zenoh.Sample]) -> None:
-        """Drain observations in batches of up to ``settings.ingest_batch``; one store transaction per batch."""
-        limit = self._settings.ingest_batch
-        receiver = PollingReceiver(channel)  # no polling: ingest batches, and its worker shares the GIL
-        while True:
-            try:
-                samples = receiver.take(limit)
-            except zenoh.ZError:
-                return  # the subscriber was undeclared and its channel is drained
-            try:
-                self.ingest.store_batch(samples)
-            except Exception:
-                log.exception("zenoh: ingest of %d samples failed", len(samples))
+    # what the ingest calls --------------------------------------------------------------
 
     def _engine_of(self, site: str | None) -> Engine:
-        """The engine of a key's site; a sample or query on an unknown site is refused (reason ``unknown_site``)."""
-        try:
-            return self._sites.get(site)
-        except NotFoundError as e:
-            raise RejectedInputError("unknown_site", e.message, field="site", status=404) from None
+        return self._workers.engine_of(site)
 
     def _put_estimate(self, key: str, body: bytes) -> None:
         """Put an estimate (dropped, not queued, when the network is congested: it is only useful while fresh)."""
@@ -225,81 +231,38 @@ class ZenohNode:
         self._telemetry.count_bad_sample(SOURCE, rejected.reason)
         self._log_drop(key, rejected)
 
-    def _liveliness_loop(self, channel: zenoh.handlers.Handler[zenoh.Sample]) -> None:
-        """Robot tokens appearing (PUT) and disappearing (DELETE) -> ``engine.set_robot_alive``."""
-        while True:
-            try:
-                sample = channel.recv()
-            except zenoh.ZError:
-                return
-            key = str(sample.key_expr)
-            robot_id = wire.robot_id_from_key(key)
-            if robot_id is None or not _ROBOT_ID.match(robot_id):
-                log.warning("zenoh: ignoring liveliness token %s (not a robot id)", sample.key_expr)
-                continue
-            try:
-                engine = self._engine_of(wire.site_from_key(key, self._prefix))
-                engine.set_robot_alive(robot_id, sample.kind == zenoh.SampleKind.PUT)
-            except RejectedInputError as r:
-                log.warning("zenoh: ignoring liveliness token %s: %s", key, r)
-            except Exception:
-                log.exception("zenoh: set_robot_alive(%s) failed", robot_id)
 
-    def _query_loop(
-        self,
-        channel: zenoh.handlers.Handler[zenoh.Query],
-        name: str,
-        sites: bool,
-        poll: bool,
-        answer: Callable[[Engine, bytes | None], BaseModel],
-    ) -> None:
-        """Answer each query of the ``name`` queryable (the default site's, or with ``sites`` every site's) with
-        ``answer(its site's engine, payload)`` as JSON, or ``reply_err`` with an ``ErrorReply``."""
-        receiver = self._query_receiver(channel, poll)
-        key = self._metric_key(name, sites)
-        while True:
-            try:
-                (query,) = receiver.take(1)
-            except zenoh.ZError:
-                return
-            started = time.perf_counter()
-            target = self._target(query, name, sites)
-            if isinstance(target, wire.ErrorReply):
-                ok = send(query, target, query.key_expr)
-            else:
-                engine, reply_key = target
-                ok = send(query, compute(partial(answer, engine, payload(query))), reply_key)
-            self._count(key, int(ok), int(not ok), started)
+def rest_key(site: str, prefix: str) -> str:
+    """The queryable an owner declares for REST requests forwarded to one of its sites."""
+    return f"{wire.site_prefix(site, prefix)}/rest"
 
-    def _target(self, query: zenoh.Query, name: str, sites: bool) -> tuple[Engine, zenoh.KeyExpr] | wire.ErrorReply:
-        """The engine a query of a queryable (``name``: ``localize``...; ``sites``: the one on every site's keys,
-        else the default site's) is for, and the key to answer on.
 
-        ``P/name`` is the default site's and ``P/sites/S/name`` site S's, answered on that key; a wildcard get
-        is answered on the key of the one site it names: the default site's queryable answers it on ``P/name``,
-        the sites' on the site in it (``P/sites/lab/*``).  A key naming no single known site is refused.
-        """
-        if not sites:  # this queryable's key is the default site's: any query reaching it is for that site
-            return self._sites.default, self._default_keys[name]
-        key = query.key_expr
-        text = str(key)
-        if "*" not in text and "$" not in text:
-            site = wire.site_from_key(text, self._prefix)
-            if site is not None and text == f"{wire.site_prefix(site, self._prefix)}/{name}":
-                try:
-                    return self._engine_of(site), key
-                except RejectedInputError as r:
-                    return r.reply()
-        else:
-            site = wire.site_from_key(text, self._prefix)
-            if site is not None and "*" not in site and "$" not in site:
-                try:
-                    return self._engine_of(site), zenoh.KeyExpr(f"{wire.site_prefix(site, self._prefix)}/{name}")
-                except RejectedInputError as r:
-                    return r.reply()
-        return RejectedInputError("no_site", f"{text!r} names no single site", field="site", status=404).reply()
+def owner_key(site: str, owner: str, prefix: str) -> str:
+    """The liveliness token of a site's owner (``owner``: its ``cluster.replica_id``)."""
+    return f"{wire.site_prefix(site, prefix)}/owner/{owner}"
 
-    def _localize_loop(self, channel: zenoh.handlers.Handler[zenoh.Query], name: str, sites: bool, poll: bool) -> None:
+
+def _rest_loop(channel: zenoh.handlers.Handler[zenoh.Query], rest: Callable[[zenoh.Query], None]) -> None:
+    """Hand each forwarded REST request to ``rest`` (it answers it later, from the event loop)."""
+    while True:
+        try:
+            query = channel.recv()
+        except zenoh.ZError:
+            return
+        try:
+            rest(query)
+        except Exception:
+            log.exception("zenoh: a forwarded REST request failed")
+            send(query, INTERNAL_ERROR, query.key_expr)
+
+
+# -- localize: the one hot path -------------------------------------------------------------
+
+
+class _LocalizeWorkers(Workers):
+    """:class:`Workers` and the localize loop (its queries of one group are scored together)."""
+
+    def localize_loop(self, channel: zenoh.handlers.Handler[zenoh.Query], name: str, scope: Scope, poll: bool) -> None:
         """Answer localize queries; the ones already waiting in the channel are answered as a group.
 
         The worker takes up to :data:`LOCALIZE_COALESCE` waiting queries at once
@@ -310,8 +273,8 @@ class ZenohNode:
         (``reply_err``); a ``LocalizeBatch`` body is answered whole.  The group is
         counted in the metrics once, after its last reply.
         """
-        receiver = self._query_receiver(channel, poll)
-        key = self._metric_key(name, sites)
+        receiver = self.query_receiver(channel, poll)
+        key = self.metric_key(name, scope)
         while True:
             try:
                 queries = receiver.take(LOCALIZE_COALESCE)
@@ -319,29 +282,20 @@ class ZenohNode:
                 return
             started = time.perf_counter()
             try:
-                ok = self._answer_localize(queries, name, sites)
+                ok = self._answer_localize(queries, name, scope)
             except Exception:  # a bug must not stop the worker; unanswered queries end empty when dropped
                 log.exception("zenoh: localize group of %d queries failed", len(queries))
                 continue
-            self._count(key, ok, len(queries) - ok, started)
+            self.count(key, ok, len(queries) - ok, started)
 
-    def _query_receiver(self, channel: zenoh.handlers.Handler[zenoh.Query], poll: bool) -> PollingReceiver[zenoh.Query]:
-        """A query worker's receiver: with ``poll`` it polls ``settings.query_poll_us`` before blocking (see
-        channel_poll), else it blocks at once."""
-        return PollingReceiver(channel, self._settings.query_poll_us / 1e6 if poll else 0.0)
-
-    def _metric_key(self, name: str, sites: bool) -> str:
-        """The ``key`` label a queryable's queries are counted under: ``P/name``, or ``P/sites/*/name``."""
-        return f"{wire.site_prefix('*', self._prefix) if sites else self._prefix}/{name}"
-
-    def _answer_localize(self, queries: list[zenoh.Query], name: str, sites: bool) -> int:
+    def _answer_localize(self, queries: list[zenoh.Query], name: str, scope: Scope) -> int:
         """Parse every query, answer the single ones of each site together, reply to each; the count of ok answers.
         Plain loops (no comprehension or generator): this runs once per group on the hot path."""
         answers: list[bytes | wire.ErrorReply] = []
         reply_keys: list[zenoh.KeyExpr] = []
         singles: dict[Engine, tuple[list[int], list[wire.LocalizeQuery]]] = {}  # per site: where, what
         for query in queries:
-            target = self._target(query, name, sites)
+            target = self.target(query, name, scope)
             if isinstance(target, wire.ErrorReply):
                 answers.append(target)
                 reply_keys.append(query.key_expr)
@@ -365,32 +319,6 @@ class ZenohNode:
         for query, answer, reply_key in zip(queries, answers, reply_keys, strict=True):
             ok += send(query, answer, reply_key)
         return ok
-
-    def _count(self, key: str, ok: int, failed: int, started: float) -> None:
-        """Count ``ok`` answers and ``failed`` ones (``reply_err``) on ``key``, each taking the time since ``started``.
-
-        Never raises.  Called after the group's last reply: a scrape may see a
-        query's answer before its count.
-        """
-        try:
-            seconds = time.perf_counter() - started
-            telemetry = self._telemetry
-            if ok:
-                telemetry.observe_queries(key, True, seconds, ok)
-            if failed:
-                telemetry.observe_queries(key, False, seconds, failed)
-        except Exception:
-            log.exception("zenoh: telemetry for %s failed", key)
-
-    # answers -------------------------------------------------------------------------
-
-    @staticmethod
-    def _answer_distance(engine: Engine, payload: bytes | None) -> BaseModel:
-        return engine.distance(validate(wire.DistanceQuery, load_json(payload)))
-
-    @staticmethod
-    def _answer_models(engine: Engine, payload: bytes | None) -> BaseModel:
-        return engine.list_models()
 
 
 def _batch(engine: Engine, request: wire.LocalizeBatch) -> bytes:
@@ -423,11 +351,3 @@ def _read_localize(query: zenoh.Query) -> wire.LocalizeQuery | wire.LocalizeBatc
     except Exception:
         log.exception("zenoh: reading a localize query failed")
         return INTERNAL_ERROR
-
-
-def _quietly(fn: Callable[[], object]) -> None:
-    """Call ``fn``, logging instead of raising (used while tearing down)."""
-    try:
-        fn()
-    except Exception as e:
-        log.debug("zenoh: ignoring error during close: %s", e)
