@@ -140,7 +140,12 @@ class HttpClient:
         name = check_site_id(site) or self.site
         if name is None:
             name = self.sites().default
-        return self._call(wire.SiteInfo, "GET", f"/sites/{name}")
+        response = self._request("GET", f"/sites/{name}")
+        model = wire.SiteEntry if b'"owner"' in response.content else wire.SiteInfo  # replica mode names the owner
+        try:
+            return model.model_validate_json(response.content)
+        except ValidationError as e:
+            raise TransportError(f"GET /sites/{name}: the answer is not a {model.__name__}: {e}") from e
 
     def add_site(self, document: wire.SiteInfo | Mapping[str, Any]) -> wire.SiteInfo:
         """Serve a new site from its document: ``POST /sites`` (the same document again is accepted as is;

@@ -13,13 +13,16 @@ import importlib
 import importlib.util
 import logging
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 from service.engine import Engine
 from service.settings import Settings
 from service.sites import Sites
 from service.store import Store
 from service.telemetry import Telemetry
+
+if TYPE_CHECKING:
+    from service.cluster import Cluster
 
 log = logging.getLogger(__name__)
 
@@ -45,6 +48,8 @@ class Runtime:
     settings: Settings
     sites: Sites
     zenoh: FrontDoor | None = None
+    #: replica mode (``cluster.replica_id``): site ownership and forwarding, :mod:`service.cluster`
+    cluster: Cluster | None = None
     _started: bool = field(default=False, repr=False)
 
     @property
@@ -69,11 +74,15 @@ class Runtime:
         self.sites.start()
         if self.zenoh is not None:
             self.zenoh.start()
+        if self.cluster is not None:
+            self.cluster.start()
         self._started = True
 
     def close(self) -> None:
         """Stop the zenoh node, the engine, then the store (safe to call twice)."""
         try:
+            if self.cluster is not None and self._started:
+                self.cluster.close()  # hands its sites back before the node goes
             if self.zenoh is not None and self._started:
                 self.zenoh.close()
         finally:
@@ -88,6 +97,12 @@ def zenoh_node_available() -> bool:
 
 def build(settings: Settings) -> Runtime:
     """Wire the sites and (when enabled and installed) the zenoh node; no model is loaded yet."""
+    if settings.cluster.replica_id is not None:
+        from service.leases import starting_alone
+
+        with starting_alone(settings):  # replicas started at once create the schemas and register one at a time
+            sites = Sites(settings, Telemetry())
+        return _replica(settings, sites)
     sites = Sites(settings, Telemetry())
     node: FrontDoor | None = None
     if settings.zenoh.enabled:
@@ -97,3 +112,12 @@ def build(settings: Settings) -> Runtime:
         else:
             log.warning("zenoh is enabled but %s is not installed; serving REST only", ZENOH_NODE_MODULE)
     return Runtime(settings=settings, sites=sites, zenoh=node)
+
+
+def _replica(settings: Settings, sites: Sites) -> Runtime:
+    """Replica mode: the node declares each owned site's keys as the cluster takes it."""
+    from service.cluster import Cluster
+    from service.zenoh_node import ZenohNode
+
+    node = ZenohNode(settings.zenoh, sites, replica=True)
+    return Runtime(settings=settings, sites=sites, zenoh=node, cluster=Cluster(settings, sites, node))

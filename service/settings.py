@@ -244,6 +244,24 @@ class ZenohSettings(_Group):
         return json.dumps(cfg)
 
 
+class ClusterSettings(_Group):
+    """Replica mode: several services on one PostgreSQL database, each site live on one of them (docs/cluster.md)."""
+
+    replica_id: str | None = Field(
+        default=None,
+        pattern=r"^[A-Za-z0-9_.\-]{1,32}$",
+        description="this replica's id; set: replica mode (needs store.url), unset: one process serves every site",
+    )
+    lease_s: float = Field(default=3.0, gt=0, le=600, description="how long a site's lease lasts without a renewal, s")
+    renew_s: float = Field(default=1.0, gt=0, description="how often a replica renews and claims leases, s")
+
+    @model_validator(mode="after")
+    def _renew_within_lease(self) -> ClusterSettings:
+        if self.renew_s >= self.lease_s:
+            raise ValueError(f"renew_s ({self.renew_s}) must be less than lease_s ({self.lease_s})")
+        return self
+
+
 class Settings(BaseSettings):
     """Everything the service can be told; see the README "Settings" section."""
 
@@ -270,6 +288,7 @@ class Settings(BaseSettings):
     model: ModelSettings = Field(default_factory=ModelSettings, description="classifier, training, online updates")
     graph: GraphSettings = Field(default_factory=GraphSettings, description="geodesic graph")
     zenoh: ZenohSettings = Field(default_factory=ZenohSettings, description="zenoh front door")
+    cluster: ClusterSettings = Field(default_factory=ClusterSettings, description="replicas on one database")
     log_level: LogLevel = Field(
         default="info", description="log level of the service and uvicorn: critical|error|warning|info|debug"
     )
@@ -281,6 +300,15 @@ class Settings(BaseSettings):
         if value is not None and not value.get_secret_value().strip():
             raise ValueError("the API key is empty: give a key, or leave BEARLOC_API_KEY unset for open routes")
         return value
+
+    @model_validator(mode="after")
+    def _replicas_share_a_database(self) -> Settings:
+        if self.cluster.replica_id is not None:
+            if self.store.url is None:
+                raise ValueError("cluster.replica_id needs store.url: replicas share one PostgreSQL database")
+            if not self.zenoh.enabled:
+                raise ValueError("cluster.replica_id needs zenoh: replicas forward and announce over it")
+        return self
 
     @field_validator("log_level", mode="before")
     @classmethod

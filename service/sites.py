@@ -14,6 +14,11 @@ any other site's data the schema ``site_<id>``
 recorded in the registry where SQLite records the file; removing a site drops
 its schema.
 
+In replica mode (``cluster.replica_id``, :mod:`service.cluster`) every site's
+document is known, but a site's engine is open only while this replica owns
+it (:meth:`Sites.take`, :meth:`Sites.release`); :meth:`Sites.get` of a site
+owned elsewhere is :class:`NotOwnedError` (503).
+
 Where sites come from: the registry in the main store (sites added over REST
 survive a restart), the ``sites`` setting and ``bearloc serve --site FILE``
 (registered on first start; a different document under an id already
@@ -44,6 +49,12 @@ class SiteConflictError(BearlocError):
     status = 409
 
 
+class NotOwnedError(BearlocError):
+    """Replica mode: the site is served by another replica, or by none right now (503)."""
+
+    status = 503
+
+
 class Sites:
     """Every site of the service and its engine.
 
@@ -57,15 +68,17 @@ class Sites:
         self.main = self._store("")
         self._lock = threading.Lock()  # adding and removing sites; reads take no lock (one dict reference)
         self._engines: dict[str, Engine] = {}
+        self._documents: dict[str, Site] = {}  # every known site's document (replica mode: owned or not)
+        self.replica = settings.cluster.replica_id is not None
         self._started = False
         self._listeners: list[Listener] = []
         try:
             self._open_registered()
             for configured in [paper_site(), *(_configured(entry) for entry in settings.sites)]:
                 self._ensure(configured)
-            if settings.default_site not in self._engines:
+            if settings.default_site not in self._documents:
                 raise NotFoundError(
-                    f"default_site {settings.default_site!r} is not a site; sites: {sorted(self._engines)}",
+                    f"default_site {settings.default_site!r} is not a site; sites: {sorted(self._documents)}",
                     field="default_site",
                 )
         except BaseException:
@@ -96,7 +109,7 @@ class Sites:
     @property
     def default(self) -> Engine:
         """The engine of ``default_site`` (the routes and zenoh keys without a site)."""
-        return self._engines[self.settings.default_site]
+        return self.get(self.settings.default_site)
 
     def get(self, site_id: str | None) -> Engine:
         """The engine of ``site_id`` (``None``: the default site); NotFoundError (404) naming an unknown one."""
@@ -104,14 +117,28 @@ class Sites:
             return self.default
         engine = self._engines.get(site_id)
         if engine is None:
-            raise NotFoundError(f"unknown site {site_id!r}; sites: {sorted(self._engines)}", field="site")
+            if site_id in self._documents:
+                raise NotOwnedError(f"site {site_id!r} is not served by this replica now", field="site")
+            raise NotFoundError(f"unknown site {site_id!r}; sites: {sorted(self._documents)}", field="site")
         return engine
+
+    def document(self, site_id: str) -> Site | None:
+        """The document of a known site (owned or not), or ``None``."""
+        return self._documents.get(site_id)
+
+    def documents(self) -> list[Site]:
+        """Every known site's document, in the order they were added (replica mode: owned or not)."""
+        return list(self._documents.values())
+
+    def owns(self, site_id: str) -> bool:
+        """Whether this process serves ``site_id`` now (always, for a known site, outside replica mode)."""
+        return site_id in self._engines
 
     def __iter__(self) -> Iterator[Engine]:
         return iter(list(self._engines.values()))
 
     def ids(self) -> list[str]:
-        """Every site id, in the order the sites were added."""
+        """Every served site's id, in the order the sites were added."""
         return list(self._engines)
 
     def add_listener(self, fn: Listener) -> None:
@@ -122,17 +149,22 @@ class Sites:
 
     # -- adding and removing ----------------------------------------------------------------
 
-    def add(self, site: Site) -> tuple[Engine, bool]:
-        """Serve ``site`` (registered in the store, its engine started): ``(engine, True)`` when new,
-        ``(engine, False)`` when the same document is already there; SiteConflictError (409) naming what
-        differs when another document has its id."""
+    def add(self, site: Site) -> tuple[Site, bool]:
+        """Serve ``site`` (registered in the store, its engine started): ``(document, True)`` when new,
+        ``(document, False)`` when the same document is already there; SiteConflictError (409) naming what
+        differs when another document has its id.  In replica mode the site is registered only: a replica
+        claims it (:mod:`service.cluster`)."""
         with self._lock:
-            existing = self._engines.get(site.id)
+            existing = self._documents.get(site.id)
             if existing is not None:
-                _check_same(existing.site, site)
+                _check_same(existing, site)
                 return existing, False
             self.main.require_writable()
             file = self._file_of(site.id)
+            if self.replica:
+                self.main.add_site(site.id, site.to_document(), file)
+                self._documents = {**self._documents, site.id: site}
+                return site, True
             self._remove_data(file)  # left by a removal that crashed before deleting it
             engine = self._open(site, file, publish=False)
             try:
@@ -143,7 +175,7 @@ class Sites:
                 self._drop(engine)
                 raise
             self._publish(engine)  # visible only once registered and started
-            return engine, True
+            return engine.site, True
 
     def remove(self, site_id: str, *, purge: bool) -> None:
         """Stop serving ``site_id`` and forget it; its data is deleted.  NotReadyError (409) for the default
@@ -163,27 +195,73 @@ class Sites:
             self.main.delete_site(site_id)
             store = engine.store
             self._drop(engine)
+            self._documents = {k: d for k, d in self._documents.items() if k != site_id}
             self._remove_data(store.schema if store.path is None else str(store.path))
+
+    # -- replica mode -----------------------------------------------------------------------
+
+    def reload(self) -> list[str]:
+        """Re-read the registry (a site added or removed on another replica); every known site id.  A site this
+        replica owns stays known until it is released."""
+        registered = {site.id: site for site, _ in self._registered()}
+        with self._lock:
+            kept = {k: d for k, d in self._documents.items() if k in registered or k in self._engines}
+            self._documents = {**kept, **{k: d for k, d in registered.items() if k not in kept}}
+            return list(self._documents)
+
+    def take(self, site_id: str) -> Engine:
+        """Open and start the engine of a known site (its store, active model, online statistics, robots): this
+        replica serves it from now on."""
+        with self._lock:
+            engine = self._engines.get(site_id)
+            if engine is not None:
+                return engine
+            site = self._documents[site_id]
+            file = "" if site_id == "paper" else self._file_of(site_id)
+            engine = self._open(site, file, publish=False)
+            try:
+                engine.start()
+            except BaseException:
+                self._drop(engine)
+                raise
+            self._publish(engine)
+            return engine
+
+    def release(self, site_id: str) -> None:
+        """Stop serving a site (close its engine and store); its document stays known."""
+        with self._lock:
+            engine = self._engines.get(site_id)
+            if engine is not None:
+                self._drop(engine)
 
     # -- internals --------------------------------------------------------------------------
 
     def _open_registered(self) -> None:
+        for site, file in self._registered():
+            self._documents[site.id] = site
+            if not self.replica:
+                self._open(site, file)
+
+    def _registered(self) -> list[tuple[Site, str]]:
+        """The registry's sites with valid documents, and where each one's data lives."""
+        out = []
         for record in self.main.list_sites():
             try:
-                site = Site.from_document(record.document)
+                out.append((Site.from_document(record.document), record.file))
             except InvalidInputError as exc:
                 log.error("registered site %r has an invalid document and is not served: %s", record.site_id, exc)
-                continue
-            self._open(site, record.file)
+        return out
 
     def _ensure(self, site: Site) -> None:
         """Serve a configured site: registered on first start, the same document on later ones."""
-        existing = self._engines.get(site.id)
+        existing = self._documents.get(site.id)
         if existing is not None:
-            _check_same(existing.site, site)
+            _check_same(existing, site)
             return
         file = "" if site.id == "paper" else self._file_of(site.id)  # the shipped site keeps its data in the main store
-        self._open(site, file)
+        self._documents[site.id] = site
+        if not self.replica:
+            self._open(site, file)
         if self.main.read_only is None:
             self.main.add_site(site.id, site.to_document(), file)
 
@@ -232,6 +310,7 @@ class Sites:
 
     def _publish(self, engine: Engine) -> None:
         self._engines = {**self._engines, engine.site.id: engine}  # one reference swap: readers never lock
+        self._documents = {**self._documents, engine.site.id: engine.site}
 
     def _drop(self, engine: Engine) -> None:
         self._engines = {k: e for k, e in self._engines.items() if e is not engine}

@@ -386,10 +386,17 @@ class SiteInfo(_Model):
     landmarks: list[LandmarkInfo]
 
 
+class SiteEntry(SiteInfo):
+    """Replica mode: a site document with the replica serving it (see docs/cluster.md)."""
+
+    owner: str | None = Field(description="the replica holding its owner token, else the one its lease names")
+    alive: bool = Field(description="whether a replica serves it now (its owner token is present)")
+
+
 class SiteList(_Model):
     """Every site the service serves, and the one the routes without ``/sites/{site}`` act on."""
 
-    sites: list[SiteInfo]
+    sites: list[SiteEntry | SiteInfo]
     default: str
 
 

@@ -8,6 +8,7 @@ use case, serialise.  OpenAPI is served at ``/docs`` and ``/openapi.json``.
 
 from __future__ import annotations
 
+import asyncio
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
@@ -16,6 +17,7 @@ from fastapi import Depends, FastAPI
 from service.api import errors, openapi, routes_dashboard
 from service.api.deps import site_path
 from service.api.fast_localize import LocalizeFastPath
+from service.api.forwarding import Forwarding, replayer
 from service.api.middleware import BodyLimit, RequestMetrics
 from service.api.routes import info, localize, models, observations, sites
 from service.bootstrap import Runtime
@@ -34,6 +36,8 @@ def create_app(runtime: Runtime, *, manage_runtime: bool = True) -> FastAPI:
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         if manage_runtime:
             runtime.start()
+        if runtime.cluster is not None:  # forwarded requests replay through this app, on this loop
+            runtime.cluster.attach(replayer(app, asyncio.get_running_loop()))
         try:
             yield
         finally:
@@ -58,6 +62,13 @@ def create_app(runtime: Runtime, *, manage_runtime: bool = True) -> FastAPI:
     # added last = outermost: metrics see every answer, the 413s of the body limit included;
     # the one-query /localize shortcut sits inside the body limit (see service/api/fast_localize.py)
     app.add_middleware(LocalizeFastPath)
+    if runtime.cluster is not None:  # replica mode: a site owned elsewhere is asked of its owner
+        roots = frozenset(
+            str(getattr(r, "path", "")).split("/")[1]
+            for router in (localize.router, observations.router, models.router, info.site_router)
+            for r in router.routes
+        )
+        app.add_middleware(Forwarding, runtime=runtime, default_roots=roots)
     app.add_middleware(BodyLimit, max_bytes=runtime.settings.api.max_body_bytes)
     app.add_middleware(RequestMetrics, telemetry=runtime.telemetry)
     return app

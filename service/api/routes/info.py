@@ -49,7 +49,7 @@ async def healthz() -> dict[str, str]:
     responses={503: {"description": "not ready: the store is read-only or unavailable (the body says which)"}},
     summary="Readiness: the store answers; says whether a model is active",
 )
-def readyz(request: Request, engine: EngineDep) -> Response:
+def readyz(request: Request) -> Response:
     """200 when every site's store answers (ingest works), 503 otherwise; ``model_version`` (the default site's)
     is null until a model is active.
 
@@ -58,7 +58,9 @@ def readyz(request: Request, engine: EngineDep) -> Response:
     default one) while reads are still served; it turns 200 by itself once the
     file can be written again.
     """
-    for site in request.app.state.runtime.sites:
+    sites = request.app.state.runtime.sites
+    engine = sites.default if sites.owns(sites.settings.default_site) else None  # replica mode: maybe elsewhere
+    for site in sites:
         which = "" if site is engine else f" of site {site.site.id!r}"
         try:
             site.store.max_observation_id()
@@ -71,7 +73,7 @@ def readyz(request: Request, engine: EngineDep) -> Response:
         except StoreUnavailableError as exc:  # any other store failure means "not ready", with its reason
             reply = wire.ErrorReply(error=exc.message + which, field="store", status=503)
             return json_response(reply, status_code=503)
-    snap = engine.snapshot
+    snap = None if engine is None else engine.snapshot
     body = {"ready": True, "model_version": None if snap is None else snap.version}
     return Response(content=json.dumps(body), media_type="application/json")
 

@@ -7,7 +7,7 @@ posting the same document again is 200, another document under an existing id
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 from fastapi import APIRouter, Depends, Query, Request, Response
 from starlette.concurrency import run_in_threadpool
@@ -18,6 +18,9 @@ from service.api.deps import json_response, site_path
 from service.api.openapi import API_KEY, STORE_UNAVAILABLE
 from service.core.site import Site, parse_site_text
 from service.sites import Sites
+
+if TYPE_CHECKING:
+    from service.cluster import Cluster
 
 router = APIRouter(prefix="/sites", tags=["sites"])
 
@@ -32,11 +35,22 @@ def site_info(site: Site) -> wire.SiteInfo:
     return wire.SiteInfo.model_validate(site.to_document())
 
 
+def site_entry(site: Site, request: Request) -> wire.SiteInfo:
+    """A site's document; in replica mode with its owner and whether it is alive."""
+    cluster: Cluster | None = request.app.state.runtime.cluster
+    if cluster is None:
+        return site_info(site)
+    owner = cluster.owner_of(site.id)
+    alive = owner is not None
+    return wire.SiteEntry(**site.to_document(), owner=owner or cluster.lease_owner(site.id), alive=alive)
+
+
 @router.get("", response_model=wire.SiteList, summary="Every site, and the default one")
 def list_sites(request: Request) -> Response:
-    """The sites this service serves, in the order they were added."""
+    """The sites this service serves, in the order they were added (replica mode: each with its owner)."""
     sites = _sites(request)
-    return json_response(wire.SiteList(sites=[site_info(e.site) for e in sites], default=sites.settings.default_site))
+    entries = [site_entry(s, request) for s in sites.documents()]
+    return json_response(wire.SiteList(sites=entries, default=sites.settings.default_site))
 
 
 @router.post(
@@ -63,20 +77,27 @@ async def add_site(request: Request) -> Response:
     """Serve a new site at once (REST and zenoh), from its document; it persists in the store."""
     toml = "toml" in request.headers.get("content-type", "")
     site = parse_site_text((await request.body()).decode("utf-8", errors="replace"), toml=toml)
-    engine, created = await run_in_threadpool(_sites(request).add, site)
-    return json_response(site_info(engine.site), status_code=201 if created else 200)
+    document, created = await run_in_threadpool(_sites(request).add, site)
+    if created and request.app.state.runtime.cluster is not None:
+        request.app.state.runtime.cluster.wake()  # claim it now, not at the next tick
+    return json_response(site_info(document), status_code=201 if created else 200)
 
 
 @router.get(
     "/{site}",
-    response_model=wire.SiteInfo,
+    response_model=wire.SiteEntry | wire.SiteInfo,
     dependencies=[Depends(site_path)],
     responses={404: {"description": "no such site"}},
-    summary="One site's document",
+    summary="One site's document (replica mode: with its owner)",
 )
 def get_site(site: str, request: Request) -> Response:
     """The document of ``site``."""
-    return json_response(site_info(_sites(request).get(site).site))
+    sites = _sites(request)
+    document = sites.document(site)
+    if document is None:
+        sites.get(site)  # the 404 naming the known sites
+        raise AssertionError("unreachable")
+    return json_response(site_entry(document, request))
 
 
 @router.delete(
