@@ -44,7 +44,7 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from functools import partial
 from pathlib import Path
-from typing import TypeVar
+from typing import Any, TypeVar
 
 REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:  # run as a script: bench/ is on sys.path and bench/service.py would shadow `service`
@@ -152,21 +152,29 @@ def _serve_counted(kind: str, queries: int, workdir: Path) -> None:
     )
     if kind == "service":
         from service.core.world import paper_world
-        from service.engine import Engine
-        from service.store import Store
+        from service.sites import Sites
+        from service.telemetry import Telemetry
         from service.zenoh_node import ZenohNode
         from sim_robot.survey import survey_observations
 
-        class CountedNode(ZenohNode):
-            def _answer_localize(self, queries: list[zenoh.Query], reply_key: zenoh.KeyExpr) -> int:
-                return counted(lambda: super(CountedNode, self)._answer_localize(queries, reply_key))
-
-        engine = Engine(Store(settings.store.path), settings)
-        engine.start()
+        sites = Sites(settings, Telemetry())
+        sites.start()
+        engine = sites.default
         engine.observe_many(survey_observations(paper_world(), 20, noise_rad=0.05, seed=0, robot_id="survey"))
         engine.train(wire.TrainRequest())
-        node = CountedNode(settings.zenoh, engine).start()
-        key, stop = wire.localize_key(), node.close
+        node = ZenohNode(settings.zenoh, sites)
+        answer = node._workers._answer_localize  # the localize worker's answering of a group, counted
+
+        def counted_answer(*args: Any) -> int:
+            return counted(lambda: answer(*args))
+
+        node._workers._answer_localize = counted_answer  # type: ignore[method-assign,assignment]
+        node.start()
+        key = wire.localize_key()
+
+        def stop() -> None:
+            node.close()
+            sites.close()
     else:
         session = zenoh.open(build_config(settings.zenoh))
         queryable = session.declare_queryable(ECHO_KEY, zenoh.handlers.FifoChannel(settings.zenoh.queue_size))
