@@ -19,7 +19,7 @@ Configurations, in one run, in this order: ``sqlite`` (one process on a SQLite
 file, no replica mode: the embedded default, for comparison), ``one`` (one
 replica owning every site) and ``two`` (two replicas started together, the sites
 split between them).  For each: a ramp of ``--step-seconds`` steps, the fleet
-doubling from ``--start-robots`` until a step is not sustained, then one run of
+growing by ``--ramp-factor`` (1.5) from ``--start-robots`` until a step is not sustained, then one run of
 ``--seconds`` at the largest fleet that was.  Sustained: every published
 observation stored (0 lost), the p99 observation-to-estimate latency under 50 ms,
 and the fleet kept its schedule (at least 95 % of 10 Hz per robot).
@@ -261,7 +261,8 @@ def _drained(dep: Deployment, tag: str, before: int, published: int) -> int:
 
 
 def ramp_and_run(dep: Deployment, prefixes: list[str], args: argparse.Namespace, name: str) -> tuple[list[Step], Step]:
-    """The ramp (doubling until a step is not sustained), then the long run at the largest sustained fleet."""
+    """The ramp (growing by ``--ramp-factor`` until a step is not sustained), then the long run at the largest
+    sustained fleet."""
     steps: list[Step] = []
     robots = args.start_robots
     while robots <= args.max_robots:
@@ -270,7 +271,7 @@ def ramp_and_run(dep: Deployment, prefixes: list[str], args: argparse.Namespace,
         print(f"  {name} ramp: {_line(step)}", flush=True)
         if not step.sustained:
             break
-        robots *= 2
+        robots = max(robots + 1, round(robots * args.ramp_factor))
     good = [s.robots for s in steps if s.sustained]
     final = run_fleet(dep, prefixes, max(good) if good else args.start_robots, args.seconds, f"{name}-run")
     print(f"  {name} run:  {_line(final)}", flush=True)
@@ -296,6 +297,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--step-seconds", type=float, default=10.0, help="each ramp step")
     parser.add_argument("--start-robots", type=int, default=8, help="the ramp's first fleet")
     parser.add_argument("--max-robots", type=int, default=4096, help="the ramp stops here")
+    parser.add_argument("--ramp-factor", type=float, default=1.5, help="each ramp step's fleet over the last's")
+    parser.add_argument(
+        "--no-retrain", action="store_true", help="replicas without background retraining (graph.rebuild_every null)"
+    )
     parser.add_argument("--configs", default="sqlite,one,two", help="which configurations, in order")
     parser.add_argument("--json", action="store_true", help="also print the summary as one JSON line")
     args = parser.parse_args(argv)
@@ -304,6 +309,7 @@ def main(argv: list[str] | None = None) -> int:
     prefixes = _site_prefixes(documents)
     site_routes = ("", *(f"/sites/{doc['id']}" for doc in documents))
     results: dict[str, Step] = {}
+    retrain = {"BEARLOC_GRAPH__REBUILD_EVERY": "null"} if args.no_retrain else {}
     with tempfile.TemporaryDirectory(prefix="bearloc-fleet-") as tmp, ExitStack() as stack:
         workdir = Path(tmp)
         router_port = free_port()
@@ -314,7 +320,7 @@ def main(argv: list[str] | None = None) -> int:
         for name in configs:
             print(f"== {name}", flush=True)
             if name == "sqlite":
-                replicas: list[dict[str, str]] = [{}]  # SQLite at the deployment's --db file
+                replicas: list[dict[str, str]] = [dict(retrain)]  # SQLite at the deployment's --db file
                 count = sqlite_counter(workdir / "replica-0.db", [doc["id"] for doc in documents])
             else:
                 if cluster is None:
@@ -327,7 +333,8 @@ def main(argv: list[str] | None = None) -> int:
                 url = cluster.url()
                 n = {"one": 1, "two": 2}[name]
                 replicas = [
-                    {"BEARLOC_STORE__URL": url, "BEARLOC_CLUSTER__REPLICA_ID": chr(ord("a") + k)} for k in range(n)
+                    {"BEARLOC_STORE__URL": url, "BEARLOC_CLUSTER__REPLICA_ID": chr(ord("a") + k), **retrain}
+                    for k in range(n)
                 ]
                 count = postgres_counter(url, [doc["id"] for doc in documents])
             with _deployment(replicas, documents, router_port, workdir, count) as dep:
