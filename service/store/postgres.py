@@ -206,21 +206,26 @@ class PgConnections:
     # -- writing ----------------------------------------------------------------------
 
     def _begin(self) -> psycopg.Connection[Any]:
-        """``BEGIN`` and the schema's write lock on the writer (reconnected when it died; write lock held)."""
+        """``BEGIN`` and the schema's write lock on the writer, in one round trip (reconnected when it died; write
+        lock held)."""
         conn = self._writer
         if conn.closed:
             conn = self._writer = self._connect()
+        begin = f"BEGIN; SELECT pg_advisory_xact_lock({self._lock_key:d})"  # an int: no parameter, one round trip
         try:
-            conn.execute("BEGIN")
+            conn.execute(begin)
         except psycopg.OperationalError:
             if not conn.closed:
+                _rollback(conn)  # a lock timeout: the transaction must not stay open, aborted
                 raise
             conn = self._writer = self._connect()  # it died since the last write; nothing was sent: once more
-            conn.execute("BEGIN")
-        try:
-            conn.execute("SELECT pg_advisory_xact_lock(%s)", (self._lock_key,))
+            try:
+                conn.execute(begin)
+            except BaseException:
+                _rollback(conn)
+                raise
         except BaseException:
-            _rollback(conn)  # a lock timeout: the transaction must not stay open, aborted
+            _rollback(conn)
             raise
         return conn
 
