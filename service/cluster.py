@@ -37,6 +37,7 @@ import zenoh
 from service import wire
 from service.leases import Lease, Leases
 from service.settings import Settings
+from service.store.errors import StoreUnavailableError
 from service.zenoh_node import ZenohNode, rest_key
 from service.zenoh_replies import send
 from service.zenoh_workers import Endpoints
@@ -74,6 +75,8 @@ class Cluster:
         self._owners: dict[str, set[str]] = {}  # site -> replicas holding its owner token
         self._replicas: set[str] = set()  # replicas holding their replica token
         self._seen: dict[str, Lease] = {}  # the lease table at the last tick
+        #: why the last tick could not reach the database (``None`` after a tick that did): the no-owner 503 says it
+        self.database_error: str | None = None
         self._stop = threading.Event()
         self._wake = threading.Event()
         self._threads: list[threading.Thread] = []
@@ -181,8 +184,11 @@ class Cluster:
             wait_s = self._renew_s
             try:
                 wait_s = min(wait_s, self._tick())
-            except psycopg.Error as e:
-                log.warning("cluster: the lease database does not answer: %s", str(e).strip())
+                self.database_error = None
+            except (psycopg.Error, StoreUnavailableError) as e:  # the leases' connection, or the registry's store
+                reason = e.reason if isinstance(e, StoreUnavailableError) else str(e)
+                self.database_error = " ".join(line.strip() for line in reason.splitlines() if line.strip())
+                log.warning("cluster: the lease database does not answer: %s", self.database_error)
             except Exception:
                 log.exception("cluster: lease tick failed")
             self._wake.wait(max(wait_s, 0.01))

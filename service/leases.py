@@ -62,7 +62,8 @@ class Lease:
 
 
 class Leases:
-    """The lease table over one connection of its own (autocommit), reopened after a failure."""
+    """The lease table over one connection of its own (autocommit), reopened after a failure (at once, and the
+    statement run again, when it had died)."""
 
     def __init__(self, url: str, owner: str, lease_s: float) -> None:
         self._url = url
@@ -99,37 +100,33 @@ class Leases:
                 "(site text PRIMARY KEY, owner text NOT NULL, expires_at timestamptz NOT NULL)"
             )
 
+    def _execute(self, query: str, params: tuple[object, ...] = ()) -> psycopg.Cursor[tuple[object, ...]]:
+        """One statement; once more on a new connection when the connection had died (the server restarted while
+        it sat idle: every statement here may safely run twice).  Raises ``psycopg.Error`` otherwise."""
+        for attempt in (1, 2):
+            conn = self._connection()
+            try:
+                return conn.execute(query, params)
+            except psycopg.Error as e:
+                self._reset()
+                if attempt == 2 or not (isinstance(e, psycopg.OperationalError) and conn.closed):
+                    raise
+        raise AssertionError("unreachable")
+
     def all(self) -> dict[str, Lease]:
         """Every lease, by site.  Raises ``psycopg.Error`` when the database does not answer."""
-        try:
-            rows = (
-                self._connection()
-                .execute(f"SELECT site, owner, extract(epoch FROM expires_at - now()) FROM {_TABLE}")
-                .fetchall()
-            )
-        except psycopg.Error:
-            self._reset()
-            raise
+        rows = self._execute(f"SELECT site, owner, extract(epoch FROM expires_at - now()) FROM {_TABLE}").fetchall()
         return {str(site): Lease(str(owner), float(left)) for site, owner, left in rows}  # type: ignore[arg-type]
 
     def claim(self, site: str) -> bool:
         """Claim or renew the lease of ``site`` for ``lease_s`` seconds; whether this replica holds it now."""
-        try:
-            row = self._connection().execute(_CLAIM, (site, self.owner, self._lease_s)).fetchone()
-        except psycopg.Error:
-            self._reset()
-            raise
+        row = self._execute(_CLAIM, (site, self.owner, self._lease_s)).fetchone()
         return row is not None and row[0] == self.owner
 
     def release(self, sites: list[str]) -> None:
         """Delete this replica's leases of ``sites`` (another replica may claim them at once)."""
-        if not sites:
-            return
-        try:
-            self._connection().execute(f"DELETE FROM {_TABLE} WHERE owner = %s AND site = ANY(%s)", (self.owner, sites))
-        except psycopg.Error:
-            self._reset()
-            raise
+        if sites:
+            self._execute(f"DELETE FROM {_TABLE} WHERE owner = %s AND site = ANY(%s)", (self.owner, sites))
 
     def close(self) -> None:
         self._reset()

@@ -10,7 +10,8 @@ string, headers in a JSON attachment; the raw body as payload) is a zenoh
 ``get`` on ``P/sites/{site}/rest``; the owner replays it through its own app
 (:func:`replayer`: in process, ``httpx.ASGITransport`` on its event loop) and
 the answer (status, headers, body) is returned unchanged.  A site with no live
-owner after about a second is 503 naming it (``loc: ["path", "site"]``).  The
+owner after about a second is 503 naming it (``loc: ["path", "site"]``; and the database's reason when
+this replica cannot reach it: the owners fenced themselves off).  The
 caller's ``Authorization`` / ``X-API-Key`` headers travel with the request, so
 the owner checks the key itself.
 """
@@ -109,6 +110,8 @@ async def _no_owner(site: str, cluster: Cluster, scope: Scope, receive: Receive,
     """503 naming the site (and the replica its lease last named)."""
     last = cluster.lease_owner(site)
     msg = f"site {site!r} has no live owner right now" + (f" (its lease names replica {last!r})" if last else "")
+    if cluster.database_error is not None:  # the owners fenced themselves off: say why
+        msg += f"; replica {cluster.replica_id!r} cannot reach the database: {cluster.database_error}"
     response = ErrorResponse(detail(["path", "site"], msg, "no_owner"), status_code=503, headers={"Retry-After": "1"})
     await response(scope, receive, send)
 

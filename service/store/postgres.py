@@ -36,10 +36,13 @@ Failures: every ``psycopg.Error`` leaves this module as
 :class:`StoreUnavailableError` with the server's (or libpq's) message as the
 reason: the server down or unreachable, a refused statement, a lock timeout.
 A connection that died (the server restarted) is replaced on next use: a read
-is retried once on a new connection, a write only when it failed at its
-``BEGIN`` (nothing was sent yet); so writes resume by themselves once the server
-is back, without restarting the service.  The store cannot be opened while the
-server is unreachable (:class:`StoreOpenError`, the service does not start).
+is retried once on a newly opened connection (never another idle one, which
+died with it), a write only when it failed at its
+``BEGIN`` (nothing was sent yet), and a writer a failed write left unusable (in a
+transaction, or in pipeline mode: lost during an ``executemany``) is closed; so
+writes resume by themselves once the server is back, without restarting the
+service.  The store cannot be opened while the server is unreachable
+(:class:`StoreOpenError`, the service does not start).
 
 Read-only mode, the nearest thing to SQLite's unwritable file: a server that
 refuses writes (a hot standby, ``default_transaction_read_only``; SQLSTATE
@@ -70,6 +73,7 @@ from service.store.schema import SCHEMA_VERSION
 __all__ = ["MAIN_SCHEMA", "PgConnections", "describe", "drop_schema", "site_schema"]
 
 log = logging.getLogger("service.store")
+_IDLE = psycopg.pq.TransactionStatus.IDLE
 
 #: read connections kept open while idle, per store
 MAX_IDLE_READERS = 8
@@ -180,7 +184,7 @@ class PgConnections:
         for attempt in (1, 2):
             conn = None
             try:
-                conn = self._take()
+                conn = self._take() if attempt == 1 else self._connect()  # not another idle one: dead as well
                 cur = conn.execute(_pg(query), params)
                 return cur.fetchone() if one else cur.fetchall()
             except psycopg.OperationalError as exc:
@@ -254,6 +258,9 @@ class PgConnections:
                 raise StoreReadOnlyError(self.location, _reason(exc)) from exc
             except psycopg.Error as exc:
                 self._write_failure = f"{type(exc).__name__}: {_reason(exc)}"
+                w = self._writer  # lost mid-pipeline (executemany), it stays in pipeline mode, refusing all: a new one
+                if not w.closed and (w.pgconn.pipeline_status or w.info.transaction_status != _IDLE):
+                    w.close()
                 raise StoreUnavailableError(_reason(exc)) from exc
             self._write_failure = None
 
@@ -402,7 +409,7 @@ def _pg(query: str) -> str:
 
 def _rollback(conn: psycopg.Connection[Any]) -> None:
     """Roll back an open transaction; never masks the real error (the connection may be gone)."""
-    if not conn.closed and conn.info.transaction_status != psycopg.pq.TransactionStatus.IDLE:
+    if not conn.closed and conn.info.transaction_status != _IDLE:
         with suppress(psycopg.Error):
             conn.execute("ROLLBACK")
 

@@ -162,3 +162,20 @@ def test_a_server_that_refuses_writes_puts_the_store_in_read_only_mode_and_back(
     finally:
         admin.close()
         store.close()
+
+
+def test_a_read_after_a_server_restart_succeeds_though_every_idle_connection_died(
+    pg_cluster: Cluster, pg_url: str
+) -> None:
+    conns = store_postgres.PgConnections(
+        pg_url, schema="restart", synchronous="NORMAL", busy_timeout_ms=1000, probe_every_s=1.0
+    )
+    try:
+        idle = [conns._take() for _ in range(3)]  # three readers at once, then idle: all die with the server
+        for conn in idle:
+            conns._give(conn)
+        pg_cluster.stop()
+        pg_cluster.start()
+        assert conns.fetchone("SELECT 1") == (1,)  # the retry opens a new connection, not the next dead one
+    finally:
+        conns.close()
