@@ -38,7 +38,7 @@ from service import wire
 from service.leases import Lease, Leases
 from service.settings import Settings
 from service.store.errors import StoreUnavailableError
-from service.zenoh_node import ZenohNode, rest_key
+from service.zenoh_node import ZenohNode
 from service.zenoh_replies import send
 from service.zenoh_workers import Endpoints
 
@@ -92,11 +92,11 @@ class Cluster:
         session = self._node.session
         assert session is not None, "start the zenoh node first"
         ends = self._endpoints = Endpoints(session, 1000)
-        owners = ends.liveliness_subscriber(f"{self._prefix}/sites/*/owner/*")
-        replicas = ends.liveliness_subscriber(f"{self._prefix}/cluster/replicas/*")
+        owners = ends.liveliness_subscriber(wire.owner_wildcard(self._prefix))
+        replicas = ends.liveliness_subscriber(wire.replica_key("*", self._prefix))
         ends.spawn("cluster-owners", self._watch, owners, True)
         ends.spawn("cluster-replicas", self._watch, replicas, False)
-        ends.token(f"{self._prefix}/cluster/replicas/{self.replica_id}")
+        ends.token(wire.replica_key(self.replica_id, self._prefix))
         for name, target in (("cluster-leases", self._loop), ("cluster-fence", self._fence)):
             thread = threading.Thread(target=target, name=name, daemon=True)
             thread.start()
@@ -271,7 +271,7 @@ class Cluster:
         if rest is None or site is None:
             send(query, wire.ErrorReply(error="this replica's REST app is not running", status=503), query.key_expr)
             return
-        rest(query, zenoh.KeyExpr(rest_key(site, self._prefix)))
+        rest(query, zenoh.KeyExpr(wire.rest_key(site, self._prefix)))
 
     def forward(self, site: str, request: bytes, body: bytes) -> Answer | None:
         """Ask ``site``'s owner to answer a REST request (``request``: the JSON header of forwarding); its answer,
@@ -279,7 +279,9 @@ class Cluster:
         session = self._node.session
         if session is None:
             return None
-        replies = session.get(rest_key(site, self._prefix), payload=body, attachment=request, timeout=FORWARD_TIMEOUT_S)
+        replies = session.get(
+            wire.rest_key(site, self._prefix), payload=body, attachment=request, timeout=FORWARD_TIMEOUT_S
+        )
         for reply in replies:
             if reply.ok is None or reply.ok.attachment is None:
                 continue

@@ -47,6 +47,10 @@ from service.wire_keys import localize_key as localize_key
 from service.wire_keys import models_key as models_key
 from service.wire_keys import observation_key as observation_key
 from service.wire_keys import observation_wildcard as observation_wildcard
+from service.wire_keys import owner_key as owner_key
+from service.wire_keys import owner_wildcard as owner_wildcard
+from service.wire_keys import replica_key as replica_key
+from service.wire_keys import rest_key as rest_key
 from service.wire_keys import robot_id_from_key as robot_id_from_key
 from service.wire_keys import robot_liveliness_key as robot_liveliness_key
 from service.wire_keys import robot_liveliness_wildcard as robot_liveliness_wildcard

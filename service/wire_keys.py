@@ -74,3 +74,26 @@ def site_from_key(key: str, prefix: str = DEFAULT_PREFIX) -> str | None:
     if rest.startswith("sites/"):
         return rest.split("/", 2)[1]
     return None
+
+
+# replica mode (docs/cluster.md)
+
+
+def rest_key(site: str, prefix: str = DEFAULT_PREFIX) -> str:
+    """The queryable an owner declares for REST requests forwarded to one of its sites."""
+    return f"{site_prefix(site, prefix)}/rest"
+
+
+def owner_key(site: str, owner: str, prefix: str = DEFAULT_PREFIX) -> str:
+    """The liveliness token of a site's owner (``owner``: its ``cluster.replica_id``)."""
+    return f"{site_prefix(site, prefix)}/owner/{owner}"
+
+
+def owner_wildcard(prefix: str = DEFAULT_PREFIX) -> str:
+    """Key expression matching every site's owner tokens."""
+    return owner_key("*", "*", prefix)
+
+
+def replica_key(replica: str, prefix: str = DEFAULT_PREFIX) -> str:
+    """The liveliness token a replica declares while it runs."""
+    return f"{prefix}/cluster/replicas/{replica}"

@@ -174,8 +174,8 @@ class ZenohNode:
                     robots = ends.liveliness_subscriber(wire.robot_liveliness_wildcard(prefix))
                     ends.spawn(f"zenoh-liveliness{suffix}", w.liveliness_loop, robots)
                     self._declare_queryables(ends, prefix, (scope_site, None), suffix)
-                ends.spawn(f"zenoh-rest-{site}", _rest_loop, ends.queryable(rest_key(site, self._prefix)), rest)
-                ends.token(owner_key(site, owner, self._prefix))
+                ends.spawn(f"zenoh-rest-{site}", _rest_loop, ends.queryable(wire.rest_key(site, self._prefix)), rest)
+                ends.token(wire.owner_key(site, owner, self._prefix))
             except BaseException:
                 ends.close()
                 raise
@@ -230,16 +230,6 @@ class ZenohNode:
     def _drop(self, key: str, rejected: RejectedInputError) -> None:
         self._telemetry.count_bad_sample(SOURCE, rejected.reason)
         self._log_drop(key, rejected)
-
-
-def rest_key(site: str, prefix: str) -> str:
-    """The queryable an owner declares for REST requests forwarded to one of its sites."""
-    return f"{wire.site_prefix(site, prefix)}/rest"
-
-
-def owner_key(site: str, owner: str, prefix: str) -> str:
-    """The liveliness token of a site's owner (``owner``: its ``cluster.replica_id``)."""
-    return f"{wire.site_prefix(site, prefix)}/owner/{owner}"
 
 
 def _rest_loop(channel: zenoh.handlers.Handler[zenoh.Query], rest: Callable[[zenoh.Query], None]) -> None:
