@@ -23,6 +23,16 @@ def site_engine(request: Request) -> Engine:
     return engine
 
 
+def known_site(request: Request) -> str:
+    """The path's site id, known to this service (in replica mode: owned here or elsewhere); NotFoundError (404)
+    naming an unknown one, before any check of the id's form (as :func:`get_engine` does)."""
+    site: str = request.path_params["site"]
+    sites = request.app.state.runtime.sites
+    if sites.document(site) is None:
+        sites.get(site)  # raises the NotFoundError that names the unknown site
+    return site
+
+
 def site_path(site: Annotated[str, Path(pattern=ID_PATTERN, description="site id")]) -> None:
     """The ``{site}`` path parameter of the site-scoped routes (checked, documented; read by :func:`get_engine`)."""
 

@@ -4,16 +4,19 @@
 the site of a request: ``/sites/{site}/...`` (and ``DELETE /sites/{site}``), or
 the default site for its routes without the prefix (``/localize``,
 ``/models``...).  ``GET /sites``, ``GET /sites/{site}``, ``/healthz``,
-``/readyz``, ``/metrics``, the dashboard and its event streams are answered
-locally.  When another replica owns the site, the request (method, path, query
-string, headers in a JSON attachment; the raw body as payload) is a zenoh
-``get`` on ``P/sites/{site}/rest``; the owner replays it through its own app
+``/readyz``, ``/metrics``, the dashboard page and its event streams are answered
+locally (a stream of a site owned elsewhere relays the owner's state documents,
+``GET /sites/{site}/dashboard/state`` sent through :func:`owner_get`).
+
+When another replica owns the site, the request (method, path, query string,
+headers in a JSON attachment; the raw body as payload) is a zenoh ``get`` on
+``P/sites/{site}/rest``; the owner replays it through its own app
 (:func:`replayer`: in process, ``httpx.ASGITransport`` on its event loop) and
 the answer (status, headers, body) is returned unchanged.  A site with no live
-owner after about a second is 503 naming it (``loc: ["path", "site"]``; and the database's reason when
-this replica cannot reach it: the owners fenced themselves off).  The
-caller's ``Authorization`` / ``X-API-Key`` headers travel with the request, so
-the owner checks the key itself.
+owner after about a second is 503 naming it (``loc: ["path", "site"]``; and the
+database's reason when this replica cannot reach it: the owners fenced
+themselves off).  The caller's ``Authorization`` / ``X-API-Key`` headers travel
+with the request, so the owner checks the key itself.
 """
 
 from __future__ import annotations
@@ -80,13 +83,14 @@ class Forwarding:
         answer = None
         if owner is not None:
             body = await _body(receive)
-            request = {
-                "method": scope["method"],
-                "path": scope.get("raw_path", scope["path"].encode()).decode("latin-1"),
-                "query": scope["query_string"].decode("latin-1"),
-                "headers": [[k, v] for k, v in headers if k.lower() not in _HOP] + [[FORWARDED, cluster.replica_id]],
-            }
-            answer = await to_thread.run_sync(cluster.forward, site, json.dumps(request).encode(), body)
+            request = forwarded_request(
+                cluster,
+                scope["method"],
+                scope.get("raw_path", scope["path"].encode()).decode("latin-1"),
+                scope["query_string"].decode("latin-1"),
+                [(k, v) for k, v in headers if k.lower() not in _HOP],
+            )
+            answer = await to_thread.run_sync(cluster.forward, site, request, body)
         if answer is None:
             await _no_owner(site, cluster, scope, receive, send)
             return
@@ -95,6 +99,21 @@ class Forwarding:
         raw.append((b"content-length", str(len(content)).encode()))
         await send({"type": "http.response.start", "status": status, "headers": raw})
         await send({"type": "http.response.body", "body": content})
+
+
+def forwarded_request(cluster: Cluster, method: str, path: str, query: str, headers: list[tuple[str, str]]) -> bytes:
+    """The JSON header of a forwarded request (what :func:`replayer` reads), marked as forwarded by this replica."""
+    marked = [[k, v] for k, v in headers] + [[FORWARDED, cluster.replica_id]]
+    return json.dumps({"method": method, "path": path, "query": query, "headers": marked}).encode()
+
+
+def owner_get(cluster: Cluster, site: str, path: str) -> tuple[int, bytes] | None:
+    """``GET path`` answered by ``site``'s owner: ``(status, body)``, or ``None`` when the site has no live owner
+    within :data:`OWNER_WAIT_S` or it did not answer.  Blocking (run it in a worker thread)."""
+    if cluster.wait_owner(site, OWNER_WAIT_S) is None:
+        return None
+    answer = cluster.forward(site, forwarded_request(cluster, "GET", path, "", []), b"")
+    return None if answer is None else (answer[0], answer[2])
 
 
 async def _body(receive: Receive) -> bytes:

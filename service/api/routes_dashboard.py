@@ -25,6 +25,10 @@ Where the data comes from, without touching the use cases:
 * coverage: the active snapshot's ``classifier.usable_`` (cells with too few
   samples to be predicted), read at each refresh since online updates change it.
 
+In replica mode a replica serves the page and the streams of every site: a
+stream of a site another replica owns relays that owner's state documents
+(``GET /sites/{site}/dashboard/state``, forwarded like any site route).
+
 Each stream ends after :data:`STREAM_MAX_S` seconds with a ``retry`` hint, and
 the browser's ``EventSource`` reconnects at once: uvicorn waits for open
 responses before it shuts down, so an endless stream would stall Ctrl-C.
@@ -38,18 +42,20 @@ import math
 import threading
 import time
 from collections import deque
-from collections.abc import AsyncIterator, Sequence
+from collections.abc import AsyncIterator, Awaitable, Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Any
 
 import numpy as np
+from anyio import to_thread
 from fastapi import APIRouter, Depends, HTTPException, Request, Response
 from fastapi.responses import FileResponse, StreamingResponse
 from starlette.concurrency import run_in_threadpool
 
 from service import wire
-from service.api.deps import get_engine, site_path
+from service.api.deps import get_engine, known_site, site_path
+from service.api.forwarding import owner_get
 from service.core.errors import BearlocError
 from service.engine import Engine
 from service.localize import Answer, EstimateFields
@@ -336,8 +342,7 @@ async def events(request: Request) -> Response:
     parameter would have the REST fuzzer open one stream per malformed query string it makes up.
     ``/sites/{site}/events`` is the same stream with a declared (path) parameter.
     """
-    engine: Engine = request.app.state.runtime.sites.get(request.query_params.get("site"))
-    return _stream(request, hub_for(request, engine))
+    return _site_stream(request, request.query_params.get("site"))
 
 
 @router.get(
@@ -347,25 +352,62 @@ async def events(request: Request) -> Response:
     response_class=StreamingResponse,
     responses={200: {"content": {"text/event-stream": {}}}, 404: {"description": "no such site"}},
 )
-async def site_events(request: Request, engine: EngineDep) -> Response:
+async def site_events(request: Request, site: Annotated[str, Depends(known_site)]) -> Response:
     """The ``state`` events of ``{site}``: :func:`events` with the site in the path."""
-    return _stream(request, hub_for(request, engine))
+    return _site_stream(request, site)
 
 
-def _stream(request: Request, hub: DashboardHub) -> StreamingResponse:
-    """The event stream of one hub: a ``retry`` hint, then each new state document, for at most STREAM_MAX_S."""
+@router.get(
+    "/sites/{site}/dashboard/state",
+    dependencies=[Depends(site_path)],
+    summary="The site's current dashboard state document (what a state event carries), as JSON",
+    responses={404: {"description": "no such site"}},
+)
+async def site_state(request: Request, engine: EngineDep) -> Response:
+    """The newest ``state`` document of ``{site}`` (refreshed first).  In replica mode a replica that does not own
+    the site forwards this to the owner, and relays these documents as its own event stream."""
+    hub = hub_for(request, engine)
+    await run_in_threadpool(hub.refresh)
+    return Response(content=hub.encoded()[1] or "null", media_type="application/json")
+
+
+def _site_stream(request: Request, site: str | None) -> StreamingResponse:
+    """The event stream of ``site`` (``None``: the default site): from its hub where this process serves it, else
+    (replica mode) the owner's state documents relayed through :func:`owner_get`, polled every TICK_S."""
+    runtime = request.app.state.runtime
+    sites, cluster = runtime.sites, runtime.cluster
+    site_id = runtime.settings.default_site if site is None else site
+    if cluster is not None and not sites.owns(site_id) and sites.document(site_id) is not None:
+        path = f"/sites/{site_id}/dashboard/state"
+
+        async def relayed() -> str:
+            answer = await to_thread.run_sync(owner_get, cluster, site_id, path)
+            return answer[1].decode() if answer is not None and answer[0] == 200 else ""
+
+        return _stream(request, relayed)
+    hub = hub_for(request, sites.get(site))
+
+    async def local() -> str:
+        await run_in_threadpool(hub.refresh)
+        return hub.encoded()[1]
+
+    return _stream(request, local)
+
+
+def _stream(request: Request, state: Callable[[], Awaitable[str]]) -> StreamingResponse:
+    """An event stream: a ``retry`` hint, then each new state document ``state()`` gives (``""``: none now), for at
+    most STREAM_MAX_S.  A document is new when its text differs from the last one sent (each carries its time)."""
 
     async def stream() -> AsyncIterator[str]:
         yield f"retry: {RETRY_MS}\n\n"
-        sent = -1
+        sent = ""
         ends = time.monotonic() + STREAM_MAX_S
         while time.monotonic() < ends:
             if await request.is_disconnected():
                 return
-            await run_in_threadpool(hub.refresh)
-            version, text = hub.encoded()
-            if version != sent and text:
-                sent = version
+            text = await state()
+            if text and text != sent:
+                sent = text
                 yield f"event: state\ndata: {text}\n\n"
             await asyncio.sleep(TICK_S)
 

@@ -14,6 +14,7 @@ import zenoh
 
 from client.local import wait_healthy
 from tests.api.servers import survey
+from tests.api.test_dashboard_events import first_state
 from tests.cluster.conftest import SITES, Replica, balanced, listed, owners, wait_for
 from tests.site_data import lab_survey
 
@@ -179,3 +180,30 @@ def test_replica_mode_without_a_database_url_refuses_to_start_with_one_line(tmp_
     (line,) = done.stderr.strip().splitlines()
     assert line.startswith("bearloc serve: invalid settings: ")
     assert line.endswith("cluster.replica_id needs store.url: replicas share one PostgreSQL database")
+
+
+def test_the_dashboard_streams_every_site_from_either_replica(replicas: Any, pg_url: str) -> None:
+    """The page's stream of a site owned by the other replica relays the owner's state: its robots and model."""
+    a, b = _start_pair(replicas, pg_url)
+    by_id = {"a": a, "b": b}
+    _train(a, "lab")
+    owner_id = owners(pg_url)["lab"]
+    owner, other = by_id[owner_id], by_id["b" if owner_id == "a" else "a"]
+    with other.client() as c:  # a robot of the lab, through the replica that does not own it
+        obs = [dict(o, robot_id="dash", t=float(i)) for i, o in enumerate(lab_survey(1)[:5])]
+        assert c.post("/sites/lab/observations", json={"observations": obs}).status_code == 202
+    for replica in (owner, other):
+        for path in ("/sites/lab/events", "/events?site=lab"):
+            with replica.client() as c:
+
+                def shows_the_robot(path: str = path, c: httpx.Client = c) -> dict[str, Any] | None:
+                    doc = first_state(c, path)
+                    return doc if any(r["robot_id"] == "dash" for r in doc["robots"]) else None
+
+                doc = wait_for(shows_the_robot, f"{path} on {replica.replica_id} shows the lab's robot")
+                assert doc["site"] == "lab" and doc["model"]["active"] and doc["model"]["version"] >= 1
+    with owner.client() as c:  # the state document itself, from either replica, is the owner's
+        direct = c.get("/sites/lab/dashboard/state").json()
+    relayed = httpx.get(other.base_url + "/sites/lab/dashboard/state", timeout=30).json()
+    assert relayed["site"] == direct["site"] == "lab" and relayed["n_robots"] == direct["n_robots"] >= 1
+    assert httpx.get(other.base_url + "/sites/nowhere/events", timeout=30).status_code == 404
