@@ -68,7 +68,11 @@ def create_app(runtime: Runtime, *, manage_runtime: bool = True) -> FastAPI:
             for router in (localize.router, observations.router, models.router, info.site_router)
             for r in router.routes
         )
-        app.add_middleware(Forwarding, runtime=runtime, default_roots=roots)
+
+        def templates() -> list[str]:  # read on the first forwarded request, once every route is in
+            return list(app.openapi()["paths"])
+
+        app.add_middleware(Forwarding, runtime=runtime, default_roots=roots, templates=templates)
     app.add_middleware(BodyLimit, max_bytes=runtime.settings.api.max_body_bytes)
     app.add_middleware(RequestMetrics, telemetry=runtime.telemetry)
     return app

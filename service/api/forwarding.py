@@ -24,16 +24,19 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import re
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 import httpx
 import zenoh
 from anyio import to_thread
+from starlette.routing import compile_path
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from service import wire
 from service.api.errors import ErrorResponse, detail
+from service.api.middleware import ROUTE_TEMPLATE
 from service.zenoh_replies import send
 
 if TYPE_CHECKING:
@@ -55,10 +58,28 @@ _HOP = frozenset(
 class Forwarding:
     """Send the requests of sites owned elsewhere to their owners (see the module docstring)."""
 
-    def __init__(self, app: ASGIApp, runtime: Runtime, default_roots: frozenset[str]) -> None:
+    def __init__(
+        self,
+        app: ASGIApp,
+        runtime: Runtime,
+        default_roots: frozenset[str],
+        templates: Callable[[], list[str]] = list,
+    ) -> None:
         self.app = app
         self.runtime = runtime
         self.default_roots = default_roots  # first path segments of the default site's routes
+        self._templates = templates  # the app's route templates (its OpenAPI paths), read on first use
+        self._compiled: list[tuple[re.Pattern[str], str]] | None = None
+
+    def template_of(self, path: str) -> str | None:
+        """The route template a path matches (``/sites/{site}/localize``), to count a forwarded request under it as
+        when it is answered here; ``None`` when none does."""
+        if self._compiled is None:
+            self._compiled = [(compile_path(t)[0], t) for t in self._templates()]
+        for pattern, template in self._compiled:
+            if pattern.match(path):
+                return template
+        return None
 
     def site_of(self, path: str, method: str) -> str | None:
         """The site a request acts on, or ``None`` for a request answered here whatever the owners."""
@@ -77,6 +98,7 @@ class Forwarding:
         if site is None or cluster is None or sites.owns(site) or sites.document(site) is None:
             await self.app(scope, receive, send)  # here, or an unknown site's 404
             return
+        scope[ROUTE_TEMPLATE] = self.template_of(scope["path"])  # counted under it, as when answered here
         headers = [(k.decode("latin-1"), v.decode("latin-1")) for k, v in scope["headers"]]
         forwarded = any(k.lower() == FORWARDED for k, _ in headers)
         owner = None if forwarded else await to_thread.run_sync(cluster.wait_owner, site, OWNER_WAIT_S)

@@ -80,6 +80,10 @@ class BodyLimit:
 DOC_PATHS = frozenset({"/docs", "/docs/oauth2-redirect", "/redoc", "/openapi.json"})
 
 
+#: the scope key naming the route template of a request answered without routing (forwarded to another replica)
+ROUTE_TEMPLATE = "bearloc.route_template"
+
+
 class RequestMetrics:
     """Count and time every HTTP request by route template, method and status."""
 
@@ -104,5 +108,9 @@ class RequestMetrics:
             await self.app(scope, receive, recording_send)
         finally:
             route: Any = scope.get("route")
-            template = getattr(route, "path", None) or (scope["path"] if scope["path"] in DOC_PATHS else "unmatched")
+            template = (
+                getattr(route, "path", None)
+                or scope.get(ROUTE_TEMPLATE)  # a request forwarded to its site's owner (service.api.forwarding)
+                or (scope["path"] if scope["path"] in DOC_PATHS else "unmatched")
+            )
             self.telemetry.observe_request(template, scope["method"], status, time.perf_counter() - started)

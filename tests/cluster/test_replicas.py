@@ -65,6 +65,11 @@ def test_rest_on_a_non_owner_answers_as_the_owner_and_stores_writes_once(replica
         forwarded = httpx.request(method, other.base_url + path, json=body, timeout=30)
         assert (forwarded.status_code, forwarded.content) == (direct.status_code, direct.content), path
         assert forwarded.headers["content-type"] == direct.headers["content-type"]
+    metrics = httpx.get(other.base_url + "/metrics", timeout=30).text  # forwarded requests under their routes
+    counted = [line for line in metrics.splitlines() if line.startswith("bearloc_http_requests_total{")]
+    for route, status in [("/sites/{site}/localize", 200), ("/localize", 200), ("/sites/{site}/localize", 422)]:
+        assert f'{{method="POST",route="{route}",status="{status}"}} 1.0' in "\n".join(counted), counted
+    assert not any('route="unmatched"' in line for line in counted), counted
     before = httpx.get(owner.base_url + "/sites/paper/observations", params={"robot": "fw"}).json()["observations"]
     obs = [dict(o, robot_id="fw", t=1000.0 + i) for i, o in enumerate(survey(1))]
     r = httpx.post(other.base_url + "/sites/paper/observations", json={"observations": obs}, timeout=30)

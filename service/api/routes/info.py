@@ -84,6 +84,7 @@ def readyz(request: Request) -> Response:
     response_class=Response,
     responses={200: {"content": {CONTENT_TYPE.split(";")[0]: {"schema": {"type": "string"}}}}},
 )
-def metrics(engine: EngineDep) -> Response:
-    """Requests and latency by route, observations ingested, bad samples dropped, model version."""
-    return Response(content=engine.telemetry.render(), media_type=CONTENT_TYPE)
+def metrics(request: Request) -> Response:
+    """Requests and latency by route, observations ingested, bad samples dropped, model version: the process's
+    metrics, whichever sites it serves (in replica mode it may own none)."""
+    return Response(content=request.app.state.runtime.telemetry.render(), media_type=CONTENT_TYPE)
