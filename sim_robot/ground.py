@@ -85,7 +85,8 @@ def fetch_site(url: str, site_id: str | None) -> Site:
     with HttpClient(url) as http:
         if site_id is None:
             return site_of_world_info(http.world())
-        return Site.from_document(http.site_info(site_id).model_dump())
+        # the document's keys only: a replica adds who owns the site (``owner``, ``alive``), no part of a document
+        return Site.from_document(http.site_info(site_id).model_dump(include=set(wire.SiteInfo.model_fields)))
 
 
 def resolve_ground(
