@@ -135,3 +135,37 @@ def test_the_image_build_compiles_the_kernels_into_the_cache_the_service_then_lo
     )
     hits_misses = [tuple(map(int, line.split())) for line in out.stdout.splitlines()]
     assert hits_misses == [(1, 0)], out.stdout  # every signature loaded from the cache, none compiled
+
+
+@pytest.mark.skipif(
+    shutil.which("docker-compose") is None,
+    reason="docker-compose binary not installed (apt-get install docker-compose)",
+)
+def test_docker_compose_config_accepts_the_replicas_file() -> None:
+    """The scaled file: PostgreSQL, the router, two replicas with distinct ids on one database (one builds the
+    image, the other runs it), each published on its own host port; everything that uses the image builds it or
+    says ``pull_policy: never``."""
+    out = subprocess.run(
+        ["docker-compose", "-f", str(DOCKER / "compose.replicas.yaml"), "config"],
+        capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    services = yaml.safe_load(out.stdout)["services"]
+    assert {"router", "postgres", "replica-a", "replica-b", "trainer"} <= set(services)
+    envs = [services[name]["environment"] for name in ("replica-a", "replica-b")]
+    assert [e["BEARLOC_CLUSTER__REPLICA_ID"] for e in envs] == ["a", "b"]
+    assert envs[0]["BEARLOC_STORE__URL"] == envs[1]["BEARLOC_STORE__URL"]
+    assert (
+        envs[0]["BEARLOC_STORE__URL"].startswith("postgresql://bearloc:")
+        and "@postgres:5432/" in envs[0]["BEARLOC_STORE__URL"]
+    )
+    for e in envs:
+        assert e["BEARLOC_ZENOH__CONNECT"] == '["tcp/router:7447"]' and e["BEARLOC_ZENOH__MODE"] == "client"
+        assert json.loads(e["BEARLOC_SITES"]) == ["/etc/bearloc/sites/lab.json"]
+    published = [str(p["published"]) if isinstance(p, dict) else p.split(":")[-2] for n in ("replica-a", "replica-b")
+                 for p in services[n]["ports"]]  # fmt: skip
+    assert published == ["8000", "8001"]
+    for name, svc in services.items():
+        if svc.get("image") == "bearloc:latest":
+            assert "build" in svc or svc.get("pull_policy") == "never", name
+    assert services["replica-a"]["depends_on"]["postgres"]["condition"] == "service_healthy"
