@@ -19,8 +19,12 @@ Configurations, in one run, in this order: ``sqlite`` (one process on a SQLite
 file, no replica mode: the embedded default, for comparison), ``one`` (one
 replica owning every site) and ``two`` (two replicas started together, the sites
 split between them).  For each: a ramp of ``--step-seconds`` steps, the fleet
-growing by ``--ramp-factor`` (1.5) from ``--start-robots`` until a step is not sustained, then one run of
-``--seconds`` at the largest fleet that was.  Sustained: every published
+growing by ``--ramp-factor`` (1.5) from ``--start-robots`` until a step is not sustained, ``--refine`` (2)
+steps between the last sustained fleet and the first that was not (each at their geometric mean, so the
+ratio of two configurations is not a power of the ramp factor), then one run of ``--seconds`` at the largest
+fleet that was.  ``--synchronous`` (``FULL``, the store's default) sets ``store.synchronous`` everywhere:
+with PostgreSQL ``FULL`` is ``synchronous_commit = on`` (each commit waits for the WAL's fsync), ``NORMAL``
+is ``off`` (a replica's crash loses nothing, the database server's crash the last commits).  Sustained: every published
 observation stored (0 lost), the p99 observation-to-estimate latency under 50 ms,
 and the fleet kept its schedule (at least 95 % of 10 Hz per robot).
 
@@ -32,14 +36,15 @@ each replica's CPU (per cent of one core).  ``--json`` prints
 Targets (issue 24): ``two`` at least 1.6x the observations/s of ``one``, p99 under
 50 ms at that load, 0 lost.
 
-``python -m bench.fleet [--sites 8] [--seconds 60] [--step-seconds 10] [--start-robots 8]
-[--configs sqlite,one,two] [--json]``
+``python -m bench.fleet [--sites 8] [--seconds 60] [--step-seconds 10] [--start-robots 8] [--refine 2]
+[--synchronous FULL|NORMAL] [--no-retrain] [--configs sqlite,one,two] [--json]``
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import tempfile
@@ -273,6 +278,17 @@ def ramp_and_run(dep: Deployment, prefixes: list[str], args: argparse.Namespace,
             break
         robots = max(robots + 1, round(robots * args.ramp_factor))
     good = [s.robots for s in steps if s.sustained]
+    if good and not steps[-1].sustained:  # between the last sustained fleet and the first that was not
+        low, high = max(good), steps[-1].robots
+        for _ in range(args.refine):
+            mid = round(math.sqrt(low * high))
+            if mid in (low, high):
+                break
+            step = run_fleet(dep, prefixes, mid, args.step_seconds, f"{name}-refine{len(steps)}")
+            steps.append(step)
+            print(f"  {name} refine: {_line(step)}", flush=True)
+            low, high = (mid, high) if step.sustained else (low, mid)
+        good.append(low)
     final = run_fleet(dep, prefixes, max(good) if good else args.start_robots, args.seconds, f"{name}-run")
     print(f"  {name} run:  {_line(final)}", flush=True)
     return steps, final
@@ -299,6 +315,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-robots", type=int, default=4096, help="the ramp stops here")
     parser.add_argument("--ramp-factor", type=float, default=1.5, help="each ramp step's fleet over the last's")
     parser.add_argument(
+        "--refine", type=int, default=2, help="steps between the last sustained fleet and the first not (geometric)"
+    )
+    parser.add_argument(
+        "--synchronous",
+        choices=["FULL", "NORMAL"],
+        default="FULL",
+        help="store.synchronous of every configuration (PostgreSQL: synchronous_commit on / off)",
+    )
+    parser.add_argument(
         "--no-retrain", action="store_true", help="replicas without background retraining (graph.rebuild_every null)"
     )
     parser.add_argument("--configs", default="sqlite,one,two", help="which configurations, in order")
@@ -310,6 +335,7 @@ def main(argv: list[str] | None = None) -> int:
     site_routes = ("", *(f"/sites/{doc['id']}" for doc in documents))
     results: dict[str, Step] = {}
     retrain = {"BEARLOC_GRAPH__REBUILD_EVERY": "null"} if args.no_retrain else {}
+    retrain["BEARLOC_STORE__SYNCHRONOUS"] = args.synchronous
     with tempfile.TemporaryDirectory(prefix="bearloc-fleet-") as tmp, ExitStack() as stack:
         workdir = Path(tmp)
         router_port = free_port()
