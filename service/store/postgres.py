@@ -128,8 +128,18 @@ class PgConnections:
         self._probed_at = time.monotonic()
         try:
             self._writer = self._connect(create=True)
+            encoding = self._writer.execute("SHOW server_encoding").fetchone()
         except psycopg.Error as exc:
             raise StoreOpenError(self.location, _reason(exc)) from exc
+        name = encoding[0] if encoding else "unknown"
+        name = name.decode() if isinstance(name, bytes) else str(name)
+        if name.upper() != "UTF8":
+            self._writer.close()  # SQL_ASCII (initdb without a locale): psycopg reads its text as bytes
+            raise StoreOpenError(
+                self.location,
+                f"the database's encoding is {name}; bearloc needs a UTF8 database "
+                "(CREATE DATABASE ... ENCODING 'UTF8' TEMPLATE template0, or initdb -E UTF8)",
+            )
 
     @property
     def read_only(self) -> str | None:

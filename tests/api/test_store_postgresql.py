@@ -19,7 +19,7 @@ import numpy as np
 import psycopg
 import pytest
 
-from service.store import NewObservation, Store, StoreReadOnlyError
+from service.store import NewObservation, Store, StoreOpenError, StoreReadOnlyError
 from service.store import postgres as store_postgres
 from service.store.postgres import site_schema
 from tests.api.servers import ThreadServer, settings_for, survey
@@ -179,3 +179,13 @@ def test_a_read_after_a_server_restart_succeeds_though_every_idle_connection_die
         assert conns.fetchone("SELECT 1") == (1,)  # the retry opens a new connection, not the next dead one
     finally:
         conns.close()
+
+
+def test_a_database_that_is_not_utf8_is_refused_at_open_naming_its_encoding(pg_cluster: Cluster) -> None:
+    """initdb without a locale makes SQL_ASCII databases, whose text psycopg reads as bytes: every lease owner and
+    site id would then compare unequal to its str.  The store refuses such a database with one clear line."""
+    with psycopg.connect(pg_cluster.url(), autocommit=True) as conn:
+        conn.execute("CREATE DATABASE t_sql_ascii ENCODING 'SQL_ASCII' LC_COLLATE 'C' LC_CTYPE 'C' TEMPLATE template0")
+    with pytest.raises(StoreOpenError) as err:
+        Store.postgresql(pg_cluster.url("t_sql_ascii"), schema="s")
+    assert "encoding is SQL_ASCII" in str(err.value) and "UTF8" in str(err.value)

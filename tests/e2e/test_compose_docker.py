@@ -1,40 +1,25 @@
 """The compose demo, run for real: ``docker/compose.yaml`` in a Docker engine this test starts itself.
 
-* **Engine**: its own ``dockerd`` (never the machine's socket): its own data root, exec root, pid file and
-  unix socket in a fresh folder under /tmp, the ``vfs`` storage driver (works on any file system, no
-  overlay mounts), no default bridge, no iptables rules (compose's own bridge network carries the
-  containers' traffic; ``docker-proxy`` publishes ports, on 127.0.0.1 only). It is stopped by its pid
-  and its folder removed at the end.
-* **Base image**: no registry can be reached, so the base is Debian bookworm from its packages
-  (``debootstrap --variant=minbase --include=python3,python3-venv``; Python 3.11.2), imported with
-  ``docker import``. Its rootfs tarball is cached (see :func:`cache_dir`), keyed by release and package list.
-* **Project image**: ``docker/build-image.sh --offline`` (what ``make image-offline`` runs): the host's
-  Python 3.11 builds a wheelhouse with ``pip wheel`` (cached, keyed by a hash of pyproject.toml), and the
-  image installs from it with ``--no-index``.
-* **Router**: ``eclipse/zenoh`` cannot be pulled either; ``tests/e2e/compose.router-standin.yaml``
-  replaces only that service by the project image running a zenoh session in router mode from
-  ``docker/zenoh-router.json5``.
+The engine and the images come from :mod:`tests.e2e.docker_engine` (its own ``dockerd``; the base image
+debootstrap'd from Debian's packages; the project image from a wheelhouse made here with ``pip wheel``),
+shared by the session (:func:`tests.e2e.conftest.docker_engine`).  **Router**: ``eclipse/zenoh`` cannot be
+pulled; ``tests/e2e/compose.router-standin.yaml`` replaces only that service by the project image running a
+zenoh session in router mode from ``docker/zenoh-router.json5``.
 
 Then ``docker-compose -f docker/compose.yaml -f <stand-in> -p <unique> up -d`` (Debian's docker-compose)
 and the checks, in order (each test also waits for what it needs, so one can run alone), every one for both
-sites the compose file runs (the paper's room and the lab, its document mounted from ``docker/sites/``). Skips, saying
-why, when not root, when dockerd / docker / docker-compose / debootstrap is missing, when the host Python
-is not 3.11 (the wheels' ABI), when dockerd does not answer within ``ENGINE_START_S``, or when debootstrap
-cannot reach a Debian mirror. Measured on 2 shared cores (docs/docker.md): warm (rootfs and wheelhouse
-cached) 1 min 47 s on a quiet machine, 6 min under a load average of 12-17; cold 8.5-9 min under load.
+sites the compose file runs (the paper's room and the lab, its document mounted from ``docker/sites/``).
+Measured on 2 shared cores (docs/docker.md): warm (rootfs and wheelhouse cached) 1 min 47 s on a quiet
+machine, 6 min under a load average of 12-17; cold 8.5-9 min under load.
 """
 
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import json
 import os
-import shutil
 import signal
 import subprocess
-import sys
-import tempfile
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -50,218 +35,39 @@ from client.local import free_port
 from service import wire
 from service.core.site import load_site_file
 from service.core.world import World, paper_world
+from tests.e2e.docker_engine import Engine, run
 from tests.e2e.harness import REPO, wait_for
 from tests.e2e.test_compose_loopback import ROBOT_LINE, ROBOTS, SITES
 
 pytestmark = [pytest.mark.timeout(900)]
 
-RELEASE = "bookworm"
-MIRROR = os.environ.get("BEARLOC_DEBIAN_MIRROR", "http://deb.debian.org/debian")
-BASE_PACKAGES = ("python3", "python3-venv")
-BASE_IMAGE = f"bearloc-base:{RELEASE}"
-IMAGE = "bearloc:latest"
 STANDIN = REPO / "tests" / "e2e" / "compose.router-standin.yaml"
-ENGINE_START_S = 60.0
 #: the lab's data, beside the main store (/data/bearloc.db) on the same volume (service/sites.py)
 LAB_DB = "/data/bearloc.sites/lab.db"
 UP_S = 240.0  # first health: the service's start (numba kernels load from the image's cache) on a busy VM
-
-
-def cache_dir() -> Path:
-    """Where the base rootfs tarball and the wheelhouse are kept between runs.
-
-    ``$BEARLOC_DOCKER_CACHE``, else /var/cache/bearloc-docker (root), else
-    ``${XDG_CACHE_HOME:-~/.cache}/bearloc-docker``.
-    """
-    if env := os.environ.get("BEARLOC_DOCKER_CACHE"):
-        return Path(env)
-    system = Path("/var/cache/bearloc-docker")
-    with contextlib.suppress(OSError):
-        system.mkdir(parents=True, exist_ok=True)
-        if os.access(system, os.W_OK):
-            return system
-    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "bearloc-docker"
-
-
-def _missing() -> str | None:
-    if os.geteuid() != 0:
-        return "needs root to start its own dockerd"
-    for tool, pkg in (
-        ("dockerd", "docker.io"), ("docker", "docker.io"), ("docker-compose", "docker-compose"),
-        ("debootstrap", "debootstrap"),
-    ):  # fmt: skip
-        if shutil.which(tool) is None:
-            return f"no {tool} binary (apt-get install {pkg}; .ci/system-deps does)"
-    if sys.version_info[:2] != (3, 11):
-        return f"the wheelhouse is built by this Python ({sys.version.split()[0]}), and the image's is 3.11"
-    return None
-
-
-def _run(cmd: list[str], env: dict[str, str] | None = None, timeout: float = 120, **kw: Any) -> str:
-    out = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout, **kw)
-    if out.returncode != 0:
-        raise AssertionError(
-            f"{' '.join(cmd[:4])}... exited {out.returncode}\n{out.stdout[-3000:]}\n{out.stderr[-3000:]}"
-        )
-    return out.stdout
-
-
-# -- the engine -------------------------------------------------------------------------------------------
-
-
-@dataclass
-class Engine:
-    """A dockerd of this test's own, reached through ``env`` (DOCKER_HOST)."""
-
-    root: Path
-    proc: subprocess.Popen[bytes]
-    env: dict[str, str]
-
-    def docker(self, *args: str, timeout: float = 120, **kw: Any) -> str:
-        return _run(["docker", *args], env=self.env, timeout=timeout, **kw)
-
-
-def _storage_drivers() -> list[str]:
-    """``$BEARLOC_DOCKER_STORAGE``, else overlay2 where the kernel has overlayfs, with vfs as the fallback."""
-    if env := os.environ.get("BEARLOC_DOCKER_STORAGE"):
-        return [env]
-    with open("/proc/filesystems") as f:
-        overlay = any(line.split()[-1] == "overlay" for line in f if line.strip())
-    return ["overlay2", "vfs"] if overlay else ["vfs"]
-
-
-def _start_engine(root: Path) -> Engine:
-    """Start dockerd with the first storage driver it accepts; skip when none answers."""
-    tails = []
-    for driver in _storage_drivers():
-        engine = _try_engine(root, driver)
-        if isinstance(engine, Engine):
-            return engine
-        tails.append(f"--- {driver}: {engine}")
-        _unmount_below(root)
-        shutil.rmtree(root / "data", ignore_errors=True)
-        shutil.rmtree(root / "exec", ignore_errors=True)
-    pytest.skip(f"dockerd did not start within {ENGINE_START_S:.0f} s:\n" + "\n".join(tails))
-
-
-def _try_engine(root: Path, driver: str) -> Engine | str:
-    sock = root / "docker.sock"
-    log = open(root / f"dockerd-{driver}.log", "wb")  # noqa: SIM115 (kept open for dockerd's lifetime)
-    ns = f"bearloc-e2e-{os.getpid()}"
-    cmd = [
-        "dockerd",
-        "--data-root", str(root / "data"), "--exec-root", str(root / "exec"), "--pidfile", str(root / "dockerd.pid"),
-        "-H", f"unix://{sock}", "--storage-driver", driver,
-        "--bridge", "none", "--iptables=false", "--ip-masq=false", "--ip", "127.0.0.1",
-        "--default-address-pool", f"base=10.{200 + os.getpid() % 50}.0.0/16,size=24",  # apart from a run beside
-        "--containerd-namespace", ns, "--containerd-plugins-namespace", f"{ns}-plugins",
-        "--log-level", "warn",
-    ]  # fmt: skip
-    proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
-    env = {**os.environ, "DOCKER_HOST": f"unix://{sock}", "DOCKER_BUILDKIT": "0", "COMPOSE_DOCKER_CLI_BUILD": "0"}
-    env["BEARLOC_BIND"] = "127.0.0.1"  # compose publishes the ports on loopback only
-    engine = Engine(root, proc, env)
-    end = time.monotonic() + ENGINE_START_S
-    while time.monotonic() < end and proc.poll() is None:
-        if subprocess.run(["docker", "info"], env=env, capture_output=True, timeout=30).returncode == 0:
-            return engine
-        time.sleep(0.5)
-    _stop_engine(engine)
-    return f"exit {proc.poll()}: " + (root / f"dockerd-{driver}.log").read_text(errors="replace")[-1200:]
-
-
-def _stop_engine(engine: Engine) -> None:
-    """SIGTERM dockerd by its pid (it stops its containers and its containerd), SIGKILL after 60 s."""
-    if engine.proc.poll() is None:
-        engine.proc.send_signal(signal.SIGTERM)
-        try:
-            engine.proc.wait(60)
-        except subprocess.TimeoutExpired:
-            os.killpg(engine.proc.pid, signal.SIGKILL)
-            engine.proc.wait(10)
-
-
-def _unmount_below(root: Path) -> None:
-    """Lazily unmount whatever a killed engine may have left mounted under ``root`` (deepest first)."""
-    with open("/proc/self/mounts") as f:
-        points = [line.split()[1] for line in f]
-    for point in sorted((p for p in points if p.startswith(str(root) + "/")), key=len, reverse=True):
-        subprocess.run(["umount", "-l", point], capture_output=True)
-
-
-# -- the images -------------------------------------------------------------------------------------------
-
-
-def _base_tarball(cache: Path) -> Path:
-    """The debootstrap'd rootfs as a tarball, made once per release and package list."""
-    key = hashlib.sha256(f"{RELEASE} minbase {' '.join(BASE_PACKAGES)}".encode()).hexdigest()[:12]
-    tarball = cache / f"rootfs-{RELEASE}-{key}.tar"
-    if tarball.exists():
-        return tarball
-    cache.mkdir(parents=True, exist_ok=True)
-    work = Path(tempfile.mkdtemp(prefix="rootfs-", dir=cache))
-    try:
-        cmd = [
-            "debootstrap", "--variant=minbase", f"--include={','.join(BASE_PACKAGES)}",
-            RELEASE, str(work / "root"), MIRROR,
-        ]  # fmt: skip
-        out = subprocess.run(cmd, capture_output=True, text=True, timeout=480)
-        if out.returncode != 0:
-            pytest.skip(f"debootstrap {RELEASE} from {MIRROR} failed (no mirror reachable?):\n{out.stdout[-1200:]}")
-        root = work / "root"
-        for junk in ("var/cache/apt/archives", "var/lib/apt/lists"):
-            for p in (root / junk).glob("*"):
-                if p.is_file():
-                    p.unlink()
-        _run(["tar", "-C", str(root), "-cf", str(work / "rootfs.tar"), "."], timeout=300)
-        os.replace(work / "rootfs.tar", tarball)
-    finally:
-        shutil.rmtree(work, ignore_errors=True)
-    return tarball
-
-
-def _build_images(engine: Engine, cache: Path) -> None:
-    script = str(REPO / "docker" / "build-image.sh")
-    env = {**engine.env, "PYTHON": sys.executable, "BASE_IMAGE": BASE_IMAGE, "IMAGE": IMAGE}
-    env["BEARLOC_DOCKER_CACHE"] = str(cache)
-    # the wheelhouse (pip wheel, mostly downloads) is made while debootstrap runs, when neither is cached
-    wheels = subprocess.Popen(
-        ["bash", script, "--wheels"], env=env, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-        start_new_session=True,
-    )  # fmt: skip
-    try:
-        tarball = _base_tarball(cache)
-        engine.docker(
-            "import", "--change", "ENV PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin",
-            "--change", 'CMD ["/bin/bash"]', str(tarball), BASE_IMAGE, timeout=300,
-        )  # fmt: skip
-        out, _ = wheels.communicate(timeout=600)
-        assert wheels.returncode == 0, f"build-image.sh --wheels exited {wheels.returncode}\n{out[-3000:]}"
-    finally:
-        if wheels.poll() is None:  # skipped or failed: pip too, by its process group
-            os.killpg(wheels.pid, signal.SIGKILL)
-            wheels.wait()
-    _run(["bash", script, "--offline"], env=env, timeout=600, cwd=REPO)
-
 
 # -- the deployment ---------------------------------------------------------------------------------------
 
 
 @dataclass
 class Deployment:
+    """One compose project in the test's engine: ``files`` (the compose file and its stand-in override) under
+    ``project``, its REST door on ``http_port``."""
+
     engine: Engine
     project: str
     http_port: int
     env: dict[str, str]
     timings: dict[str, float] = field(default_factory=dict)
+    files: tuple[Path, ...] = (REPO / "docker" / "compose.yaml", STANDIN)
 
     @property
     def url(self) -> str:
         return f"http://127.0.0.1:{self.http_port}"
 
     def compose(self, *args: str, timeout: float = 240) -> str:
-        files = ["-f", str(REPO / "docker" / "compose.yaml"), "-f", str(STANDIN)]
-        return _run(["docker-compose", "-p", self.project, *files, *args], env=self.env, timeout=timeout, cwd=REPO)
+        files = [arg for f in self.files for arg in ("-f", str(f))]
+        return run(["docker-compose", "-p", self.project, *files, *args], env=self.env, timeout=timeout, cwd=REPO)
 
     def container(self, service: str) -> str:
         ids = self.compose("ps", "-q", service, timeout=60).split()
@@ -309,36 +115,21 @@ class Deployment:
 
 
 @pytest.fixture(scope="module")
-def deployment() -> Iterator[Deployment]:
-    if why := _missing():
-        pytest.skip(why)
+def deployment(docker_engine: Engine) -> Iterator[Deployment]:
     t0 = time.monotonic()
-    cache = cache_dir()
-    root = Path(tempfile.mkdtemp(prefix="bld-", dir="/tmp"))  # short: unix socket paths live under it
-    engine: Engine | None = None
-    dep: Deployment | None = None
+    engine = docker_engine
+    ports = {"BEARLOC_HTTP_PORT": str(free_port()), "BEARLOC_ZENOH_PORT": str(free_port())}
+    dep = Deployment(engine, f"bearloce2e{os.getpid()}", int(ports["BEARLOC_HTTP_PORT"]), {**engine.env, **ports})
     try:
-        engine = _start_engine(root)
-        ports = {"BEARLOC_HTTP_PORT": str(free_port()), "BEARLOC_ZENOH_PORT": str(free_port())}
-        dep = Deployment(engine, f"bearloce2e{os.getpid()}", int(ports["BEARLOC_HTTP_PORT"]), {**engine.env, **ports})
-        _build_images(engine, cache)
-        dep.timings["images_s"] = time.monotonic() - t0
         dep.compose("up", "-d")
         wait_for(dep.service_healthy, "the service container reports healthy", deadline_s=UP_S, every_s=1.0)
         dep.timings["healthy_s"] = time.monotonic() - t0
         yield dep
     finally:
-        try:
-            if dep is not None and engine is not None and engine.proc.poll() is None:
-                with contextlib.suppress(AssertionError, subprocess.TimeoutExpired):
-                    dep.compose("down", "-v", "--timeout", "5", timeout=120)
-        finally:
-            if engine is not None:
-                _stop_engine(engine)
-            _unmount_below(root)
-            shutil.rmtree(root, ignore_errors=True)
-            timings = dep.timings if dep is not None else {}
-            print(f"\ncompose-in-docker timings: {timings}, total {time.monotonic() - t0:.0f} s")
+        if engine.proc.poll() is None:
+            with contextlib.suppress(AssertionError, subprocess.TimeoutExpired):
+                dep.compose("down", "-v", "--timeout", "5", timeout=120)
+        print(f"\ncompose-in-docker timings: {dep.timings}, total {time.monotonic() - t0:.0f} s")
 
 
 # -- the checks -------------------------------------------------------------------------------------------
