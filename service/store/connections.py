@@ -51,6 +51,7 @@ from typing import Any
 from service.store.access import unwritable_reason
 from service.store.backend import OBSERVATION_COLUMNS, Tx, WriterPragmas
 from service.store.errors import StoreOpenError, StoreReadOnlyError, StoreUnavailableError
+from service.store.read_only import ReadOnlyMode
 from service.store.schema import ADDED_COLUMNS, SCHEMA, SCHEMA_VERSION, bearings_complete, migrate
 
 log = logging.getLogger("service.store")
@@ -84,10 +85,9 @@ class Connections:
         self._local = threading.local()
         self._closed = False
         self._write_failure: str | None = None  # the last write's SQLite error until a write succeeds (readiness)
-        self._read_only: str | None = None  # why the store cannot be written now; None = writable
+        self._mode = ReadOnlyMode(path, probe_every_s)  # why the store cannot be written now, if it cannot
         self._read_uri: str | None = None  # URI of read connections while opened read-only; None = normal
         self._generation = 0  # bumped when read connections must be reopened (read-only <-> writable)
-        self._probed_at = time.monotonic()
         self._writer: sqlite3.Connection | None = None
         self._has_frames = False  # whether the file has the frame and heading columns (see frames)
         reason = unwritable_reason(self.path)
@@ -106,7 +106,7 @@ class Connections:
     @property
     def read_only(self) -> str | None:
         """Why the store refuses writes now, or ``None`` while it is writable."""
-        return self._read_only
+        return self._mode.reason
 
     # -- opening ----------------------------------------------------------------------
 
@@ -172,7 +172,7 @@ class Connections:
             except sqlite3.Error as exc:
                 tried.append(f"{query}: {exc}")
                 continue
-            self._read_only = reason
+            self._mode.reason = reason
             log.warning(
                 "store %s is read-only (%s): opened with %s; serving reads, refusing writes, "
                 "looking again every %.3g s",
@@ -244,10 +244,10 @@ class Connections:
         with self._write_lock:
             if self._closed:
                 raise RuntimeError("store is closed")
-            self._try_leave_read_only()
+            self._mode.try_leave(self._leave_probe)
             conn = self._writer
-            if self._read_only is not None or conn is None:
-                raise StoreReadOnlyError(self.path, self._read_only or "no write connection")
+            if self._mode.reason is not None or conn is None:
+                raise StoreReadOnlyError(self.path, self._mode.reason or "no write connection")
             try:
                 conn.execute("BEGIN IMMEDIATE")
                 try:
@@ -262,7 +262,7 @@ class Connections:
             except sqlite3.Error as exc:
                 reason = unwritable_reason(self.path)
                 if reason is not None:  # EROFS / EPERM come back as "disk I/O error": os.access says which
-                    self._enter_read_only(reason)
+                    self._mode.enter(reason)
                     raise StoreReadOnlyError(self.path, reason) from exc
                 self._write_failure = f"{type(exc).__name__}: {exc}"
                 raise StoreUnavailableError.from_sqlite(exc) from exc
@@ -270,12 +270,10 @@ class Connections:
 
     def require_writable(self) -> None:
         """Raise :class:`StoreReadOnlyError` when the store is read-only (looking again when a probe is due)."""
-        if self._read_only is None:
+        if self._mode.reason is None:
             return
         with self._write_lock:
-            self._try_leave_read_only()
-            if self._read_only is not None:
-                raise StoreReadOnlyError(self.path, self._read_only)
+            self._mode.require(self._leave_probe)
 
     def check_writable(self) -> None:
         """Raise unless the store can take writes now (for readiness).
@@ -287,11 +285,11 @@ class Connections:
         a failed write (disk full) it retries one tiny write, so readiness comes
         back by itself once the cause is gone (:class:`StoreUnavailableError` until then).
         """
-        if self._read_only is None and self._probe_due():
+        if self._mode.reason is None and self._mode.probe_due():
             reason = unwritable_reason(self.path)
             if reason is not None:
                 with self._write_lock:
-                    self._enter_read_only(reason)
+                    self._mode.enter(reason)
         self.require_writable()
         if self._write_failure is None:
             return
@@ -300,34 +298,18 @@ class Connections:
 
     # -- read-only mode ---------------------------------------------------------------
 
-    def _enter_read_only(self, reason: str) -> None:
-        """Refuse writes from now on (the file became unwritable while running; connections stay as they are)."""
-        if self._read_only is None:
-            log.warning("store %s became read-only (%s): serving reads, refusing writes", self.path, reason)
-        self._read_only = reason
-        self._probed_at = time.monotonic()
-
-    def _probe_due(self) -> bool:
-        """True (and the clock restarted) when ``probe_every_s`` has passed since the last look."""
-        now = time.monotonic()
-        if now - self._probed_at < self._probe_every_s:
-            return False
-        self._probed_at = now
-        return True
-
-    def _try_leave_read_only(self) -> None:
-        """When a probe is due and the file looks writable: open a writer and probe-write (write lock held)."""
-        if self._read_only is None or not self._probe_due():
-            return
+    def _leave_probe(self) -> str | None:
+        """Read-only mode's probe (:meth:`ReadOnlyMode.try_leave`; write lock held): when the file looks writable,
+        open a writer and commit a tiny write, then swap the connections back to normal; ``None`` once it did,
+        else why not."""
         reason = unwritable_reason(self.path)
         if reason is not None:
-            self._read_only = reason
-            return
+            self._mode.reason = reason
+            return reason
         try:
             writer = self._writer or self._open_writer()
         except sqlite3.Error as exc:
-            log.info("store %s still read-only: %s", self.path, exc)
-            return
+            return str(exc)
         try:
             writer.execute("BEGIN IMMEDIATE")
             _probe_write(writer)
@@ -338,15 +320,13 @@ class Connections:
                     writer.execute("ROLLBACK")
             if writer is not self._writer:
                 writer.close()
-            log.info("store %s still read-only: %s", self.path, exc)
-            return
+            return str(exc)
         self._writer = writer
         if self._read_uri is not None:  # opened read-only: every thread reopens a normal read connection
             self._read_uri = None
             self._generation += 1
-        log.warning("store %s is writable again (was: %s): writes resume", self.path, self._read_only)
-        self._read_only = None
         self._write_failure = None
+        return None
 
     # -- the SQLite dialect of the queries (service.store.backend.Backend) -------------
 
@@ -388,7 +368,7 @@ class Connections:
                 raise RuntimeError("store is closed")
             conn = self._writer
             if conn is None:
-                raise StoreReadOnlyError(self.path, self._read_only or "no write connection")
+                raise StoreReadOnlyError(self.path, self._mode.reason or "no write connection")
             try:
                 journal_mode = str(conn.execute("PRAGMA journal_mode").fetchone()[0])
                 level = int(conn.execute("PRAGMA synchronous").fetchone()[0])

@@ -68,6 +68,7 @@ from psycopg.conninfo import conninfo_to_dict, make_conninfo
 from service.store.backend import OBSERVATION_COLUMNS, Tx, WriterPragmas
 from service.store.errors import StoreOpenError, StoreReadOnlyError, StoreUnavailableError
 from service.store.pg_schema import DDL, MAIN_SCHEMA, site_schema
+from service.store.read_only import ReadOnlyMode
 from service.store.schema import SCHEMA_VERSION
 
 __all__ = ["MAIN_SCHEMA", "PgConnections", "describe", "drop_schema", "site_schema"]
@@ -118,14 +119,12 @@ class PgConnections:
             ("lock_timeout", f"{int(busy_timeout_ms)}ms"),
         )
         self._lock_key = int.from_bytes(hashlib.sha256(f"bearloc:{schema}".encode()).digest()[:8], "big", signed=True)
-        self._probe_every_s = probe_every_s
         self._write_lock = threading.Lock()
         self._idle_lock = threading.Lock()
         self._idle: list[psycopg.Connection[Any]] = []  # read connections waiting for a query
         self._closed = False
         self._write_failure: str | None = None  # the last write's error until a write succeeds (readiness)
-        self._read_only: str | None = None  # why the server refuses writes now; None = writable
-        self._probed_at = time.monotonic()
+        self._mode = ReadOnlyMode(self.location, probe_every_s)  # why the server refuses writes now, if it does
         try:
             self._writer = self._connect(create=True)
             encoding = self._writer.execute("SHOW server_encoding").fetchone()
@@ -144,7 +143,7 @@ class PgConnections:
     @property
     def read_only(self) -> str | None:
         """Why the store refuses writes now (the server takes none), or ``None`` while it is writable."""
-        return self._read_only
+        return self._mode.reason
 
     def _connect(self, *, create: bool = False) -> psycopg.Connection[Any]:
         """A new connection with the store's session settings; with ``create``, the schema and tables made first."""
@@ -252,9 +251,7 @@ class PgConnections:
         with self._write_lock:
             if self._closed:
                 raise RuntimeError("store is closed")
-            self._try_leave_read_only()
-            if self._read_only is not None:
-                raise StoreReadOnlyError(self.location, self._read_only)
+            self._mode.require(self._leave_probe)
             try:
                 conn = self._begin()
                 try:
@@ -264,7 +261,7 @@ class PgConnections:
                     _rollback(conn)
                     raise
             except psycopg.errors.ReadOnlySqlTransaction as exc:
-                self._enter_read_only(_reason(exc))
+                self._mode.enter(_reason(exc))
                 raise StoreReadOnlyError(self.location, _reason(exc)) from exc
             except psycopg.Error as exc:
                 self._write_failure = f"{type(exc).__name__}: {_reason(exc)}"
@@ -276,12 +273,10 @@ class PgConnections:
 
     def require_writable(self) -> None:
         """Raise :class:`StoreReadOnlyError` when the store is read-only (looking again when a probe is due)."""
-        if self._read_only is None:
+        if self._mode.reason is None:
             return
         with self._write_lock:
-            self._try_leave_read_only()
-            if self._read_only is not None:
-                raise StoreReadOnlyError(self.location, self._read_only)
+            self._mode.require(self._leave_probe)
 
     def check_writable(self) -> None:
         """Raise unless the store can take writes now (readiness): read-only mode until a probe write commits;
@@ -292,20 +287,9 @@ class PgConnections:
         with self.transaction() as tx:
             _probe_write(tx)
 
-    def _enter_read_only(self, reason: str) -> None:
-        if self._read_only is None:
-            log.warning("store %s became read-only (%s): serving reads, refusing writes", self.location, reason)
-        self._read_only = reason
-        self._probed_at = time.monotonic()
-
-    def _try_leave_read_only(self) -> None:
-        """When a probe is due: one tiny write; writable again when it commits (write lock held)."""
-        if self._read_only is None:
-            return
-        now = time.monotonic()
-        if now - self._probed_at < self._probe_every_s:
-            return
-        self._probed_at = now
+    def _leave_probe(self) -> str | None:
+        """Read-only mode's probe (:meth:`ReadOnlyMode.try_leave`; write lock held): one tiny write; ``None`` once
+        it committed, else why not (a server still refusing writes names the new reason)."""
         try:
             conn = self._begin()
             try:
@@ -316,12 +300,10 @@ class PgConnections:
                 raise
         except psycopg.Error as exc:
             if isinstance(exc, psycopg.errors.ReadOnlySqlTransaction):
-                self._read_only = _reason(exc)
-            log.info("store %s still read-only: %s", self.location, _reason(exc))
-            return
-        log.warning("store %s is writable again (was: %s): writes resume", self.location, self._read_only)
-        self._read_only = None
+                self._mode.reason = _reason(exc)
+            return _reason(exc)
         self._write_failure = None
+        return None
 
     # -- the PostgreSQL dialect of the queries (service.store.backend.Backend) ---------
 

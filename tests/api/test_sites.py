@@ -343,7 +343,8 @@ def _prefixed_routes(client: httpx.Client) -> list[tuple[str, str]]:
 
 def test_every_prefixed_route_answers_404_naming_an_unknown_site(client: httpx.Client) -> None:
     routes = _prefixed_routes(client)
-    assert len(routes) == 15, routes  # localize, distance, observations x2, models x7, world, robots, events, dashboard state
+    # localize, distance, observations x2, models x7, world, robots, events, dashboard state
+    assert len(routes) == 15, routes
     for method, path in routes:
         body = {"bearings": [0.1], "a": [0.1], "b": [0.1], "robot_id": "r"} if method == "POST" else None
         err = _error(client.request(method, path, json=body), 404)

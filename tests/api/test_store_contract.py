@@ -44,6 +44,7 @@ from service.store import (
 from service.store import access as store_access
 from service.store import connections as store_connections
 from service.store import postgres as store_postgres
+from service.store import read_only as store_read_only
 from service.store import repository as store_repository
 from service.store.schema import bearings_complete, encode_bearings
 
@@ -85,6 +86,7 @@ def clock(monkeypatch: pytest.MonkeyPatch) -> _Clock:
     c = _Clock()
     monkeypatch.setattr(store_connections, "time", c)
     monkeypatch.setattr(store_postgres, "time", c)
+    monkeypatch.setattr(store_read_only, "time", c)
     monkeypatch.setattr(store_repository, "time", c)
     return c
 

@@ -21,6 +21,7 @@ import pytest
 
 from service.store import NewObservation, Store, StoreOpenError, StoreReadOnlyError
 from service.store import postgres as store_postgres
+from service.store import read_only as store_read_only
 from service.store.postgres import site_schema
 from tests.api.servers import ThreadServer, settings_for, survey
 from tests.pg_cluster import Cluster
@@ -124,6 +125,7 @@ def test_a_server_that_refuses_writes_puts_the_store_in_read_only_mode_and_back(
             return now[0]
 
     monkeypatch.setattr(store_postgres, "time", Clock)
+    monkeypatch.setattr(store_read_only, "time", Clock)
     store = Store.postgresql(pg_url, schema="ro", probe_every_s=10.0)
     admin: Any = psycopg.connect(pg_url, autocommit=True)
     try:
