@@ -18,15 +18,24 @@ Everything runs on this machine, loopback only, multicast scouting off:
 Configurations, in one run, in this order: ``sqlite`` (one process on a SQLite
 file, no replica mode: the embedded default, for comparison), ``one`` (one
 replica owning every site) and ``two`` (two replicas started together, the sites
-split between them).  For each: a ramp of ``--step-seconds`` steps, the fleet
-growing by ``--ramp-factor`` (1.5) from ``--start-robots`` until a step is not sustained, ``--refine`` (2)
-steps between the last sustained fleet and the first that was not (each at their geometric mean, so the
-ratio of two configurations is not a power of the ramp factor), then one run of ``--seconds`` at the largest
-fleet that was.  ``--synchronous`` (``FULL``, the store's default) sets ``store.synchronous`` everywhere:
-with PostgreSQL ``FULL`` is ``synchronous_commit = on`` (each commit waits for the WAL's fsync), ``NORMAL``
-is ``off`` (a replica's crash loses nothing, the database server's crash the last commits).  Sustained: every published
-observation stored (0 lost), the p99 observation-to-estimate latency under 50 ms,
-and the fleet kept its schedule (at least 95 % of 10 Hz per robot).
+split between them).  For each:
+
+1. a ramp of ``--step-seconds`` steps, the fleet growing by ``--ramp-factor`` (1.5)
+   from ``--start-robots`` until a step is not sustained;
+2. ``--refine`` (2) steps between the last sustained fleet and the first that was
+   not, each at their geometric mean (so the ratio of two configurations is not a
+   power of the ramp factor);
+3. a run of ``--seconds`` at the largest fleet that was sustained; a long run not
+   sustained is run again with the fleet over the square root of the ramp factor,
+   ``--run-tries`` (3) runs at most, and the last one is the configuration's figure.
+
+Sustained: every published observation stored (0 lost), the p99
+observation-to-estimate latency under 50 ms, and the fleet kept its schedule (at
+least 95 % of 10 Hz per robot).  ``--synchronous`` (``FULL``, the store's default)
+sets ``store.synchronous`` everywhere: with PostgreSQL ``FULL`` is
+``synchronous_commit = on`` (each commit waits for the WAL's fsync), ``NORMAL`` is
+``off`` (a replica's crash loses nothing, the database server's crash its last
+commits).
 
 Per configuration it prints the robots, observations/s stored, the latency
 p50/p99 (publish to the estimate's arrival, over the estimates received:
@@ -37,7 +46,7 @@ Targets (issue 24): ``two`` at least 1.6x the observations/s of ``one``, p99 und
 50 ms at that load, 0 lost.
 
 ``python -m bench.fleet [--sites 8] [--seconds 60] [--step-seconds 10] [--start-robots 8] [--refine 2]
-[--synchronous FULL|NORMAL] [--no-retrain] [--configs sqlite,one,two] [--json]``
+[--run-tries 3] [--synchronous FULL|NORMAL] [--no-retrain] [--configs sqlite,one,two] [--json]``
 """
 
 from __future__ import annotations
@@ -289,8 +298,13 @@ def ramp_and_run(dep: Deployment, prefixes: list[str], args: argparse.Namespace,
             print(f"  {name} refine: {_line(step)}", flush=True)
             low, high = (mid, high) if step.sustained else (low, mid)
         good.append(low)
-    final = run_fleet(dep, prefixes, max(good) if good else args.start_robots, args.seconds, f"{name}-run")
-    print(f"  {name} run:  {_line(final)}", flush=True)
+    robots = max(good) if good else args.start_robots
+    for attempt in range(max(1, args.run_tries)):  # a fleet held for 10 s may not hold for the whole run
+        final = run_fleet(dep, prefixes, robots, args.seconds, f"{name}-run{attempt}")
+        print(f"  {name} run:  {_line(final)}", flush=True)
+        if final.sustained:
+            break
+        robots = max(1, round(robots / math.sqrt(args.ramp_factor)))
     return steps, final
 
 
@@ -316,6 +330,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--ramp-factor", type=float, default=1.5, help="each ramp step's fleet over the last's")
     parser.add_argument(
         "--refine", type=int, default=2, help="steps between the last sustained fleet and the first not (geometric)"
+    )
+    parser.add_argument(
+        "--run-tries",
+        type=int,
+        default=3,
+        help="long runs at most: one not sustained is run again with the fleet over the ramp factor's square root",
     )
     parser.add_argument(
         "--synchronous",
