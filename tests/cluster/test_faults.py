@@ -201,6 +201,75 @@ def test_a_database_restart_longer_than_the_lease_fences_every_site_then_the_rep
     _check_exactly_once(pg_url, writes)
 
 
+def _dropped_store_failed(replica: Replica) -> float:
+    """The replica's count of zenoh observations it could not store (``store_failed``)."""
+    for line in httpx.get(replica.base_url + "/metrics", timeout=30).text.splitlines():
+        if line.startswith("bearloc_bad_samples_dropped_total{") and 'reason="store_failed"' in line:
+            return float(line.rsplit(" ", 1)[1])
+    return 0.0
+
+
+def test_zenoh_observations_during_a_database_restart_are_stored_once_or_counted_and_never_acknowledged(
+    replicas: Any, pg_url: str, pg_cluster: Cluster, router: int
+) -> None:
+    """A robot keeps publishing on its site's key while the server restarts: every observation that got its
+    estimate (the acknowledgment over zenoh) is stored once; every other one is counted ``store_failed`` by the
+    owner; estimates resume by themselves once the server is back."""
+    a, b = _start_pair(replicas, pg_url, lease_s=10.0, renew_s=1.0)  # shorter than the lease: no site moves
+    _train(a, "lab")
+    owner = {"a": a, "b": b}[owners(pg_url)["lab"]]
+    robot, body = "zo-outage", BODIES["lab"][0]
+    published: list[float] = []
+    acked: set[float] = set()
+    session = zenoh.open(session_config(router, mode="client"))
+    try:
+        pub = session.declare_publisher(
+            f"bearloc/sites/lab/robot/{robot}/observation", congestion_control=zenoh.CongestionControl.BLOCK
+        )
+        estimates = session.declare_subscriber(
+            f"bearloc/sites/lab/robot/{robot}/estimate", zenoh.handlers.FifoChannel(100_000)
+        )
+
+        def drain() -> None:
+            while (sample := estimates.handler.try_recv()) is not None:
+                acked.add(float(json.loads(sample.payload.to_bytes())["t"]))
+
+        def publish_until(done: Any, what: str, deadline_s: float = 30.0) -> None:
+            end = time.monotonic() + deadline_s
+            while not done():
+                assert time.monotonic() < end, f"never happened: {what}"
+                published.append(float(len(published) + 1))
+                pub.put(json.dumps(dict(body, robot_id=robot, t=published[-1])))
+                time.sleep(0.02)
+                drain()
+
+        publish_until(lambda: len(acked) >= 10, "estimates before the outage")
+        pg_cluster.stop()
+        try:
+            stopped_at = len(published)
+            publish_until(lambda: len(published) >= stopped_at + 50, "publishing during the outage")
+        finally:
+            pg_cluster.start()
+        acked_before = len(acked)
+        publish_until(lambda: len(acked) >= acked_before + 10, "estimates again after the outage")
+        time.sleep(0.5)
+        drain()
+    finally:
+        session.close()
+
+    def stored() -> list[float]:
+        with psycopg.connect(pg_url, autocommit=True) as conn:
+            query = f'SELECT t FROM "{site_schema("lab")}".observations WHERE robot_id = %s'
+            return [float(t) for (t,) in conn.execute(query, (robot,)).fetchall()]
+
+    # every published observation ends stored or counted (the last ones may still be on their way)
+    wait_for(lambda: len(stored()) + _dropped_store_failed(owner) == len(published), "stored + counted = published")
+    rows = stored()
+    assert len(rows) == len(set(rows)), "an observation stored twice"
+    assert acked <= set(rows), f"acknowledged but not stored: {sorted(acked - set(rows))[:5]}"
+    assert len(rows) < len(published), "the outage refused some observations"
+
+
 # -- the router ----------------------------------------------------------------------------
 
 

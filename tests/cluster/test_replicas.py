@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import threading
 import time
+from collections import Counter
 from collections.abc import Callable
 from typing import Any
 
@@ -212,3 +213,48 @@ def test_the_dashboard_streams_every_site_from_either_replica(replicas: Any, pg_
     relayed = httpx.get(other.base_url + "/sites/lab/dashboard/state", timeout=30).json()
     assert relayed["site"] == direct["site"] == "lab" and relayed["n_robots"] == direct["n_robots"] >= 1
     assert httpx.get(other.base_url + "/sites/nowhere/events", timeout=30).status_code == 404
+
+
+def test_a_replica_that_joins_later_gets_its_share_by_hand_over_and_every_site_keeps_answering(
+    replicas: Any, pg_url: str
+) -> None:
+    """Replica a alone owns every site; b joins, and a hands sites over one per tick until each holds its share
+    (3 sites, 2 replicas: 2 and 1).  Meanwhile a client asks a for every site: each answer is the owner's 200, or
+    a 503 naming the site for the moment a moving site has no live owner (``no_owner``; ``not_owned`` for a request
+    its old owner took just before it let go), never another error."""
+    a = replicas("a")
+    wait_healthy(a.base_url, proc=a.proc)
+    wait_for(lambda: owners(pg_url) == dict.fromkeys(SITES, "a"), "replica a alone owns every site")
+    for site in ("paper", "lab"):
+        _train(a, site)
+    query = {"paper": [-1.86, -1.28, 1.28, 1.86], "lab": lab_survey(1)[0]["bearings"]}
+    statuses: list[tuple[str, int, str]] = []
+    stop = threading.Event()
+
+    def ask() -> None:
+        with httpx.Client(base_url=a.base_url, timeout=30) as c:
+            while not stop.is_set():
+                for site, bearings in query.items():
+                    r = c.post(f"/sites/{site}/localize", json={"bearings": bearings})
+                    statuses.append((site, r.status_code, r.text))
+
+    asker = threading.Thread(target=ask, daemon=True)
+    asker.start()
+    try:
+        b = replicas("b")
+        wait_healthy(b.base_url, proc=b.proc)
+        table = wait_for(lambda: balanced(pg_url, "a", "b"), "b takes its share")
+        time.sleep(1.0)  # a few more answers once balanced
+    finally:
+        stop.set()
+        asker.join(30)
+    assert sorted(Counter(table.values()).values()) == [1, 2], table
+    want = {site: (owner, True) for site, owner in owners(pg_url).items()}
+    wait_for(lambda: listed(a) == want and listed(b) == want, "both replicas list the new owners, alive")
+    assert statuses and all(code in (200, 503) for _, code, _ in statuses), [s for s in statuses if s[1] != 200][:3]
+    for site, code, text in statuses:
+        if code == 503:
+            assert f"'{site}'" in text and ("no_owner" in text or "not_owned" in text), text
+    moved = [site for site, owner in table.items() if owner == "b" and site in query]
+    for site in moved:  # answered through a, by b, after the move
+        assert any(s == site and code == 200 for s, code, _ in statuses[-20:]), (site, statuses[-20:])
