@@ -28,12 +28,13 @@ class ReadOnlyMode:
     Args:
         location: the store in words, for messages (a file's path, or server, database and schema).
         probe_every_s: at most how often a probe looks whether the store takes writes again, seconds.
-        reason: the reason it starts read-only with (``None``: writable).
+
+    It starts writable; a store opened read-only sets ``reason`` (no warning: it says so when it opens).
     """
 
-    def __init__(self, location: Path | str, probe_every_s: float, reason: str | None = None) -> None:
+    def __init__(self, location: Path | str, probe_every_s: float) -> None:
         self.location = location
-        self.reason = reason
+        self.reason: str | None = None
         self._probe_every_s = probe_every_s
         self._probed_at = time.monotonic()
 
