@@ -127,18 +127,8 @@ class PgConnections:
         self._mode = ReadOnlyMode(self.location, probe_every_s)  # why the server refuses writes now, if it does
         try:
             self._writer = self._connect(create=True)
-            encoding = self._writer.execute("SHOW server_encoding").fetchone()
         except psycopg.Error as exc:
             raise StoreOpenError(self.location, _reason(exc)) from exc
-        name = encoding[0] if encoding else "unknown"
-        name = name.decode() if isinstance(name, bytes) else str(name)
-        if name.upper() != "UTF8":
-            self._writer.close()  # SQL_ASCII (initdb without a locale): psycopg reads its text as bytes
-            raise StoreOpenError(
-                self.location,
-                f"the database's encoding is {name}; bearloc needs a UTF8 database "
-                "(CREATE DATABASE ... ENCODING 'UTF8' TEMPLATE template0, or initdb -E UTF8)",
-            )
 
     @property
     def read_only(self) -> str | None:
@@ -151,6 +141,7 @@ class PgConnections:
         try:
             ident = sql.Identifier(self.schema)
             if create:
+                self._require_utf8(conn)  # before the schema is made in a database the store would refuse
                 with conn.transaction():
                     conn.execute("SELECT pg_advisory_xact_lock(%s)", (self._lock_key,))
                     conn.execute(sql.SQL("CREATE SCHEMA IF NOT EXISTS {}").format(ident))
@@ -169,6 +160,19 @@ class PgConnections:
             conn.close()
             raise
         return conn
+
+    def _require_utf8(self, conn: psycopg.Connection[Any]) -> None:
+        """Refuse (:class:`StoreOpenError`) a database that is not UTF8: in ``SQL_ASCII`` (what initdb makes without
+        a locale) psycopg reads text as bytes, and no site id or lease owner would compare equal to its str."""
+        row = conn.execute("SHOW server_encoding").fetchone()
+        name = row[0] if row else "unknown"
+        name = name.decode() if isinstance(name, bytes) else str(name)
+        if name.upper() != "UTF8":
+            raise StoreOpenError(
+                self.location,
+                f"the database's encoding is {name}; bearloc needs a UTF8 database "
+                "(CREATE DATABASE ... ENCODING 'UTF8' TEMPLATE template0, or initdb -E UTF8)",
+            )
 
     # -- reading ----------------------------------------------------------------------
 
