@@ -354,8 +354,9 @@ def main(argv: list[str] | None = None) -> int:
     prefixes = _site_prefixes(documents)
     site_routes = ("", *(f"/sites/{doc['id']}" for doc in documents))
     results: dict[str, Step] = {}
-    retrain = {"BEARLOC_GRAPH__REBUILD_EVERY": "null"} if args.no_retrain else {}
-    retrain["BEARLOC_STORE__SYNCHRONOUS"] = args.synchronous
+    every = {"BEARLOC_STORE__SYNCHRONOUS": args.synchronous}  # every configuration's environment
+    if args.no_retrain:
+        every["BEARLOC_GRAPH__REBUILD_EVERY"] = "null"
     with tempfile.TemporaryDirectory(prefix="bearloc-fleet-") as tmp, ExitStack() as stack:
         workdir = Path(tmp)
         router_port = free_port()
@@ -366,7 +367,7 @@ def main(argv: list[str] | None = None) -> int:
         for name in configs:
             print(f"== {name}", flush=True)
             if name == "sqlite":
-                replicas: list[dict[str, str]] = [dict(retrain)]  # SQLite at the deployment's --db file
+                replicas: list[dict[str, str]] = [dict(every)]  # SQLite at the deployment's --db file
                 count = sqlite_counter(workdir / "replica-0.db", [doc["id"] for doc in documents])
             else:
                 if cluster is None:
@@ -379,7 +380,7 @@ def main(argv: list[str] | None = None) -> int:
                 url = cluster.url()
                 n = {"one": 1, "two": 2}[name]
                 replicas = [
-                    {"BEARLOC_STORE__URL": url, "BEARLOC_CLUSTER__REPLICA_ID": chr(ord("a") + k), **retrain}
+                    {"BEARLOC_STORE__URL": url, "BEARLOC_CLUSTER__REPLICA_ID": chr(ord("a") + k), **every}
                     for k in range(n)
                 ]
                 count = postgres_counter(url, [doc["id"] for doc in documents])

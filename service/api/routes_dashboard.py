@@ -44,6 +44,7 @@ import time
 from collections import deque
 from collections.abc import AsyncIterator, Awaitable, Callable, Sequence
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -366,9 +367,13 @@ async def site_events(request: Request, site: Annotated[str, Depends(known_site)
 async def site_state(request: Request, engine: EngineDep) -> Response:
     """The newest ``state`` document of ``{site}`` (refreshed first).  In replica mode a replica that does not own
     the site forwards this to the owner, and relays these documents as its own event stream."""
-    hub = hub_for(request, engine)
+    return Response(content=await _refreshed(hub_for(request, engine)) or "null", media_type="application/json")
+
+
+async def _refreshed(hub: DashboardHub) -> str:
+    """The hub's newest state document, refreshed first (off the event loop)."""
     await run_in_threadpool(hub.refresh)
-    return Response(content=hub.encoded()[1] or "null", media_type="application/json")
+    return hub.encoded()[1]
 
 
 def _site_stream(request: Request, site: str | None) -> StreamingResponse:
@@ -385,13 +390,7 @@ def _site_stream(request: Request, site: str | None) -> StreamingResponse:
             return answer[1].decode() if answer is not None and answer[0] == 200 else ""
 
         return _stream(request, relayed)
-    hub = hub_for(request, sites.get(site))
-
-    async def local() -> str:
-        await run_in_threadpool(hub.refresh)
-        return hub.encoded()[1]
-
-    return _stream(request, local)
+    return _stream(request, partial(_refreshed, hub_for(request, sites.get(site))))
 
 
 def _stream(request: Request, state: Callable[[], Awaitable[str]]) -> StreamingResponse:
