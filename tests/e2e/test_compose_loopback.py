@@ -64,15 +64,17 @@ def dockerfile_env() -> dict[str, str]:
     return {k: v for k, v in env.items() if k not in ("PATH", "VIRTUAL_ENV")}
 
 
-def localise(value: str, ports: dict[str, int], data: Path) -> str:
-    """A compose value with the container names and paths mapped onto loopback and ``data``."""
-    value = value.replace("router:7447", f"127.0.0.1:{ports['router']}")
-    value = value.replace("service:8000", f"127.0.0.1:{ports['api']}")
+def localise(value: str, ports: dict[str, int], data: Path | None = None) -> str:
+    """A compose value with the container names mapped onto loopback: ``ports`` by compose host name (``router``
+    listens on 7447 in compose, every other on 8000), the sites' mount onto docker/sites/, and ``/data`` onto
+    ``data`` where given."""
+    for host, port in ports.items():
+        value = value.replace(f"{host}:{7447 if host == 'router' else 8000}", f"127.0.0.1:{port}")
     value = value.replace(SITES_MOUNT, f"{DOCKER / 'sites'}/")
-    return value.replace("/data/", f"{data}/")
+    return value if data is None else value.replace("/data/", f"{data}/")
 
 
-def argv(command: list[str], ports: dict[str, int], data: Path) -> list[str]:
+def argv(command: list[str], ports: dict[str, int], data: Path | None = None) -> list[str]:
     """The container command as a local argv (``bearloc`` -> ``python -m service.cli``)."""
     head = {"bearloc": [sys.executable, "-m", "service.cli"], "python": [sys.executable]}[command[0]]
     return head + [localise(str(a), ports, data) for a in command[1:]]
@@ -101,15 +103,15 @@ class Lines:
 
 def test_estimates_flow_from_robots_through_the_router_to_the_service_and_back(tmp_path: Path) -> None:
     services = compose()
-    ports = {"router": free_port(), "api": free_port()}
+    ports = {"router": free_port(), "service": free_port()}
     router_cfg = zenoh.Config.from_file(str(DOCKER / "zenoh-router.json5"))
     router_cfg.insert_json5("listen/endpoints", f'["tcp/127.0.0.1:{ports["router"]}"]')
 
     service_env = {**dockerfile_env(), **{k: str(v) for k, v in services["service"]["environment"].items()}}
     service_env = {k: localise(v, ports, tmp_path) for k, v in service_env.items()}
     service_env["BEARLOC_API__HOST"] = "127.0.0.1"  # 0.0.0.0 in the container; loopback here
-    service_env["BEARLOC_API__PORT"] = str(ports["api"])
-    url = f"http://127.0.0.1:{ports['api']}"
+    service_env["BEARLOC_API__PORT"] = str(ports["service"])
+    url = f"http://127.0.0.1:{ports['service']}"
 
     procs: list[subprocess.Popen[str]] = []
     with zenoh.open(router_cfg):

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import signal
 import subprocess
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +27,7 @@ from client.local import stop_process
 from tests.api.conftest import pg_cluster, pg_url  # noqa: F401  (the session's PostgreSQL cluster)
 from tests.api.test_dashboard_events import first_state
 from tests.e2e.harness import DEADLINE_S, REPO, child_env, free_port, start_service_process, wait_for
-from tests.e2e.test_compose_loopback import ROBOTS, SITES, SITES_MOUNT, Lines, dockerfile_env
+from tests.e2e.test_compose_loopback import ROBOTS, SITES, Lines, argv, dockerfile_env, localise
 
 DOCKER = REPO / "docker"
 REPLICAS = {"replica-a": "a", "replica-b": "b"}
@@ -37,19 +36,6 @@ REPLICAS = {"replica-a": "a", "replica-b": "b"}
 def services() -> dict[str, Any]:
     doc: dict[str, Any] = yaml.safe_load((DOCKER / "compose.replicas.yaml").read_text())
     return doc["services"]
-
-
-def localise(value: str, ports: dict[str, int]) -> str:
-    """A compose value with the container names mapped onto loopback ports and the sites' mount onto docker/."""
-    for host, port in ports.items():
-        value = value.replace(f"{host}:{7447 if host == 'router' else 8000}", f"127.0.0.1:{port}")
-    return value.replace(SITES_MOUNT, f"{DOCKER / 'sites'}/")
-
-
-def argv(command: list[str], ports: dict[str, int]) -> list[str]:
-    """The container command as a local argv (``bearloc`` -> ``python -m service.cli``)."""
-    head = {"bearloc": [sys.executable, "-m", "service.cli"], "python": [sys.executable]}[command[0]]
-    return head + [localise(str(a), ports) for a in command[1:]]
 
 
 def test_two_replicas_share_the_sites_and_each_shows_every_site(tmp_path: Path, pg_url: str) -> None:  # noqa: F811
