@@ -21,7 +21,7 @@ import os
 import signal
 import subprocess
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
@@ -114,22 +114,30 @@ class Deployment:
         return subprocess.run(cmd, env=self.env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True).stdout
 
 
-@pytest.fixture(scope="module")
-def deployment(docker_engine: Engine) -> Iterator[Deployment]:
+@contextlib.contextmanager
+def running(dep: Deployment, healthy: Callable[[], bool], what: str) -> Iterator[Deployment]:
+    """``up -d`` the project, wait (:data:`UP_S`) for ``healthy()`` (``what`` names it), yield it; ``down -v`` at the
+    end while the engine runs, and print the timings."""
     t0 = time.monotonic()
-    engine = docker_engine
-    ports = {"BEARLOC_HTTP_PORT": str(free_port()), "BEARLOC_ZENOH_PORT": str(free_port())}
-    dep = Deployment(engine, f"bearloce2e{os.getpid()}", int(ports["BEARLOC_HTTP_PORT"]), {**engine.env, **ports})
     try:
         dep.compose("up", "-d")
-        wait_for(dep.service_healthy, "the service container reports healthy", deadline_s=UP_S, every_s=1.0)
+        wait_for(healthy, what, deadline_s=UP_S, every_s=1.0)
         dep.timings["healthy_s"] = time.monotonic() - t0
         yield dep
     finally:
-        if engine.proc.poll() is None:
+        if dep.engine.proc.poll() is None:
             with contextlib.suppress(AssertionError, subprocess.TimeoutExpired):
                 dep.compose("down", "-v", "--timeout", "5", timeout=120)
-        print(f"\ncompose-in-docker timings: {dep.timings}, total {time.monotonic() - t0:.0f} s")
+        print(f"\n{dep.project} in docker, timings: {dep.timings}, total {time.monotonic() - t0:.0f} s")
+
+
+@pytest.fixture(scope="module")
+def deployment(docker_engine: Engine) -> Iterator[Deployment]:
+    engine = docker_engine
+    ports = {"BEARLOC_HTTP_PORT": str(free_port()), "BEARLOC_ZENOH_PORT": str(free_port())}
+    dep = Deployment(engine, f"bearloce2e{os.getpid()}", int(ports["BEARLOC_HTTP_PORT"]), {**engine.env, **ports})
+    with running(dep, dep.service_healthy, "the service container reports healthy"):
+        yield dep
 
 
 # -- the checks -------------------------------------------------------------------------------------------

@@ -11,9 +11,7 @@ with that site's robots, and a stopped replica's site taken over by the other.
 
 from __future__ import annotations
 
-import contextlib
 import os
-import subprocess
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -26,7 +24,7 @@ from client.local import free_port
 from tests.api.test_dashboard_events import first_state
 from tests.e2e.docker_engine import Engine, build_postgres_image, cache_dir
 from tests.e2e.harness import REPO, wait_for
-from tests.e2e.test_compose_docker import UP_S, Deployment
+from tests.e2e.test_compose_docker import Deployment, running
 from tests.e2e.test_compose_loopback import ROBOT_LINE, ROBOTS, SITES
 
 pytestmark = [pytest.mark.timeout(900)]
@@ -59,7 +57,6 @@ class Replicas(Deployment):
 
 @pytest.fixture(scope="module")
 def replicas(docker_engine: Engine) -> Iterator[Replicas]:
-    t0 = time.monotonic()
     engine = docker_engine
     build_postgres_image(engine, cache_dir())
     ports = {k: str(free_port()) for k in ("BEARLOC_HTTP_PORT", "BEARLOC_HTTP_PORT_B", "BEARLOC_ZENOH_PORT")}
@@ -67,16 +64,8 @@ def replicas(docker_engine: Engine) -> Iterator[Replicas]:
         engine, f"bearlocrep{os.getpid()}", int(ports["BEARLOC_HTTP_PORT"]), {**engine.env, **ports}, files=FILES,
         port_b=int(ports["BEARLOC_HTTP_PORT_B"]),
     )  # fmt: skip
-    try:
-        dep.compose("up", "-d")
-        wait_for(dep.both_healthy, "PostgreSQL and both replicas report healthy", deadline_s=UP_S, every_s=1.0)
-        dep.timings["healthy_s"] = time.monotonic() - t0
+    with running(dep, dep.both_healthy, "PostgreSQL and both replicas report healthy"):
         yield dep
-    finally:
-        if engine.proc.poll() is None:
-            with contextlib.suppress(AssertionError, subprocess.TimeoutExpired):
-                dep.compose("down", "-v", "--timeout", "5", timeout=120)
-        print(f"\nreplicas-in-docker timings: {dep.timings}, total {time.monotonic() - t0:.0f} s")
 
 
 def test_the_two_replicas_share_the_sites_and_agree_on_their_owners(replicas: Replicas) -> None:
